@@ -555,3 +555,17 @@ def test_bad_input_raises_value_error_naming_argument():
         StereoScene(grid_size=10)
     with pytest.raises(ValueError, match="vergence_deg must be"):
         StereoScene(vergence_deg=0.0)
+
+
+def test_correction_is_idempotent(noisy_scene_points):
+    F, x1, x2 = noisy_scene_points
+    h1, h2 = optimal_correction(F, x1, x2)
+    g1, g2 = optimal_correction(F, h1, h2)
+    np.testing.assert_allclose(g1, h1, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(g2, h2, rtol=0, atol=1e-10)
+
+
+def test_look_at_accepts_two_focal_lengths():
+    cam = Camera.look_at([0, 0, -100], [0, 0, 0], [0, -1, 0], (500, 700), (320, 240))
+    np.testing.assert_allclose(cam.K, [[500, 0, 320], [0, 700, 240], [0, 0, 1]])
+    np.testing.assert_allclose(cam.project(np.array([[10.0, 10.0, 0.0]])), [[370.0, 310.0]])

@@ -115,7 +115,8 @@ class StereoScene:
             pos(name)
         for name in ("image_width", "image_height", "n_trials"):
             pos(name, integer=True)
-        if not (isinstance(self.surface_sag, (int, float)) and np.isfinite(self.surface_sag)):
+        if not (isinstance(self.surface_sag, (int, float, np.integer, np.floating))
+                and not isinstance(self.surface_sag, bool) and np.isfinite(self.surface_sag)):
             raise ValueError(f"surface_sag must be a finite number, got {self.surface_sag!r}")
         if not (0 < self.vergence_deg < 180):
             raise ValueError(f"vergence_deg must be in (0, 180), got {self.vergence_deg!r}")

@@ -246,8 +246,8 @@ def fundamental_matrix(P1, P2) -> np.ndarray:
     Notes
     -----
     Computed from the bilinear constraint: ``x1 ~ P1 X``, ``x2 ~ P2 X`` have a common X iff the
-    4×4 matrix ``[P1, x1, 0; P2, 0, x2]`` is singular; expanding its determinant along the two
-    image columns gives ``F[j, i] = (-1)^(i+j) det[P1 without row i; P2 without row j]``. This
+    6×6 matrix ``[P1, x1, 0; P2, 0, x2]`` is singular; expanding its determinant along the two
+    image columns (HZ §17.1) gives ``F[j, i] = (-1)^(i+j) det[P1 without row i; P2 without row j]``. This
     needs no pseudo-inverse and holds for any pair of rank-3 cameras with distinct centres.
     """
     A = _as_projection(P1, "P1")
