@@ -1,0 +1,32 @@
+"""sim3fit: maximum-likelihood 3-D similarity from points with inhomogeneous, anisotropic noise.
+
+Estimates dst ≈ s·R·src + t (R a proper rotation, s > 0) from corresponding points whose every
+point carries its own covariance in both sets, by minimising the Mahalanobis cost of Hara,
+Niitsuma & Kanatani (2011), eq. (9).
+
+Conventions, used everywhere in the package:
+  * dst ≈ s·R·src + t; covariances are the paper's normalised V0 (true = ε²·V0, ε unknown);
+  * rotation perturbations are on the left, R <- exp([ω]×)R (eq. 32), ω in radians;
+  * parameter / covariance order (ω, t, s) as in eq. (30), in radians, the user's units and 1.
+"""
+
+from .fit import METHODS, fit_rotation, fit_similarity, kcr_bound
+from .results import PARAMETER_NAMES, RotationFit, SimilarityFit
+from .transform import Similarity, rotation_angle, rotation_from_rotvec
+from ._validate import GeometryError
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "fit_similarity",
+    "fit_rotation",
+    "kcr_bound",
+    "Similarity",
+    "SimilarityFit",
+    "RotationFit",
+    "GeometryError",
+    "METHODS",
+    "PARAMETER_NAMES",
+    "rotation_angle",
+    "rotation_from_rotvec",
+]

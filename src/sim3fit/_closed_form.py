@@ -1,0 +1,91 @@
+"""Method 1 of §6: the isotropic closed form, and its first-order covariance."""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["svd_rotation", "isotropic_fit", "isotropic_covariance", "skew"]
+
+
+def skew(v):
+    """[v]×, for one vector (3,) or a stack (..., 3)."""
+    v = np.asarray(v, dtype=float)
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1] = -v[..., 2]
+    out[..., 0, 2] = v[..., 1]
+    out[..., 1, 0] = v[..., 2]
+    out[..., 1, 2] = -v[..., 0]
+    out[..., 2, 0] = -v[..., 1]
+    out[..., 2, 1] = v[..., 0]
+    return out
+
+
+def svd_rotation(K):
+    """The rotation R maximising tr(Rᵀ K), K = Σ r̃'_α r̃_αᵀ (Arun et al.; Umeyama's det fix).
+
+    Returns (R, reflected): reflected is True when the unconstrained optimum is a reflection and
+    the sign of the weakest singular direction was flipped to keep det R = +1."""
+    U, S, Vt = np.linalg.svd(K)
+    d = np.sign(np.linalg.det(U) * np.linalg.det(Vt))
+    if d == 0:
+        d = 1.0
+    D = np.diag([1.0, 1.0, d])
+    return U @ D @ Vt, bool(d < 0)
+
+
+def isotropic_fit(u, up, fix_scale=False):
+    """Method 1 on centred data ũ, ũ' (any frame): RMS scale, SVD rotation.
+
+    s = sqrt(Σ‖ũ'‖² / Σ‖ũ‖²) (not Umeyama's least-squares scale), R from {ũ} and {ũ'/s} (the
+    1/s does not change R), s = 1 when fix_scale. The translation t = r'_c - s R r_c is formed by
+    the caller, who knows the centroids. Returns (R, s, reflected)."""
+    s = 1.0 if fix_scale else float(np.sqrt((up**2).sum() / (u**2).sum()))
+    R, reflected = svd_rotation(up.T @ u)
+    return R, s, reflected
+
+
+def isotropic_covariance(u, up, Vs, Vd, R, s, c, fix_scale=False, chunk=65536):
+    """First-order covariance (per unit ε²) of Method 1's (ω, t, s) under the given covariances.
+
+    u, up: centred data ũ = r - r_c, ũ' = r' - r'_c; c the source centroid r_c (t = r'_c - sRr_c).
+    Derivatives (left perturbation R <- exp([ω]×)R):
+      R maximises tr(RᵀK); stationarity makes B = K Rᵀ symmetric, and linearising it gives
+      (tr B·I - B) δω = vee(δK Rᵀ - R δKᵀ), with δK = ũ'_α δr_αᵀ or δr'_α ũ_αᵀ:
+        ∂ω/∂r_α  = -G⁻¹ [ũ'_α]× R,   ∂ω/∂r'_α = G⁻¹ [R ũ_α]×,   G = tr B·I - B.
+      s² = S'/S, S = Σ‖ũ‖²:  ∂s/∂r_α = -s ũ_α / S,   ∂s/∂r'_α = ũ'_α / (s S).
+      t = r'_c - sRr_c:  δt = δr'_c - δs·Rr_c + s [Rr_c]× δω.
+    Returns the (7, 7) matrix Σ_α J_α V_α J_αᵀ + J'_α V'_α J'_αᵀ (6×6 without s when fix_scale)."""
+    n = u.shape[0]
+    K = up.T @ u
+    B = K @ R.T
+    B = 0.5 * (B + B.T)
+    G_inv = np.linalg.inv(np.trace(B) * np.eye(3) - B)
+    S = float((u**2).sum())
+    Rc = R @ c
+    Rc_x = skew(Rc)
+    npar = 6 if fix_scale else 7
+    cov = np.zeros((npar, npar))
+    for lo in range(0, n, chunk):
+        hi = min(n, lo + chunk)
+        uu, vv = u[lo:hi], up[lo:hi]
+        Vs_c = Vs if Vs.shape[0] == 1 else Vs[lo:hi]
+        Vd_c = Vd if Vd.shape[0] == 1 else Vd[lo:hi]
+        m = hi - lo
+        # Jacobians w.r.t. the source point r_α (m, npar, 3) and the destination point r'_α.
+        Js = np.zeros((m, npar, 3))
+        Jd = np.zeros((m, npar, 3))
+        Js[:, 0:3] = -G_inv @ skew(vv) @ R
+        Jd[:, 0:3] = G_inv @ skew(uu @ R.T)
+        sr = 1.0 if fix_scale else s
+        Js[:, 3:6] = -sr * R / n + sr * Rc_x @ Js[:, 0:3]
+        Jd[:, 3:6] = np.eye(3) / n + sr * Rc_x @ Jd[:, 0:3]
+        if not fix_scale:
+            ds_src = -s * uu / S
+            ds_dst = vv / (s * S)
+            Js[:, 6] = ds_src
+            Jd[:, 6] = ds_dst
+            Js[:, 3:6] -= Rc[None, :, None] * ds_src[:, None, :]
+            Jd[:, 3:6] -= Rc[None, :, None] * ds_dst[:, None, :]
+        cov += np.einsum("nik,nkl,njl->ij", Js, np.broadcast_to(Vs_c, (m, 3, 3)), Js, optimize=True)
+        cov += np.einsum("nik,nkl,njl->ij", Jd, np.broadcast_to(Vd_c, (m, 3, 3)), Jd, optimize=True)
+    return 0.5 * (cov + cov.T)

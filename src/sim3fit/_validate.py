@@ -1,0 +1,127 @@
+"""Input checking of the public layer: every message names the argument and the problem."""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["as_points", "as_covariances", "check_geometry", "GeometryError"]
+
+# Relative tolerances for symmetric / PSD tests of covariance matrices (as given, before scaling).
+_SYM_TOL = 1e-9
+_PSD_TOL = 1e-10
+# Perpendicular RMS spread below this fraction of the largest one: the points lie on a line.
+_COLLINEAR_TOL = 1e-9
+
+
+class GeometryError(ValueError):
+    """The point configuration does not determine the transformation (coincident, collinear)."""
+
+
+def _as_float_array(x, name):
+    if x is None:
+        raise ValueError(f"{name} is required, got None")
+    try:
+        a = np.asarray(x)
+    except Exception as exc:  # ragged lists and the like
+        raise ValueError(f"{name} cannot be converted to a numeric array: {exc}") from None
+    if a.dtype == object:
+        try:
+            a = a.astype(np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"{name} must be numeric (got non-numeric or ragged entries)") from None
+    if np.iscomplexobj(a):
+        raise ValueError(f"{name} must be real, got a complex array")
+    if a.dtype.kind not in "biuf":
+        raise ValueError(f"{name} must be numeric, got dtype {a.dtype}")
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+def as_points(x, name, min_points=3) -> np.ndarray:
+    """(N, 3) C-contiguous float64 array of finite values, N >= min_points."""
+    a = _as_float_array(x, name)
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3), got {a.shape}")
+    if a.shape[0] < min_points:
+        raise ValueError(f"{name} has {a.shape[0]} points; at least {min_points} are needed")
+    bad = ~np.isfinite(a)
+    if bad.any():
+        i = int(np.argwhere(bad)[0, 0])
+        raise ValueError(f"{name} contains NaN or Inf (first at point {i})")
+    return a
+
+
+def as_covariances(c, name, n) -> np.ndarray:
+    """(n, 3, 3) or shared (1, 3, 3) C-contiguous float64 symmetric PSD matrices.
+
+    None means the identity for every point (isotropic, equal noise)."""
+    if c is None:
+        return np.eye(3).reshape(1, 3, 3).copy()
+    a = _as_float_array(c, name)
+    if a.shape == (3, 3):
+        a = a.reshape(1, 3, 3)
+    if a.ndim != 3 or a.shape[1:] != (3, 3) or a.shape[0] not in (1, n):
+        raise ValueError(f"{name} must have shape ({n}, 3, 3) or (3, 3), got {a.shape}")
+    a = np.ascontiguousarray(a)
+    bad = ~np.isfinite(a).all(axis=(1, 2))
+    if bad.any():
+        raise ValueError(f"{name} contains NaN or Inf (first at point {int(np.argmax(bad))})")
+    d0, d1, d2 = a[:, 0, 0], a[:, 1, 1], a[:, 2, 2]
+    scale = np.maximum(np.abs(a).max(axis=(1, 2)), np.finfo(float).tiny)
+    asym = np.maximum.reduce([np.abs(a[:, 0, 1] - a[:, 1, 0]), np.abs(a[:, 0, 2] - a[:, 2, 0]),
+                              np.abs(a[:, 1, 2] - a[:, 2, 1])])
+    bad = asym > _SYM_TOL * scale
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise ValueError(f"{name}[{i}] is not symmetric (|C - Cᵀ| = {asym[i]:.3g})")
+    # PSD <=> every principal minor >= 0 (checked to a relative tolerance).
+    o01, o02, o12 = a[:, 0, 1], a[:, 0, 2], a[:, 1, 2]
+    minors = [d0, d1, d2]
+    minors2 = [d0 * d1 - o01**2, d0 * d2 - o02**2, d1 * d2 - o12**2]
+    det = d0 * (d1 * d2 - o12**2) - o01 * (o01 * d2 - o12 * o02) + o02 * (o01 * o12 - d1 * o02)
+    neg = np.zeros(a.shape[0], dtype=bool)
+    for m in minors:
+        neg |= m < -_PSD_TOL * scale
+    for m in minors2:
+        neg |= m < -_PSD_TOL * scale**2
+    neg |= det < -_PSD_TOL * scale**3
+    if neg.any():
+        i = int(np.argmax(neg))
+        ev = np.linalg.eigvalsh(a[i])
+        raise ValueError(
+            f"{name}[{i}] is not positive semi-definite (eigenvalues {np.array2string(ev, precision=4)})"
+        )
+    return a
+
+
+def spread(points):
+    """Centroid, RMS distance from it, and the RMS spreads along the principal axes (descending)."""
+    c = points.mean(axis=0)
+    d = points - c
+    scatter = d.T @ d / points.shape[0]
+    ev = np.clip(np.linalg.eigvalsh(scatter)[::-1], 0.0, None)
+    return c, float(np.sqrt(ev.sum())), np.sqrt(ev)
+
+
+def check_geometry(points, name, centred=True):
+    """Raise GeometryError when `points` cannot determine a rotation: all coincident, or collinear.
+
+    With centred=False (rotation only, about the origin) the configuration is taken as it is."""
+    if centred:
+        c, rms, axes = spread(points)
+        magnitude = float(np.abs(c).max())
+    else:
+        scatter = points.T @ points / points.shape[0]
+        axes = np.sqrt(np.clip(np.linalg.eigvalsh(scatter)[::-1], 0.0, None))
+        rms = float(np.sqrt((axes**2).sum()))
+        magnitude = 0.0
+    # Coincident up to the rounding of the coordinates themselves.
+    if rms == 0.0 or rms <= 1e-12 * magnitude:
+        where = "coincide" if centred else "are all at the origin"
+        raise GeometryError(f"{name}: all points {where}; the transformation is undetermined")
+    if axes[1] <= _COLLINEAR_TOL * axes[0]:
+        line = "a line" if centred else "a line through the origin"
+        raise GeometryError(
+            f"{name}: the points lie on {line} (spread across it / along it = "
+            f"{axes[1] / axes[0]:.2e}); the rotation about that line is undetermined"
+        )
+    return axes

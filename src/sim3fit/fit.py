@@ -1,0 +1,285 @@
+"""Public estimators: fit_similarity (Methods 1–3 of the paper), fit_rotation, kcr_bound.
+
+Model and conventions (see :mod:`sim3fit.transform`): dst ≈ s·R·src + t; every point α has
+covariances ε²·V0[r_α] (src_cov) and ε²·V0[r'_α] (dst_cov), known up to the common factor ε²;
+ω is a left perturbation R <- exp([ω]×)R; covariances of estimates are ordered (ω, t, s), in
+radians, the user's units, and 1.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from . import _kernels as K
+from ._closed_form import isotropic_covariance, isotropic_fit, skew, svd_rotation
+from ._validate import as_covariances, as_points, check_geometry, spread
+from .results import RotationFit, SimilarityFit
+from .transform import Similarity
+
+__all__ = ["fit_similarity", "fit_rotation", "kcr_bound", "METHODS"]
+
+METHODS = ("ml", "isotropic", "ml-rotation")
+
+# Above this many points the accumulation is split over numba's threads.
+_PARALLEL_MIN_POINTS = 20000
+_DEFAULT_GTOL = 0.0  # iterate to machine precision (the polish phase of lm_fit ends it)
+
+_STATUS_MESSAGES = {
+    K.CONVERGED: "converged",
+    K.MAX_ITER: "maximum number of iterations ({max_iter}) reached before convergence",
+    K.STALLED: "stalled: J cannot be decreased further, but the gradient is not negligible",
+    K.SINGULAR_WEIGHT: "s²·R·V0[r]·Rᵀ + V0[r'] became singular for {nbad} point(s) during the iteration",
+    K.NONFINITE: "J is not finite at the initial estimate",
+    K.SINGULAR_HESSIAN: "the Gauss-Newton Hessian is singular: the parameters are not determined by the data",
+}
+
+
+class _Problem:
+    """Validated arrays and the normalising frame u = (r - c)/a, u' = (r' - c')/b."""
+
+    def __init__(self, src, dst, src_cov, dst_cov, centred=True):
+        self.src = as_points(src, "src")
+        self.dst = as_points(dst, "dst")
+        if self.src.shape != self.dst.shape:
+            raise ValueError(
+                f"src and dst must have the same shape, got {self.src.shape} and {self.dst.shape}"
+            )
+        self.n = self.src.shape[0]
+        self.Vs = as_covariances(src_cov, "src_cov", self.n)
+        self.Vd = as_covariances(dst_cov, "dst_cov", self.n)
+        if centred:
+            self.c, self.a, _ = spread(self.src)
+            self.cp, self.b, _ = spread(self.dst)
+        else:
+            self.c = np.zeros(3)
+            self.cp = np.zeros(3)
+            self.a = self.b = float(np.sqrt(((self.src**2).sum() + (self.dst**2).sum()) / (2 * self.n)))
+        if self.a == 0.0 or self.b == 0.0:
+            raise ValueError("src or dst: all points coincide")
+        self.nchunks = numba.get_num_threads() if self.n >= _PARALLEL_MIN_POINTS else 1
+
+    def args(self):
+        return (self.src, self.dst, self.Vs, self.Vd, self.c, 1.0 / self.a, self.cp, 1.0 / self.b)
+
+    def to_normalised(self, R, t, s):
+        """(τ, σ) of the normalised frame for the user-frame (R, t, s)."""
+        return (s * (R @ self.c) + t - self.cp) / self.b, s * self.a / self.b
+
+    def from_normalised(self, R, tau, sigma):
+        s = sigma * self.b / self.a
+        return self.b * tau - s * (R @ self.c) + self.cp, s
+
+    def jacobian(self, R, s, npar):
+        """∂(ω, t, s)/∂(ω, τ, σ): covariances map as Jm Σ Jmᵀ."""
+        Jm = np.zeros((npar, npar))
+        Jm[0:3, 0:3] = np.eye(3)
+        if npar >= 6:
+            Rc = R @ self.c
+            Jm[3:6, 0:3] = s * skew(Rc)
+            Jm[3:6, 3:6] = self.b * np.eye(3)
+        if npar == 7:
+            Jm[3:6, 6] = -(self.b / self.a) * Rc
+            Jm[6, 6] = self.b / self.a
+        return Jm
+
+    def evaluate(self, R, tau, sigma):
+        return K.unpack(K.evaluate_at(*self.args(), np.ascontiguousarray(R), np.asarray(tau, float),
+                                      float(sigma), self.nchunks))
+
+    def singular_point(self, nbad):
+        return (f"src_cov/dst_cov: s²·R·V0[r]·Rᵀ + V0[r'] is singular for {nbad} point(s) at the "
+                "initial estimate (both covariances vanish in a common direction); give at least "
+                "one of them a positive variance there")
+
+
+def _inverse_hessian(H):
+    """H⁻¹ for a symmetric H; None when H is numerically singular."""
+    H = 0.5 * (H + H.T)
+    scale = np.sqrt(np.diag(H))
+    if not np.all(scale > 0):
+        return None
+    Hn = H / np.outer(scale, scale)  # Jacobi scaling: conditioning of the correlation form
+    w, U = np.linalg.eigh(Hn)
+    if w[0] <= 1e-13 * w[-1]:
+        return None
+    inv = (U / w) @ U.T
+    inv = inv / np.outer(scale, scale)
+    return 0.5 * (inv + inv.T)
+
+
+def _orthonormalise(R):
+    U, _, Vt = np.linalg.svd(R)
+    return U @ Vt
+
+
+def _check_options(method, max_iter):
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if not (isinstance(max_iter, (int, np.integer)) and max_iter >= 1):
+        raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+
+
+def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_scale=False,
+                   init=None, max_iter=100, gtol=_DEFAULT_GTOL) -> SimilarityFit:
+    """Estimate the similarity dst ≈ s·R·src + t from corresponding points with covariances.
+
+    Parameters
+    ----------
+    src, dst : (N, 3) array_like, N >= 3
+        Corresponding points r_α and r'_α.
+    src_cov, dst_cov : (N, 3, 3) or (3, 3) array_like or None
+        Normalised covariances V0[r_α], V0[r'_α] (the true ones are ε² times these, ε unknown);
+        one (3, 3) matrix applies to every point; None means the identity. Either may be zero
+        (exact points) as long as s²·R·V0[r]·Rᵀ + V0[r'] is invertible for every point.
+    method : {"ml", "isotropic", "ml-rotation"}
+        "ml": Method 3, the maximum-likelihood (R, t, s) jointly, minimising J of eq. (9) by
+        Levenberg–Marquardt over so(3) × R³ × R (§5), started from Method 1.
+        "isotropic": Method 1 of §6, the closed form (centroids, RMS scale, SVD rotation).
+        "ml-rotation": Method 2 of §6, Method 1's t and s with the ML rotation.
+    fix_scale : bool
+        Fit a rigid motion (s = 1).
+    init : Similarity, optional
+        Starting value for "ml" instead of Method 1.
+    max_iter : int
+        Iteration limit of the LM.
+    gtol : float
+        Stop when the Newton decrement gᵀH⁻¹g (twice the predicted remaining decrease of J)
+        is below gtol·J; the default 0 iterates until float64 allows no further progress.
+
+    Returns
+    -------
+    SimilarityFit
+        Immutable; see its documentation for the fields. Numerical trouble (no convergence) is
+        reported with ``converged=False`` and a message, not raised.
+
+    Raises
+    ------
+    ValueError
+        Bad shapes, fewer than 3 points, NaN/Inf, covariances not symmetric positive
+        semi-definite, s²RVRᵀ + V' singular, coincident or collinear points.
+    """
+    _check_options(method, max_iter)
+    if method == "ml-rotation":
+        raise NotImplementedError(
+            "method='ml-rotation' (Method 2, FNS on quaternions) is not available yet; "
+            "use method='ml' (Method 3) or 'isotropic' (Method 1)"
+        )
+    P = _Problem(src, dst, src_cov, dst_cov)
+    check_geometry(P.src, "src")
+    check_geometry(P.dst, "dst")
+    npar = 6 if fix_scale else 7
+    dof = 3 * P.n - npar
+    u = (P.src - P.c) / P.a
+    up = (P.dst - P.cp) / P.b
+    R1, _, _ = isotropic_fit(u, up, fix_scale=True)  # R only; s follows from the frame
+    s1 = 1.0 if fix_scale else P.b / P.a
+    tau1, sigma1 = P.to_normalised(R1, P.cp - s1 * (R1 @ P.c), s1)  # t = r'_c - sRr_c
+
+    if method == "isotropic":
+        J, _, nbad, g, H = P.evaluate(R1, tau1, sigma1)
+        if nbad:
+            raise ValueError(P.singular_point(nbad))
+        cov_ap = isotropic_covariance(P.src - P.c, P.dst - P.cp, P.Vs, P.Vd, R1, s1, P.c, fix_scale)
+        t1, _ = P.from_normalised(R1, tau1, sigma1)
+        eps2 = 2.0 * J / dof
+        return SimilarityFit(R=R1, t=t1, s=s1, cost=J, dof=dof, covariance=eps2 * cov_ap,
+                             covariance_apriori=cov_ap, iterations=0, converged=True,
+                             message="closed form (Method 1)", method=method, n_points=P.n,
+                             fix_scale=fix_scale, gradient=None)
+
+    if init is not None:
+        if not isinstance(init, Similarity):
+            raise ValueError(f"init must be a sim3fit.Similarity, got {type(init).__name__}")
+        R0 = np.array(init.R)
+        s0 = 1.0 if fix_scale else init.s
+        tau0, sigma0 = P.to_normalised(R0, init.t, s0)
+    else:
+        R0, tau0, sigma0 = R1, tau1, sigma1
+    R, tau, sigma, acc, iters, status = K.lm_fit(
+        *P.args(), np.ascontiguousarray(R0), np.ascontiguousarray(tau0, dtype=float),
+        float(sigma0), npar, int(max_iter), float(gtol), P.nchunks)
+    J, _, nbad, g, H = K.unpack(acc)
+    if status == K.SINGULAR_WEIGHT and iters == 0:
+        raise ValueError(P.singular_point(nbad))
+    R = _orthonormalise(R)
+    t, s = P.from_normalised(R, tau, sigma)
+    if fix_scale:
+        s = 1.0
+    Jm = P.jacobian(R, s, npar)
+    Hinv = _inverse_hessian(H[:npar, :npar])
+    message = _STATUS_MESSAGES[status].format(max_iter=max_iter, nbad=nbad)
+    converged = status == K.CONVERGED
+    if Hinv is None:
+        cov_ap = np.full((npar, npar), np.inf)
+        if converged:
+            converged = False
+            message = _STATUS_MESSAGES[K.SINGULAR_HESSIAN]
+    else:
+        cov_ap = Jm @ Hinv @ Jm.T
+    gradient = np.linalg.solve(Jm.T, g[:npar])
+    eps2 = 2.0 * J / dof
+    return SimilarityFit(R=R, t=t, s=s, cost=J, dof=dof, covariance=eps2 * cov_ap,
+                         covariance_apriori=cov_ap, iterations=int(iters), converged=converged,
+                         message=message, method=method, n_points=P.n, fix_scale=fix_scale,
+                         gradient=gradient)
+
+
+def fit_rotation(src, dst, src_cov=None, dst_cov=None, *, solver="lm", max_iter=100,
+                 gtol=_DEFAULT_GTOL) -> RotationFit:
+    """Maximum-likelihood rotation dst ≈ R·src (no translation, no scale) with covariances.
+
+    Minimises J(R) = ½ Σ (r'_α - R r_α)ᵀ (R V0[r_α] Rᵀ + V0[r'_α])⁻¹ (r'_α - R r_α).
+    solver "lm": the rotation-only case of Method 3's Levenberg–Marquardt, started from the SVD
+    rotation of the uncentred points. Returns a RotationFit; covariance is over ω (radians).
+    """
+    if solver not in ("lm", "fns"):
+        raise ValueError(f"solver must be 'lm' or 'fns', got {solver!r}")
+    if not (isinstance(max_iter, (int, np.integer)) and max_iter >= 1):
+        raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+    if solver == "fns":
+        raise NotImplementedError("solver='fns' is not available yet; use solver='lm'")
+    P = _Problem(src, dst, src_cov, dst_cov, centred=False)
+    check_geometry(P.src, "src", centred=False)
+    check_geometry(P.dst, "dst", centred=False)
+    R0, _ = svd_rotation(P.dst.T @ P.src)
+    R, tau, sigma, acc, iters, status = K.lm_fit(
+        *P.args(), np.ascontiguousarray(R0), np.zeros(3), 1.0, 3, int(max_iter), float(gtol), P.nchunks)
+    J, _, nbad, g, H = K.unpack(acc)
+    if status == K.SINGULAR_WEIGHT and iters == 0:
+        raise ValueError(P.singular_point(nbad))
+    Hinv = _inverse_hessian(H[:3, :3])
+    converged = status == K.CONVERGED
+    message = _STATUS_MESSAGES[status].format(max_iter=max_iter, nbad=nbad)
+    if Hinv is None:
+        Hinv = np.full((3, 3), np.inf)
+        converged = False
+        message = _STATUS_MESSAGES[K.SINGULAR_HESSIAN]
+    dof = 3 * P.n - 3
+    return RotationFit(R=_orthonormalise(R), cost=J, dof=dof, covariance=2.0 * J / dof * Hinv,
+                       covariance_apriori=Hinv, iterations=int(iters), converged=converged,
+                       message=message, solver=solver, n_points=P.n)
+
+
+def kcr_bound(src_true, src_cov, dst_cov, transform, *, fix_scale=False) -> np.ndarray:
+    """The KCR lower bound H̄⁻¹ on the covariance of (ω, t, s), per unit ε².
+
+    H̄ is the Gauss–Newton Hessian (30) at the true points and the true similarity, where it is
+    the Fisher information: no unbiased estimator has covariance smaller than ε²·H̄⁻¹ to first
+    order. Returns (7, 7), or (6, 6) over (ω, t) with fix_scale.
+    """
+    if not isinstance(transform, Similarity):
+        raise ValueError(f"transform must be a sim3fit.Similarity, got {type(transform).__name__}")
+    src = as_points(src_true, "src_true")
+    P = _Problem(src, transform.apply(src), src_cov, dst_cov)
+    check_geometry(P.src, "src_true")
+    npar = 6 if fix_scale else 7
+    tau, sigma = P.to_normalised(transform.R, transform.t, transform.s)
+    _, _, nbad, _, H = P.evaluate(transform.R, tau, sigma)
+    if nbad:
+        raise ValueError(P.singular_point(nbad))
+    Hinv = _inverse_hessian(H[:npar, :npar])
+    if Hinv is None:
+        raise ValueError("src_true: the Fisher information is singular; the parameters are not determined")
+    Jm = P.jacobian(transform.R, transform.s, npar)
+    return Jm @ Hinv @ Jm.T

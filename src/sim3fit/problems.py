@@ -1,0 +1,73 @@
+"""Synthetic problems with known truth, shared by the tests, the benchmarks and the examples."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .transform import Similarity
+
+__all__ = ["Problem", "random_covariances", "random_problem", "sample_noise"]
+
+
+@dataclass(frozen=True, eq=False)
+class Problem:
+    """Noisy correspondences with their covariances and the truth they were drawn from."""
+
+    src: np.ndarray
+    dst: np.ndarray
+    src_cov: np.ndarray
+    dst_cov: np.ndarray
+    truth: Similarity
+    src_true: np.ndarray
+    dst_true: np.ndarray
+
+
+def random_covariances(rng, n, scale=1.0, condition=10.0):
+    """n random SPD matrices with eigenvalues spread log-uniformly over `condition`, times scale²."""
+    rot = Rotation.random(n, random_state=rng).as_matrix().reshape(n, 3, 3)
+    logc = np.log(condition)
+    ev = np.exp(rng.uniform(-logc, 0.0, size=(n, 3)))
+    ev[:, 0] = 1.0
+    ev[:, 1] = np.exp(-logc)  # make the extreme condition actually attained
+    rng.permuted(ev, axis=1, out=ev)
+    C = np.einsum("nij,nj,nkj->nik", rot, ev, rot) * scale**2
+    return 0.5 * (C + C.transpose(0, 2, 1))
+
+
+def sample_noise(rng, cov):
+    """One draw of N(0, cov) for each of the (n, 3, 3) covariances (PSD allowed)."""
+    w, U = np.linalg.eigh(cov)
+    z = rng.standard_normal(cov.shape[:-1]) * np.sqrt(np.clip(w, 0.0, None))
+    return np.einsum("nij,nj->ni", U, z)
+
+
+def random_problem(rng, n=20, *, noise=0.01, condition=10.0, angle=None, scale=None,
+                   offset=0.0, extent=1.0, exact_src=False, truth=None):
+    """Random anisotropic problem: src spread over `extent` around `offset`, dst = s·R·src + t.
+
+    noise: the RMS size of the point noise (0 gives exact data, covariances still random).
+    angle: rotation angle in radians (random axis); None draws a uniformly random rotation.
+    exact_src: src is exact (src_cov = 0), all the noise is in dst.
+    """
+    rng = np.random.default_rng(rng)
+    src_true = offset + extent * rng.standard_normal((n, 3))
+    if truth is None:
+        if angle is None:
+            R = Rotation.random(random_state=rng).as_matrix()
+        else:
+            axis = rng.standard_normal(3)
+            R = Rotation.from_rotvec(angle * axis / np.linalg.norm(axis)).as_matrix()
+        s = float(np.exp(rng.uniform(-0.5, 0.5))) if scale is None else float(scale)
+        t = extent * rng.standard_normal(3)
+        truth = Similarity(R, t, s)
+    dst_true = truth.apply(src_true)
+    unit = max(extent, 1e-300)
+    Vs = np.zeros((n, 3, 3)) if exact_src else random_covariances(rng, n, unit, condition)
+    Vd = random_covariances(rng, n, unit * truth.s, condition)
+    src = src_true + (noise * sample_noise(rng, Vs) if noise else 0.0)
+    dst = dst_true + (noise * sample_noise(rng, Vd) if noise else 0.0)
+    return Problem(src=src, dst=dst, src_cov=Vs, dst_cov=Vd, truth=truth, src_true=src_true,
+                   dst_true=dst_true)

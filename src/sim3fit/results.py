@@ -1,0 +1,164 @@
+"""Immutable result objects of sim3fit's estimators."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .transform import Similarity
+
+__all__ = ["SimilarityFit", "RotationFit", "PARAMETER_NAMES"]
+
+#: Order of the parameters in every covariance matrix (the paper's eq. (30)).
+PARAMETER_NAMES = ("omega_x", "omega_y", "omega_z", "t_x", "t_y", "t_z", "s")
+
+
+def _frozen(a):
+    a = np.array(a, dtype=float)
+    a.setflags(write=False)
+    return a
+
+
+def _jsonable(v):
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, (np.floating, np.integer, np.bool_)):
+        return v.item()
+    return v
+
+
+@dataclass(frozen=True, eq=False)
+class SimilarityFit:
+    """The estimate of dst ≈ s·R·src + t and what is known about its uncertainty.
+
+    Attributes
+    ----------
+    R, t, s : the estimate (R proper rotation, t in the destination's units, s > 0; s == 1 for a rigid fit).
+    transform : the same as a :class:`Similarity`.
+    cost : J of eq. (9) at the estimate (with the covariances as given).
+    dof : degrees of freedom of 2J: 3N - 7 (similarity) or 3N - 6 (rigid).
+    noise_level : ε̂ = sqrt(2J / dof), the estimated factor by which the given covariances must be
+        scaled (ε̂ ≈ 1 when the covariances are absolute and correct).
+    covariance : (7, 7) over (ω, t, s) [rad, user units, 1] (6×6 over (ω, t) for a rigid fit):
+        ε̂²·H⁻¹, the a-posteriori covariance, valid when the covariances are known up to scale.
+    covariance_apriori : H⁻¹, valid when the given covariances are absolute.
+    std_errors : sqrt(diag(covariance)).
+    p_value : P(χ²_dof ≥ 2J), the goodness-of-fit test; meaningful when the covariances are absolute.
+    iterations, converged, message : how the numerics went (converged is False with a reason in
+        message when the iteration stopped for anything but convergence).
+    method : "ml", "isotropic" or "ml-rotation".
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    s: float
+    cost: float
+    dof: int
+    covariance: np.ndarray
+    covariance_apriori: np.ndarray
+    iterations: int
+    converged: bool
+    message: str
+    method: str
+    n_points: int
+    fix_scale: bool = False
+    gradient: np.ndarray = field(default=None, repr=False)
+
+    def __post_init__(self):
+        for name in ("R", "t", "covariance", "covariance_apriori", "gradient"):
+            v = getattr(self, name)
+            if v is not None:
+                object.__setattr__(self, name, _frozen(v))
+
+    @property
+    def transform(self) -> Similarity:
+        return Similarity(self.R, self.t, self.s)
+
+    @property
+    def noise_level(self) -> float:
+        return float(np.sqrt(2.0 * self.cost / self.dof)) if self.dof > 0 else float("nan")
+
+    @property
+    def std_errors(self) -> np.ndarray:
+        return _frozen(np.sqrt(np.clip(np.diag(self.covariance), 0.0, None)))
+
+    @property
+    def p_value(self) -> float:
+        from scipy.stats import chi2
+
+        return float(chi2.sf(2.0 * self.cost, self.dof))
+
+    @property
+    def parameter_names(self) -> tuple[str, ...]:
+        return PARAMETER_NAMES[:6] if self.fix_scale else PARAMETER_NAMES
+
+    @property
+    def axis_angle(self):
+        """(unit axis, angle in radians) of R."""
+        return self.transform.axis_angle
+
+    def to_dict(self) -> dict:
+        """Plain-Python dictionary (JSON-ready) of the estimate and its statistics."""
+        keys = ("R", "t", "s", "cost", "dof", "noise_level", "covariance", "covariance_apriori",
+                "std_errors", "p_value", "iterations", "converged", "message", "method", "n_points",
+                "fix_scale")
+        d = {k: _jsonable(getattr(self, k)) for k in keys}
+        d["parameter_names"] = list(self.parameter_names)
+        return d
+
+    def __repr__(self):
+        axis, angle = self.axis_angle
+        return (
+            f"SimilarityFit(method={self.method!r}, s={self.s:.10g}, "
+            f"t={np.array2string(self.t, precision=6)}, angle={np.degrees(angle):.6g} deg, "
+            f"cost={self.cost:.6g}, dof={self.dof}, converged={self.converged}, "
+            f"message={self.message!r})"
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class RotationFit:
+    """The estimate of dst ≈ R·src (rotation only) and its uncertainty.
+
+    covariance / covariance_apriori are 3×3 over ω (radians), a left perturbation of R;
+    dof = 3N - 3; the other fields are as in :class:`SimilarityFit`.
+    """
+
+    R: np.ndarray
+    cost: float
+    dof: int
+    covariance: np.ndarray
+    covariance_apriori: np.ndarray
+    iterations: int
+    converged: bool
+    message: str
+    solver: str
+    n_points: int
+
+    def __post_init__(self):
+        for name in ("R", "covariance", "covariance_apriori"):
+            object.__setattr__(self, name, _frozen(getattr(self, name)))
+
+    @property
+    def noise_level(self) -> float:
+        return float(np.sqrt(2.0 * self.cost / self.dof)) if self.dof > 0 else float("nan")
+
+    @property
+    def std_errors(self) -> np.ndarray:
+        return _frozen(np.sqrt(np.clip(np.diag(self.covariance), 0.0, None)))
+
+    @property
+    def p_value(self) -> float:
+        from scipy.stats import chi2
+
+        return float(chi2.sf(2.0 * self.cost, self.dof))
+
+    @property
+    def axis_angle(self):
+        return Similarity(self.R, np.zeros(3)).axis_angle
+
+    def to_dict(self) -> dict:
+        keys = ("R", "cost", "dof", "noise_level", "covariance", "covariance_apriori", "std_errors",
+                "p_value", "iterations", "converged", "message", "solver", "n_points")
+        return {k: _jsonable(getattr(self, k)) for k in keys}

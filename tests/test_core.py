@@ -1,0 +1,264 @@
+"""Method 3 (ML similarity) and Method 1: kernels against numpy twins, derivatives against finite
+differences, optima against an independent optimiser, closed forms against Umeyama/scikit-image."""
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+from scipy.spatial.transform import Rotation
+
+import sim3fit
+from sim3fit import _kernels as K
+from sim3fit.problems import random_problem
+from sim3fit.transform import rotation_angle
+
+import twins
+
+IDENTITY_FRAME = (np.zeros(3), 1.0, np.zeros(3), 1.0)
+
+
+def kernel_row(p, R, t, s, frame=IDENTITY_FRAME):
+    c, ia, cp, ib = frame
+    return K.evaluate_at(p.src, p.dst, np.ascontiguousarray(p.src_cov), np.ascontiguousarray(p.dst_cov),
+                         c, ia, cp, ib, np.ascontiguousarray(R), np.asarray(t, float), float(s), 1)
+
+
+@pytest.fixture(scope="module", params=[0, 1, 2])
+def problem(request):
+    return random_problem(request.param, n=15, noise=0.05, condition=100.0)
+
+
+def test_kernel_matches_numpy_twin(problem):
+    p = problem
+    R = Rotation.from_rotvec([0.1, -0.2, 0.05]).as_matrix() @ p.truth.R
+    t, s = p.truth.t + 0.01, p.truth.s * 1.02
+    J, _, nbad, g, H = K.unpack(kernel_row(p, R, t, s))
+    assert nbad == 0
+    assert J == pytest.approx(twins.cost(p.src, p.dst, p.src_cov, p.dst_cov, R, t, s), rel=1e-12)
+    np.testing.assert_allclose(g, twins.gradient(p.src, p.dst, p.src_cov, p.dst_cov, R, t, s), rtol=1e-10, atol=1e-10 * np.abs(g).max())
+    np.testing.assert_allclose(H, twins.gauss_newton_hessian(p.src, p.dst, p.src_cov, p.dst_cov, R, t, s), rtol=1e-10, atol=1e-12 * np.abs(H).max())
+
+
+def test_shared_covariance_equals_per_point(problem):
+    p = problem
+    C = p.dst_cov[0]
+    args = (p.src, p.dst, np.zeros((1, 3, 3)), C.reshape(1, 3, 3)) + IDENTITY_FRAME
+    shared = K.evaluate_at(*args, p.truth.R.copy(), p.truth.t.copy(), p.truth.s, 1)
+    args = (p.src, p.dst, np.zeros((15, 3, 3)), np.repeat(C[None], 15, axis=0)) + IDENTITY_FRAME
+    per_point = K.evaluate_at(*args, p.truth.R.copy(), p.truth.t.copy(), p.truth.s, 1)
+    np.testing.assert_allclose(shared, per_point, rtol=1e-14, atol=0)
+
+
+def test_normalised_frame_gives_the_same_cost(problem):
+    p = problem
+    c, cp = p.src.mean(0), p.dst.mean(0)
+    a, b = 2.5, 0.7
+    R, t, s = p.truth.R, p.truth.t, p.truth.s
+    tau, sigma = (s * R @ c + t - cp) / b, s * a / b
+    J_user = K.unpack(kernel_row(p, R, t, s))[0]
+    J_norm = K.unpack(kernel_row(p, R, tau, sigma, (c, 1 / a, cp, 1 / b)))[0]
+    assert J_norm == pytest.approx(J_user, rel=1e-12)
+
+
+def test_gradient_against_central_differences(problem):
+    """The full gradient, ∂J/∂s included (eq. (20) drops the s-dependence of W), by central
+    differences of the twin's J through the update (32)."""
+    p = problem
+    R = Rotation.from_rotvec([0.3, 0.1, -0.2]).as_matrix() @ p.truth.R
+    t, s = p.truth.t - 0.05, p.truth.s * 0.9
+    g = K.unpack(kernel_row(p, R, t, s))[3]
+    h = 1e-6
+    fd = np.zeros(7)
+    for i in range(7):
+        x = np.zeros(7)
+        x[i] = h
+        Jp = twins.cost(p.src, p.dst, p.src_cov, p.dst_cov, *twins.perturbed(R, t, s, x))
+        Jm = twins.cost(p.src, p.dst, p.src_cov, p.dst_cov, *twins.perturbed(R, t, s, -x))
+        fd[i] = (Jp - Jm) / (2 * h)
+    np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-7 * np.abs(fd).max())
+
+
+def test_printed_scale_derivative_is_incomplete(problem):
+    """Documents erratum 1: (20) as printed differs from the true ∂J/∂s."""
+    p = problem
+    R, t, s = p.truth.R, p.truth.t, p.truth.s
+    g = K.unpack(kernel_row(p, R, t, s))[3]
+    printed = 0.0
+    for a in range(len(p.src)):
+        e = p.dst[a] - s * R @ p.src[a] - t
+        W = np.linalg.inv(s**2 * R @ p.src_cov[a] @ R.T + p.dst_cov[a])
+        printed -= (R @ p.src[a]) @ W @ e
+    assert abs(printed - g[6]) > 1e-3 * abs(g[6])
+
+
+def test_hessian_against_differences_of_gradient_at_zero_residual():
+    p = random_problem(7, n=12, noise=0.0, condition=50.0, scale=0.9)
+    R, t, s = p.truth.R, p.truth.t, p.truth.s
+    H = K.unpack(kernel_row(p, R, t, s))[4]
+    h = 1e-6
+    fd = np.zeros((7, 7))
+    for i in range(7):
+        x = np.zeros(7)
+        x[i] = h
+        gp = K.unpack(kernel_row(p, *twins.perturbed(R, t, s, x)))[3]
+        gm = K.unpack(kernel_row(p, *twins.perturbed(R, t, s, -x)))[3]
+        fd[:, i] = (gp - gm) / (2 * h)
+    np.testing.assert_allclose(H, fd, rtol=1e-6, atol=1e-7 * np.abs(H).max())
+    # erratum 2: (29) with its factor s would be wrong here since s = 0.9
+    Ht_s_printed = s * H[3:6, 6]
+    assert np.abs(Ht_s_printed - fd[3:6, 6]).max() > 1e-3 * np.abs(fd[3:6, 6]).max()
+
+
+@pytest.mark.parametrize("angle", [None, 1e-7, 0.5, np.pi - 1e-6, np.pi])
+@pytest.mark.parametrize("offset,extent", [(0.0, 1.0), (4.2e6, 300.0), (1e7, 1e3)])
+def test_noise_free_recovery(angle, offset, extent):
+    seed = int(1e3 * (angle or 0.3)) + int(offset % 97)
+    p = random_problem(seed, n=10, noise=0.0, condition=1e3, angle=angle, offset=offset, extent=extent)
+    for fix_scale in (False, True):
+        truth = p.truth if not fix_scale else sim3fit.Similarity(p.truth.R, p.truth.t, 1.0)
+        dst = truth.apply(p.src_true)
+        f = sim3fit.fit_similarity(p.src, dst, p.src_cov, p.dst_cov, fix_scale=fix_scale)
+        assert f.converged, f.message
+        assert rotation_angle(f.R @ truth.R.T) <= 1e-9
+        assert abs(f.s - truth.s) <= 1e-9 * truth.s
+        scale = max(np.abs(dst).max(), 1.0)
+        assert np.abs(f.t - truth.t).max() <= 1e-9 * scale
+
+
+def test_ml_reverse_fit_is_the_inverse():
+    p = random_problem(11, n=25, noise=0.05, condition=30.0)
+    fwd = sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov)
+    rev = sim3fit.fit_similarity(p.dst, p.src, p.dst_cov, p.src_cov)
+    inv = rev.transform.inverse()
+    assert rotation_angle(fwd.R @ inv.R.T) < 1e-10
+    assert fwd.s == pytest.approx(inv.s, rel=1e-10)
+    np.testing.assert_allclose(fwd.t, inv.t, atol=1e-9 * np.abs(fwd.t).max())
+    assert fwd.cost == pytest.approx(rev.cost, rel=1e-10)
+
+
+def test_exact_source_identity_target_is_umeyama():
+    """src_cov = 0, dst_cov = I makes J the plain least squares of Umeyama (1991)."""
+    skimage_transform = pytest.importorskip("skimage.transform")
+    p = random_problem(5, n=40, noise=0.1)
+    f = sim3fit.fit_similarity(p.src, p.dst, np.zeros((3, 3)), np.eye(3))
+    R, t, s = twins.umeyama(p.src, p.dst)
+    assert rotation_angle(f.R @ R.T) < 1e-12
+    assert f.s == pytest.approx(s, rel=1e-12)
+    np.testing.assert_allclose(f.t, t, atol=1e-12)
+    ST = skimage_transform.SimilarityTransform
+    if hasattr(ST, "from_estimate"):
+        M = ST.from_estimate(p.src, p.dst).params
+    else:  # scikit-image < 0.26
+        T = ST(dimensionality=3)
+        assert T.estimate(p.src, p.dst)
+        M = T.params
+    np.testing.assert_allclose(f.transform.as_matrix(), M, atol=1e-10)
+
+
+def test_covariance_scaling_changes_only_the_cost():
+    p = random_problem(8, n=20, noise=0.05, condition=100.0)
+    f1 = sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov)
+    c = 37.5
+    f2 = sim3fit.fit_similarity(p.src, p.dst, c * p.src_cov, c * p.dst_cov)
+    assert rotation_angle(f1.R @ f2.R.T) < 1e-12
+    assert f1.s == pytest.approx(f2.s, rel=1e-12)
+    np.testing.assert_allclose(f1.t, f2.t, atol=1e-12)
+    assert f2.cost == pytest.approx(f1.cost / c, rel=1e-10)
+    np.testing.assert_allclose(f2.covariance, f1.covariance, rtol=1e-8)
+    np.testing.assert_allclose(f2.covariance_apriori, c * f1.covariance_apriori, rtol=1e-8)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_ml_is_a_verified_minimum(seed):
+    p = random_problem(100 + seed, n=8 + 7 * seed, noise=0.08, condition=1e3, offset=seed * 1e3)
+    f = sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov)
+    assert f.converged, f.message
+    iso = sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov, method="isotropic")
+    assert f.cost <= iso.cost
+    # gradient vanishes relative to its size at Method 1
+    J_at = lambda x: twins.cost(p.src, p.dst, p.src_cov, p.dst_cov, *twins.perturbed(f.R, f.t, f.s, x))
+    scale = np.abs(twins.gradient(p.src, p.dst, p.src_cov, p.dst_cov, iso.R, iso.t, iso.s)).max()
+    assert np.abs(f.gradient).max() <= 1e-7 * scale
+    # an independent optimiser (Nelder–Mead then BFGS, numerical derivatives) finds nothing lower
+    x0 = np.zeros(7)
+    res = minimize(J_at, x0, method="BFGS", options={"gtol": 1e-12})
+    assert res.fun >= f.cost * (1 - 1e-10)
+    res = minimize(J_at, x0 + 1e-3, method="Nelder-Mead", options={"xatol": 1e-12, "fatol": 1e-14, "maxiter": 4000})
+    assert res.fun >= f.cost * (1 - 1e-10)
+
+
+def test_statistics_fields_are_consistent():
+    p = random_problem(21, n=30, noise=0.03, condition=20.0)
+    f = sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov)
+    assert f.dof == 3 * 30 - 7
+    assert f.noise_level == pytest.approx(np.sqrt(2 * f.cost / f.dof))
+    np.testing.assert_allclose(f.covariance, f.noise_level**2 * f.covariance_apriori)
+    np.testing.assert_allclose(f.std_errors, np.sqrt(np.diag(f.covariance)))
+    assert 0.0 <= f.p_value <= 1.0
+    assert f.covariance.shape == (7, 7)
+    with pytest.raises(Exception):
+        f.R[0, 0] = 1.0
+    with pytest.raises(Exception):
+        f.s = 2.0
+    r = sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov, fix_scale=True)
+    assert r.s == 1.0 and r.dof == 3 * 30 - 6 and r.covariance.shape == (6, 6)
+
+
+def test_apriori_covariance_matches_kcr_at_truth_for_exact_data():
+    p = random_problem(4, n=20, noise=0.0, condition=50.0, scale=0.8)
+    f = sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov)
+    bound = sim3fit.kcr_bound(p.src_true, p.src_cov, p.dst_cov, p.truth)
+    np.testing.assert_allclose(f.covariance_apriori, bound, rtol=1e-8, atol=1e-14)
+    # and against the numpy twin of H in the user frame
+    H = twins.gauss_newton_hessian(p.src_true, p.dst_true, p.src_cov, p.dst_cov, p.truth.R, p.truth.t, p.truth.s)
+    np.testing.assert_allclose(bound, np.linalg.inv(H), rtol=1e-7, atol=1e-12)
+
+
+def test_isotropic_method_is_the_papers_method_1():
+    p = random_problem(9, n=30, noise=0.05)
+    f = sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov, method="isotropic")
+    c, cp = p.src.mean(0), p.dst.mean(0)
+    u, up = p.src - c, p.dst - cp
+    s = np.sqrt((up**2).sum() / (u**2).sum())
+    U, _, Vt = np.linalg.svd((up / s).T @ u)
+    R = U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt
+    assert f.s == pytest.approx(s, rel=1e-14)
+    assert rotation_angle(f.R @ R.T) < 1e-13
+    np.testing.assert_allclose(f.t, cp - s * R @ c, atol=1e-13)
+    assert np.linalg.det(f.R) == pytest.approx(1.0)
+    assert f.cost == pytest.approx(twins.cost(p.src, p.dst, p.src_cov, p.dst_cov, f.R, f.t, f.s), rel=1e-12)
+
+
+def test_isotropic_covariance_against_numerical_jacobian():
+    p = random_problem(13, n=9, noise=0.05, condition=10.0, offset=50.0)
+    f = sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov, method="isotropic")
+
+    def params(src, dst):
+        g = sim3fit.fit_similarity(src, dst, method="isotropic")
+        w = Rotation.from_matrix(g.R @ f.R.T).as_rotvec()
+        return np.concatenate([w, g.t, [g.s]])
+
+    h = 1e-6
+    cov = np.zeros((7, 7))
+    for which, V in ((0, p.src_cov), (1, p.dst_cov)):
+        for a in range(len(p.src)):
+            Ja = np.zeros((7, 3))
+            for k in range(3):
+                pts = [p.src.copy(), p.dst.copy()]
+                pts[which][a, k] += h
+                plus = params(*pts)
+                pts[which][a, k] -= 2 * h
+                minus = params(*pts)
+                Ja[:, k] = (plus - minus) / (2 * h)
+            cov += Ja @ V[a] @ Ja.T
+    np.testing.assert_allclose(f.covariance_apriori, cov, rtol=1e-5, atol=1e-8 * np.abs(cov).max())
+
+
+def test_rotation_only_lm_is_a_minimum():
+    p = random_problem(31, n=12, noise=0.05, condition=100.0, scale=1.0)
+    dst = p.dst - p.truth.t  # rotation about the origin only
+    f = sim3fit.fit_rotation(p.src, dst, p.src_cov, p.dst_cov)
+    assert f.converged
+    J_at = lambda w: twins.cost(p.src, dst, p.src_cov, p.dst_cov, Rotation.from_rotvec(w).as_matrix() @ f.R, np.zeros(3), 1.0)
+    res = minimize(J_at, np.zeros(3), method="BFGS", options={"gtol": 1e-12})
+    assert res.fun >= f.cost * (1 - 1e-10)
+    assert f.dof == 33
