@@ -23,9 +23,8 @@ from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
-from scipy.spatial.transform import Rotation
-
 from sim3fit.stereo import Camera, triangulate
+from sim3fit.transform import Similarity, rotation_from_rotvec
 
 __all__ = [
     "StereoScene",
@@ -139,7 +138,7 @@ class StereoScene:
         """True rotation matrix (3, 3): ``rotation_angle_deg`` about ``rotation_axis``."""
         axis = np.asarray(self.rotation_axis, dtype=float)
         axis = axis / np.linalg.norm(axis)
-        R = Rotation.from_rotvec(np.radians(self.rotation_angle_deg) * axis).as_matrix()
+        R = rotation_from_rotvec(np.radians(self.rotation_angle_deg) * axis)
         R.setflags(write=False)
         return R
 
@@ -158,8 +157,6 @@ class StereoScene:
     @property
     def similarity_true(self):
         """The true similarity as a :class:`sim3fit.transform.Similarity`."""
-        from sim3fit.transform import Similarity
-
         return Similarity(self.R_true, self.t_true, self.s_true)
 
     # --- geometry -----------------------------------------------------------------------
