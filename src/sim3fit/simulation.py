@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
+
 from sim3fit.stereo import Camera, triangulate
 from sim3fit.transform import Similarity, rotation_from_rotvec
 
