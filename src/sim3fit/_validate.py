@@ -17,6 +17,13 @@ class GeometryError(ValueError):
     """The point configuration does not determine the transformation (coincident, collinear)."""
 
 
+def _point_error(message, index):
+    """A ValueError that also carries the index of the offending point (for file line numbers)."""
+    err = ValueError(message)
+    err.index = index
+    return err
+
+
 def _as_float_array(x, name):
     if x is None:
         raise ValueError(f"{name} is required, got None")
@@ -64,7 +71,8 @@ def as_covariances(c, name, n) -> np.ndarray:
     a = np.ascontiguousarray(a)
     bad = ~np.isfinite(a).all(axis=(1, 2))
     if bad.any():
-        raise ValueError(f"{name} contains NaN or Inf (first at point {int(np.argmax(bad))})")
+        i = int(np.argmax(bad))
+        raise _point_error(f"{name} contains NaN or Inf (first at point {i})", i)
     d0, d1, d2 = a[:, 0, 0], a[:, 1, 1], a[:, 2, 2]
     scale = np.maximum(np.abs(a).max(axis=(1, 2)), np.finfo(float).tiny)
     asym = np.maximum.reduce([np.abs(a[:, 0, 1] - a[:, 1, 0]), np.abs(a[:, 0, 2] - a[:, 2, 0]),
@@ -72,7 +80,7 @@ def as_covariances(c, name, n) -> np.ndarray:
     bad = asym > _SYM_TOL * scale
     if bad.any():
         i = int(np.argmax(bad))
-        raise ValueError(f"{name}[{i}] is not symmetric (|C - Cᵀ| = {asym[i]:.3g})")
+        raise _point_error(f"{name}[{i}] is not symmetric (|C - Cᵀ| = {asym[i]:.3g})", i)
     # PSD <=> every principal minor >= 0 (checked to a relative tolerance).
     o01, o02, o12 = a[:, 0, 1], a[:, 0, 2], a[:, 1, 2]
     minors = [d0, d1, d2]
@@ -87,31 +95,39 @@ def as_covariances(c, name, n) -> np.ndarray:
     if neg.any():
         i = int(np.argmax(neg))
         ev = np.linalg.eigvalsh(a[i])
-        raise ValueError(
-            f"{name}[{i}] is not positive semi-definite (eigenvalues {np.array2string(ev, precision=4)})"
+        raise _point_error(
+            f"{name}[{i}] is not positive semi-definite (eigenvalues {np.array2string(ev, precision=4)})", i
         )
     return a
+
+
+def _principal_spreads(d):
+    """RMS spreads of the rows of d along its principal axes, descending.
+
+    From the singular values of the QR factor of d rather than the eigenvalues of dᵀd, which
+    would square the condition and hide spreads below sqrt(eps) of the largest."""
+    r = np.linalg.qr(d, mode="r")
+    return np.linalg.svd(r, compute_uv=False) / np.sqrt(d.shape[0])
 
 
 def spread(points):
     """Centroid, RMS distance from it, and the RMS spreads along the principal axes (descending)."""
     c = points.mean(axis=0)
-    d = points - c
-    scatter = d.T @ d / points.shape[0]
-    ev = np.clip(np.linalg.eigvalsh(scatter)[::-1], 0.0, None)
-    return c, float(np.sqrt(ev.sum())), np.sqrt(ev)
+    axes = _principal_spreads(points - c)
+    return c, float(np.sqrt((axes**2).sum())), axes
 
 
 def check_geometry(points, name, centred=True):
     """Raise GeometryError when `points` cannot determine a rotation: all coincident, or collinear.
 
-    With centred=False (rotation only, about the origin) the configuration is taken as it is."""
+    With centred=False (rotation only, about the origin) the configuration is taken as it is.
+    Returns (centroid, RMS distance from it, principal spreads), the centroid zero if not centred."""
     if centred:
         c, rms, axes = spread(points)
         magnitude = float(np.abs(c).max())
     else:
-        scatter = points.T @ points / points.shape[0]
-        axes = np.sqrt(np.clip(np.linalg.eigvalsh(scatter)[::-1], 0.0, None))
+        c = np.zeros(3)
+        axes = _principal_spreads(points)
         rms = float(np.sqrt((axes**2).sum()))
         magnitude = 0.0
     # Coincident up to the rounding of the coordinates themselves.
@@ -124,4 +140,4 @@ def check_geometry(points, name, centred=True):
             f"{name}: the points lie on {line} (spread across it / along it = "
             f"{axes[1] / axes[0]:.2e}); the rotation about that line is undetermined"
         )
-    return axes
+    return c, rms, axes

@@ -13,7 +13,7 @@ import numpy as np
 
 from . import _kernels as K
 from ._closed_form import isotropic_covariance, isotropic_fit, skew, svd_rotation
-from ._validate import as_covariances, as_points, check_geometry, spread
+from ._validate import as_covariances, as_points, check_geometry
 from .results import RotationFit, SimilarityFit
 from .transform import Similarity
 
@@ -38,9 +38,9 @@ _STATUS_MESSAGES = {
 class _Problem:
     """Validated arrays and the normalising frame u = (r - c)/a, u' = (r' - c')/b."""
 
-    def __init__(self, src, dst, src_cov, dst_cov, centred=True):
-        self.src = as_points(src, "src")
-        self.dst = as_points(dst, "dst")
+    def __init__(self, src, dst, src_cov, dst_cov, centred=True, names=("src", "dst")):
+        self.src = as_points(src, names[0])
+        self.dst = as_points(dst, names[1])
         if self.src.shape != self.dst.shape:
             raise ValueError(
                 f"src and dst must have the same shape, got {self.src.shape} and {self.dst.shape}"
@@ -48,15 +48,11 @@ class _Problem:
         self.n = self.src.shape[0]
         self.Vs = as_covariances(src_cov, "src_cov", self.n)
         self.Vd = as_covariances(dst_cov, "dst_cov", self.n)
-        if centred:
-            self.c, self.a, _ = spread(self.src)
-            self.cp, self.b, _ = spread(self.dst)
-        else:
-            self.c = np.zeros(3)
-            self.cp = np.zeros(3)
-            self.a = self.b = float(np.sqrt(((self.src**2).sum() + (self.dst**2).sum()) / (2 * self.n)))
-        if self.a == 0.0 or self.b == 0.0:
-            raise ValueError("src or dst: all points coincide")
+        self.c, self.a, _ = check_geometry(self.src, names[0], centred)
+        self.cp, self.b, _ = check_geometry(self.dst, names[1], centred)
+        if not centred:
+            # rotation only: one common scale keeps σ = 1
+            self.a = self.b = float(np.sqrt(0.5 * (self.a**2 + self.b**2)))
         self.nchunks = numba.get_num_threads() if self.n >= _PARALLEL_MIN_POINTS else 1
 
     def args(self):
@@ -166,8 +162,6 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
             "use method='ml' (Method 3) or 'isotropic' (Method 1)"
         )
     P = _Problem(src, dst, src_cov, dst_cov)
-    check_geometry(P.src, "src")
-    check_geometry(P.dst, "dst")
     npar = 6 if fix_scale else 7
     dof = 3 * P.n - npar
     u = (P.src - P.c) / P.a
@@ -240,8 +234,6 @@ def fit_rotation(src, dst, src_cov=None, dst_cov=None, *, solver="lm", max_iter=
     if solver == "fns":
         raise NotImplementedError("solver='fns' is not available yet; use solver='lm'")
     P = _Problem(src, dst, src_cov, dst_cov, centred=False)
-    check_geometry(P.src, "src", centred=False)
-    check_geometry(P.dst, "dst", centred=False)
     R0, _ = svd_rotation(P.dst.T @ P.src)
     R, tau, sigma, acc, iters, status = K.lm_fit(
         *P.args(), np.ascontiguousarray(R0), np.zeros(3), 1.0, 3, int(max_iter), float(gtol), P.nchunks)
@@ -271,8 +263,7 @@ def kcr_bound(src_true, src_cov, dst_cov, transform, *, fix_scale=False) -> np.n
     if not isinstance(transform, Similarity):
         raise ValueError(f"transform must be a sim3fit.Similarity, got {type(transform).__name__}")
     src = as_points(src_true, "src_true")
-    P = _Problem(src, transform.apply(src), src_cov, dst_cov)
-    check_geometry(P.src, "src_true")
+    P = _Problem(src, transform.apply(src), src_cov, dst_cov, names=("src_true", "transform.apply(src_true)"))
     npar = 6 if fix_scale else 7
     tau, sigma = P.to_normalised(transform.R, transform.t, transform.s)
     _, _, nbad, _, H = P.evaluate(transform.R, tau, sigma)

@@ -1,0 +1,170 @@
+"""The ``sim3fit`` command line.
+
+Exit codes: 0 success; 1 the fit ran but did not converge (or the geometry is degenerate);
+2 bad input (files, arguments, data). Errors are one line on stderr, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+EXIT_OK, EXIT_FIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
+
+_FIT_EPILOG = """\
+CSV format: a header row, then one point per row. Columns x,y,z are required; an optional id
+column matches points between the files by id (otherwise rows are matched in order); optional
+columns cxx,cxy,cxz,cyy,cyz,czz give each point's covariance (upper triangle, in the coordinates'
+unit squared; omitted means the identity, i.e. equal isotropic noise). Lines starting with # are
+comments.
+
+The model is DST ≈ s·R·SRC + t. Covariances are taken as known up to one common factor ε²:
+the a-posteriori standard errors (scaled by the estimated ε̂) are reported; the χ² p-value and the
+a-priori covariance assume the covariances are absolute.
+
+exit status: 0 success, 1 no convergence or degenerate fit, 2 bad input
+"""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports usage errors in one line with exit status 2."""
+
+    def error(self, message):
+        raise _UsageError(f"{self.prog}: error: {message}")
+
+
+class _UsageError(Exception):
+    pass
+
+
+def _build_parser():
+    p = _Parser(
+        prog="sim3fit",
+        description="Maximum-likelihood 3-D similarity (dst ≈ s·R·src + t) from points with "
+        "per-point anisotropic covariances (Hara, Niitsuma & Kanatani 2011).",
+        epilog="Run 'sim3fit COMMAND --help' for each command's options.",
+    )
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    f = sub.add_parser("fit", help="fit a similarity between two point files",
+                       description="Fit DST ≈ s·R·SRC + t to two CSV point files.",
+                       epilog=_FIT_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    f.add_argument("src", metavar="SRC", help="CSV file of the source points r")
+    f.add_argument("dst", metavar="DST", help="CSV file of the destination points r'")
+    f.add_argument("--method", choices=["ml", "isotropic", "ml-rotation"], default="ml",
+                   help="ml: Method 3, joint ML of R, t, s (default); isotropic: Method 1, closed form; "
+                   "ml-rotation: Method 2, ML rotation with Method 1's t and s")
+    f.add_argument("--rigid", action="store_true", help="fix the scale s = 1 (rigid motion)")
+    f.add_argument("--json", action="store_true", help="print the result as JSON")
+    f.add_argument("--allow-unmatched", action="store_true",
+                   help="with id columns, fit the ids present in both files and report the others "
+                   "(default: unmatched ids are an error)")
+    f.add_argument("--max-iter", type=int, default=100, help="iteration limit of the LM (default 100)")
+
+    r = sub.add_parser("reproduce", help="reproduce the paper's experiments",
+                       description="Reproduce the experiments of Hara, Niitsuma & Kanatani (2011).")
+    rsub = r.add_subparsers(dest="experiment", metavar="EXPERIMENT", parser_class=_Parser)
+    t2 = rsub.add_parser("table2", help="§7: the GPS data of Table 1, all methods beside the printed Table 2",
+                         description="Fit the paper's GPS data (Table 1 with its covariances, shipped "
+                         "with sim3fit) and print our results beside the printed Table 2.")
+    t2.add_argument("--json", action="store_true", help="print the comparison as JSON")
+    return p, r
+
+
+def _print_fit_table(fit, ids, unmatched, out):
+    axis, angle = fit.axis_angle
+    se = fit.std_errors
+    names = ["ω_x [rad]", "ω_y [rad]", "ω_z [rad]", "t_x", "t_y", "t_z", "s"][: len(se)]
+    w = out.write
+    w(f"method      {fit.method}{' (rigid, s = 1)' if fit.fix_scale else ''}\n")
+    w(f"points      {fit.n_points}{'  matched by id' if ids is not None else '  matched by row order'}\n")
+    if unmatched:
+        w(f"unmatched   {len(unmatched)} id(s) left out: {', '.join(unmatched)}\n")
+    w(f"converged   {fit.converged} ({fit.message}; {fit.iterations} iterations)\n\n")
+    w("R =\n")
+    for row in fit.R:
+        w("    " + "  ".join(f"{v: .12f}" for v in row) + "\n")
+    w(f"t =  {'  '.join(f'{v:.10g}' for v in fit.t)}\n")
+    w(f"s =  {fit.s:.12g}\n")
+    w(f"axis = {'  '.join(f'{v:.8f}' for v in axis)},  angle = {np.degrees(angle):.10g} deg\n\n")
+    w("standard errors (a posteriori, ε̂²·H⁻¹):\n")
+    for n, v in zip(names, se):
+        w(f"    {n:<10} {v:.4g}\n")
+    w(f"\nJ = {fit.cost:.6g}   dof = {fit.dof}   ε̂ = {fit.noise_level:.4g}   "
+      f"χ² p-value = {fit.p_value:.3g} (if the covariances are absolute)\n")
+
+
+def _cmd_fit(args, out):
+    from .fit import fit_similarity
+    from .io import match_points, read_points_csv
+
+    if args.max_iter < 1:
+        raise ValueError(f"--max-iter must be a positive integer, got {args.max_iter}")
+    a = read_points_csv(args.src)
+    b = read_points_csv(args.dst)
+    src, src_cov, dst, dst_cov, ids, unmatched = match_points(a, b, args.allow_unmatched)
+    fit = fit_similarity(src, dst, src_cov, dst_cov, method=args.method, fix_scale=args.rigid,
+                         max_iter=args.max_iter)
+    if args.json:
+        d = fit.to_dict()
+        keep = ("R", "t", "s", "cost", "dof", "noise_level", "covariance", "covariance_apriori",
+                "std_errors", "p_value", "iterations", "converged", "method", "message",
+                "parameter_names", "n_points", "fix_scale")
+        d = {k: d[k] for k in keep}
+        d["ids"] = list(ids) if ids is not None else None
+        d["unmatched_ids"] = unmatched
+        out.write(json.dumps(d, indent=2) + "\n")
+    else:
+        _print_fit_table(fit, ids, unmatched, out)
+    if not fit.converged:
+        print(f"sim3fit: the fit did not converge: {fit.message}", file=sys.stderr)
+        return EXIT_FIT_FAILED
+    return EXIT_OK
+
+
+def _cmd_reproduce(args, out, parser):
+    from . import reproduce
+
+    if args.experiment == "table2":
+        result = reproduce.table2()
+        if args.json:
+            out.write(json.dumps(result, indent=2) + "\n")
+        else:
+            out.write(reproduce.format_table2(result) + "\n")
+        return EXIT_OK
+    parser.print_help(out)
+    return EXIT_BAD_INPUT
+
+
+def main(argv=None) -> int:
+    parser, reproduce_parser = _build_parser()
+    out = sys.stdout
+    try:
+        args = parser.parse_args(argv)
+        if args.command == "fit":
+            return _cmd_fit(args, out)
+        if args.command == "reproduce":
+            return _cmd_reproduce(args, out, reproduce_parser)
+        parser.print_help(out)
+        return EXIT_BAD_INPUT
+    except _UsageError as exc:
+        print(str(exc), file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except (ValueError, NotImplementedError) as exc:
+        print(f"sim3fit: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("sim3fit: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return EXIT_OK
+    except Exception as exc:  # a bug: still one line, no traceback
+        print(f"sim3fit: internal error ({type(exc).__name__}: {exc}); please report it", file=sys.stderr)
+        return EXIT_INTERNAL
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,162 @@
+"""Bad input: a ValueError naming the argument and the problem (library), one line and a non-zero
+exit (command line)."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import sim3fit
+from sim3fit.cli import main
+from sim3fit.problems import random_problem
+
+P = random_problem(3, n=6, noise=0.01)
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(src=np.zeros((5, 2)), dst=np.zeros((5, 2))), r"src must have shape \(N, 3\)"),
+    (dict(src=P.src, dst=P.dst[:5]), r"src and dst must have the same shape"),
+    (dict(src=P.src[:2], dst=P.dst[:2]), r"src has 2 points; at least 3"),
+    (dict(src=np.where(np.arange(18).reshape(6, 3) == 4, np.nan, P.src), dst=P.dst), r"src contains NaN or Inf \(first at point 1\)"),
+    (dict(src=P.src, dst=np.where(np.arange(18).reshape(6, 3) == 0, np.inf, P.dst)), r"dst contains NaN or Inf"),
+    (dict(src=P.src, dst=P.dst, src_cov=np.ones((6, 3))), r"src_cov must have shape \(6, 3, 3\) or \(3, 3\)"),
+    (dict(src=P.src, dst=P.dst, src_cov=np.ones((5, 3, 3))), r"src_cov must have shape"),
+    (dict(src=P.src, dst=P.dst, dst_cov=np.array([[1, 0.5, 0], [0, 1, 0], [0, 0, 1.0]])), r"dst_cov\[0\] is not symmetric"),
+    (dict(src=P.src, dst=P.dst, src_cov=np.diag([1.0, -1e-3, 1.0])), r"src_cov\[0\] is not positive semi-definite"),
+    (dict(src=P.src, dst=P.dst, src_cov=np.zeros((3, 3)), dst_cov=np.diag([1.0, 0.0, 1.0])), r"singular"),
+    (dict(src=np.ones((6, 3)), dst=P.dst), r"src: all points coincide"),
+    (dict(src=np.outer(np.arange(6.0), [1, 2, 3]) + 4e6, dst=P.dst), r"src: the points lie on a line"),
+    (dict(src=P.src, dst=np.outer(np.arange(6.0), [1, -2, 0.5])), r"dst: the points lie on a line"),
+    (dict(src=[["a", "b", "c"]] * 4, dst=P.dst[:4]), r"src must be numeric|src cannot be converted"),
+    (dict(src=P.src + 0j, dst=P.dst), r"src must be real"),
+])
+def test_fit_similarity_rejects(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        sim3fit.fit_similarity(**kwargs)
+
+
+def test_bad_options():
+    with pytest.raises(ValueError, match="method must be one of"):
+        sim3fit.fit_similarity(P.src, P.dst, method="umeyama")
+    with pytest.raises(ValueError, match="max_iter must be a positive integer"):
+        sim3fit.fit_similarity(P.src, P.dst, max_iter=0)
+    with pytest.raises(ValueError, match="init must be a sim3fit.Similarity"):
+        sim3fit.fit_similarity(P.src, P.dst, init=np.eye(4))
+
+
+def test_lists_and_integers_are_promoted():
+    f = sim3fit.fit_similarity(P.src.tolist(), P.dst.astype(np.float32), np.eye(3, dtype=int), None)
+    g = sim3fit.fit_similarity(P.src, P.dst.astype(np.float32).astype(float))
+    assert f.cost == pytest.approx(g.cost, rel=1e-12)
+
+
+def test_similarity_rejects_reflections_and_bad_values():
+    with pytest.raises(ValueError, match="reflection"):
+        sim3fit.Similarity(np.diag([1.0, 1.0, -1.0]), np.zeros(3))
+    with pytest.raises(ValueError, match="not orthonormal"):
+        sim3fit.Similarity(2 * np.eye(3), np.zeros(3))
+    with pytest.raises(ValueError, match="s must be a finite positive number"):
+        sim3fit.Similarity(np.eye(3), np.zeros(3), -1.0)
+    with pytest.raises(ValueError, match="t must have 3 elements"):
+        sim3fit.Similarity(np.eye(3), np.zeros(2))
+
+
+# --- command line --------------------------------------------------------------------------
+
+
+def write(tmp_path, name, text):
+    p = tmp_path / name
+    p.write_text(text)
+    return str(p)
+
+
+GOOD = "id,x,y,z\na,0,0,0\nb,1,0,0\nc,0,1,0\nd,0,0,1\n"
+GOOD2 = "id,x,y,z\na,1,2,3\nb,3,2,3\nc,1,4,3\nd,1,2,5\n"
+
+
+def run_cli(args, capsys):
+    code = main(args)
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.mark.parametrize("text,match", [
+    ("", "empty file"),
+    ("# only a comment\n", "empty file"),
+    ("x,y,z\n", "no data rows"),
+    ("1,2,3\n4,5,6\n", "no header row"),
+    ("x,y,w\n1,2,3\n", "unknown column"),
+    ("x,y\n1,2\n", "missing column"),
+    ("x,y,z,cxx,cyy\n1,2,3,1,1\n", "covariance columns must be all six"),
+    ("x,y,z\n1,2\n", "line 2: 2 fields, but the header has 3"),
+    ("x,y,z\n1,2,abc\n", "line 2, column z: 'abc' is not a number"),
+    ("x,y,z\n1,2,nan\n", "not finite"),
+    ("id,x,y,z\na,1,2,3\na,2,3,4\n", "duplicate id 'a'"),
+    ("x,x,y,z\n1,1,2,3\n", "duplicate column"),
+    ("x,y,z,cxx,cxy,cxz,cyy,cyz,czz\n1,2,3,1,0,0,-1,0,1\n", "line 2: .*not positive semi-definite"),
+])
+def test_cli_rejects_malformed_csv(tmp_path, capsys, text, match):
+    src = write(tmp_path, "src.csv", text)
+    dst = write(tmp_path, "dst.csv", GOOD2)
+    code, out, err = run_cli(["fit", src, dst], capsys)
+    assert code == 2
+    assert err.count("\n") == 1 and err.startswith("sim3fit: error:")
+    assert "Traceback" not in err
+    import re
+
+    assert re.search(match, err), err
+
+
+def test_cli_mismatched_files(tmp_path, capsys):
+    src = write(tmp_path, "src.csv", GOOD)
+    code, _, err = run_cli(["fit", src, write(tmp_path, "d.csv", "x,y,z\n1,2,3\n3,2,3\n1,4,3\n1,2,5\n")], capsys)
+    assert code == 2 and "has an id column but" in err
+    code, _, err = run_cli(["fit", write(tmp_path, "s.csv", "x,y,z\n0,0,0\n1,0,0\n0,1,0\n"),
+                            write(tmp_path, "d2.csv", "x,y,z\n1,2,3\n3,2,3\n1,4,3\n1,2,5\n")], capsys)
+    assert code == 2 and "matched by row order, so the counts must agree" in err
+    other = write(tmp_path, "o.csv", GOOD2.replace("d,1,2,5", "e,1,2,5"))
+    code, _, err = run_cli(["fit", src, other], capsys)
+    assert code == 2 and "2 unmatched id(s): d (only in" in err
+    code, out, err = run_cli(["fit", src, other, "--allow-unmatched", "--json"], capsys)
+    assert code == 0
+    d = json.loads(out)
+    assert d["ids"] == ["a", "b", "c"] and len(d["unmatched_ids"]) == 2
+
+
+def test_cli_fit_json_keys_and_ids_matching(tmp_path, capsys):
+    src = write(tmp_path, "src.csv", GOOD)
+    # the same points, rows shuffled: id matching must undo the shuffle
+    lines = GOOD2.strip().split("\n")
+    dst = write(tmp_path, "dst.csv", "\n".join([lines[0]] + lines[1:][::-1]) + "\n")
+    code, out, err = run_cli(["fit", src, dst, "--json"], capsys)
+    assert code == 0, err
+    d = json.loads(out)
+    for key in ("R", "t", "s", "cost", "dof", "noise_level", "covariance", "covariance_apriori",
+                "std_errors", "p_value", "iterations", "converged", "method"):
+        assert key in d
+    assert d["s"] == pytest.approx(2.0)
+    np.testing.assert_allclose(d["t"], [1, 2, 3], atol=1e-12)
+    code, out, err = run_cli(["fit", src, dst, "--rigid"], capsys)
+    assert code == 0 and "rigid" in out
+
+
+def test_cli_usage_errors_are_one_line(capsys):
+    code, _, err = run_cli(["fit", "a.csv"], capsys)
+    assert code == 2 and err.count("\n") == 1
+    code, _, err = run_cli(["fit", "missing1.csv", "missing2.csv"], capsys)
+    assert code == 2 and "missing1.csv: no such file" in err
+    code, _, err = run_cli(["frobnicate"], capsys)
+    assert code == 2 and err.count("\n") == 1
+
+
+def test_cli_help_and_reproduce_table2_as_a_real_process():
+    r = subprocess.run([sys.executable, "-m", "sim3fit.cli", "--help"], capture_output=True, text=True)
+    assert r.returncode == 0 and "fit" in r.stdout and "reproduce" in r.stdout
+    r = subprocess.run([sys.executable, "-m", "sim3fit.cli", "fit", "--help"], capture_output=True, text=True)
+    assert r.returncode == 0 and "cxx,cxy,cxz,cyy,cyz,czz" in r.stdout and "exit status" in r.stdout
+    r = subprocess.run([sys.executable, "-m", "sim3fit.cli", "reproduce", "table2", "--json"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    assert d["methods"]["ml"]["converged"]
