@@ -160,3 +160,37 @@ def test_cli_help_and_reproduce_table2_as_a_real_process():
     assert r.returncode == 0, r.stderr
     d = json.loads(r.stdout)
     assert d["methods"]["ml"]["converged"]
+
+
+def test_near_collinear_points_warn_and_report_it():
+    rng = np.random.default_rng(0)
+    line = np.outer(np.linspace(-1, 1, 20), [1.0, 2.0, -1.0])
+    src = line + 1e-5 * rng.standard_normal((20, 3))
+    T = sim3fit.Similarity.from_rotvec([0.1, 0.2, 0.3], [1, 2, 3], 1.5)
+    with pytest.warns(sim3fit.GeometryWarning, match="nearly collinear"):
+        f = sim3fit.fit_similarity(src, T.apply(src), np.eye(3) * 1e-8, np.eye(3) * 1e-8)
+    assert any("nearly collinear" in w for w in f.warnings)
+    # a well-spread cloud does not warn
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        g = sim3fit.fit_similarity(P.src, P.dst, P.src_cov, P.dst_cov)
+    assert g.warnings == ()
+
+
+def test_mirrored_data_warn_and_stay_a_rotation():
+    mirror = np.diag([1.0, 1.0, -1.0])
+    src = random_problem(4, n=15, noise=0.0).src
+    with pytest.warns(sim3fit.GeometryWarning, match="mirror image"):
+        f = sim3fit.fit_similarity(src, src @ mirror, method="isotropic")
+    assert np.linalg.det(f.R) == pytest.approx(1.0)
+    with pytest.warns(sim3fit.GeometryWarning, match="mirror image"):
+        g = sim3fit.fit_similarity(src, src @ mirror)
+    assert np.linalg.det(g.R) == pytest.approx(1.0)
+
+
+def test_cli_degenerate_geometry_exits_1(tmp_path, capsys):
+    src = write(tmp_path, "s.csv", "x,y,z\n0,0,0\n1,1,1\n2,2,2\n3,3,3\n")
+    code, _, err = run_cli(["fit", src, write(tmp_path, "d.csv", GOOD2.replace("id,", "").replace("a,", "").replace("b,", "").replace("c,", "").replace("d,", ""))], capsys)
+    assert code == 1 and err.startswith("sim3fit: degenerate geometry: src: the points lie on a line")

@@ -13,7 +13,7 @@ Conventions, used everywhere in the package:
 from .fit import METHODS, fit_rotation, fit_similarity, kcr_bound
 from .results import PARAMETER_NAMES, RotationFit, SimilarityFit
 from .transform import Similarity, rotation_angle, rotation_from_rotvec
-from ._validate import GeometryError
+from ._validate import GeometryError, GeometryWarning
 
 __version__ = "0.1.0"
 
@@ -25,6 +25,7 @@ __all__ = [
     "SimilarityFit",
     "RotationFit",
     "GeometryError",
+    "GeometryWarning",
     "METHODS",
     "PARAMETER_NAMES",
     "rotation_angle",

@@ -33,6 +33,22 @@ def svd_rotation(K):
     return U @ D @ Vt, bool(d < 0)
 
 
+def reflection_fits_better(u, up):
+    """True when the centred data fit far better by a reflection than by any rotation.
+
+    Compares the least-squares residuals of the best similarity with a proper and with an improper
+    orthogonal matrix, N·(1 - (σ1+σ2∓σ3)²/N²) for unit-RMS data (σ_i the singular values of K):
+    "far better" means less than half. Nearly planar data (σ3 ≈ 0) never qualify."""
+    un = u / np.sqrt((u**2).sum())
+    upn = up / np.sqrt((up**2).sum())
+    U, S, Vt = np.linalg.svd(upn.T @ un)
+    if np.linalg.det(U) * np.linalg.det(Vt) >= 0:
+        return False
+    rss_rotation = 1.0 - (S[0] + S[1] - S[2]) ** 2
+    rss_reflection = 1.0 - (S[0] + S[1] + S[2]) ** 2
+    return bool(rss_reflection < 0.5 * rss_rotation)
+
+
 def isotropic_fit(u, up, fix_scale=False):
     """Method 1 on centred data ũ, ũ' (any frame): RMS scale, SVD rotation.
 

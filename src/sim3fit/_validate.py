@@ -17,6 +17,26 @@ class GeometryError(ValueError):
     """The point configuration does not determine the transformation (coincident, collinear)."""
 
 
+class GeometryWarning(UserWarning):
+    """The configuration determines the transformation only poorly (nearly collinear points,
+    handedness mismatch); the result is still returned, with the warning in `fit.warnings`."""
+
+
+# Whitened perpendicular/along-line spread below this: warn of near-collinearity.
+NEAR_COLLINEAR_RATIO = 1e-3
+
+
+def whitened_collinearity(points, mean_cov):
+    """Ratio of the second to the first principal spread of the centred points after whitening
+    by the mean covariance (the raw points when it is singular): 1 for a round cloud, 0 for a line."""
+    d = points - points.mean(axis=0)
+    w, U = np.linalg.eigh(0.5 * (mean_cov + mean_cov.T))
+    if w[0] > 1e-12 * w[-1]:
+        d = d @ (U / np.sqrt(w))  # coordinates in units of the noise's standard deviations
+    axes = _principal_spreads(d)
+    return float(axes[1] / axes[0])
+
+
 def _point_error(message, index):
     """A ValueError that also carries the index of the offending point (for file line numbers)."""
     err = ValueError(message)

@@ -9,8 +9,11 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import warnings
 
 import numpy as np
+
+from ._validate import GeometryError
 
 EXIT_OK, EXIT_FIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
 
@@ -106,19 +109,23 @@ def _cmd_fit(args, out):
     a = read_points_csv(args.src)
     b = read_points_csv(args.dst)
     src, src_cov, dst, dst_cov, ids, unmatched = match_points(a, b, args.allow_unmatched)
-    fit = fit_similarity(src, dst, src_cov, dst_cov, method=args.method, fix_scale=args.rigid,
-                         max_iter=args.max_iter)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # reported from fit.warnings below, once, on one line each
+        fit = fit_similarity(src, dst, src_cov, dst_cov, method=args.method, fix_scale=args.rigid,
+                             max_iter=args.max_iter)
     if args.json:
         d = fit.to_dict()
         keep = ("R", "t", "s", "cost", "dof", "noise_level", "covariance", "covariance_apriori",
                 "std_errors", "p_value", "iterations", "converged", "method", "message",
-                "parameter_names", "n_points", "fix_scale")
+                "parameter_names", "n_points", "fix_scale", "warnings")
         d = {k: d[k] for k in keep}
         d["ids"] = list(ids) if ids is not None else None
         d["unmatched_ids"] = unmatched
         out.write(json.dumps(d, indent=2) + "\n")
     else:
         _print_fit_table(fit, ids, unmatched, out)
+    for w in fit.warnings:
+        print(f"sim3fit: warning: {w}", file=sys.stderr)
     if not fit.converged:
         print(f"sim3fit: the fit did not converge: {fit.message}", file=sys.stderr)
         return EXIT_FIT_FAILED
@@ -153,6 +160,9 @@ def main(argv=None) -> int:
     except _UsageError as exc:
         print(str(exc), file=sys.stderr)
         return EXIT_BAD_INPUT
+    except GeometryError as exc:
+        print(f"sim3fit: degenerate geometry: {exc}", file=sys.stderr)
+        return EXIT_FIT_FAILED
     except (ValueError, NotImplementedError) as exc:
         print(f"sim3fit: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT

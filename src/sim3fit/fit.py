@@ -12,8 +12,11 @@ import numba
 import numpy as np
 
 from . import _kernels as K
-from ._closed_form import isotropic_covariance, isotropic_fit, skew, svd_rotation
-from ._validate import as_covariances, as_points, check_geometry
+import warnings as _warnings
+
+from ._closed_form import isotropic_covariance, isotropic_fit, reflection_fits_better, skew, svd_rotation
+from ._validate import (NEAR_COLLINEAR_RATIO, GeometryWarning, as_covariances, as_points,
+                        check_geometry, whitened_collinearity)
 from .results import RotationFit, SimilarityFit
 from .transform import Similarity
 
@@ -87,6 +90,30 @@ class _Problem:
         return (f"src_cov/dst_cov: s²·R·V0[r]·Rᵀ + V0[r'] is singular for {nbad} point(s) at the "
                 "initial estimate (both covariances vanish in a common direction); give at least "
                 "one of them a positive variance there")
+
+
+def _geometry_warnings(P, R, s, centred=True):
+    """Warnings (strings) about a configuration that determines the transformation only poorly."""
+    out = []
+    u = P.src - P.c
+    up = P.dst - P.cp
+    if reflection_fits_better(u, up):
+        out.append(
+            "dst looks like a mirror image of src: a reflection fits far better than any rotation "
+            "(handedness mismatch, e.g. left- vs right-handed frames); the result is the best proper rotation"
+        )
+    if centred:
+        mean_cov = P.Vs.mean(axis=0) + R.T @ P.Vd.mean(axis=0) @ R / s**2
+        ratio = whitened_collinearity(P.src, mean_cov)
+        if ratio < NEAR_COLLINEAR_RATIO:
+            out.append(
+                f"src: the points are nearly collinear (whitened spread across/along the line = "
+                f"{ratio:.2e} < {NEAR_COLLINEAR_RATIO:g}); the rotation about that line is poorly "
+                "determined — see std_errors"
+            )
+    for w in out:
+        _warnings.warn(w, GeometryWarning, stacklevel=3)
+    return tuple(out)
 
 
 def _inverse_hessian(H):
@@ -169,6 +196,7 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
     R1, _, _ = isotropic_fit(u, up, fix_scale=True)  # R only; s follows from the frame
     s1 = 1.0 if fix_scale else P.b / P.a
     tau1, sigma1 = P.to_normalised(R1, P.cp - s1 * (R1 @ P.c), s1)  # t = r'_c - sRr_c
+    geometry_warnings = _geometry_warnings(P, R1, P.b / P.a)
 
     if method == "isotropic":
         J, _, nbad, g, H = P.evaluate(R1, tau1, sigma1)
@@ -180,7 +208,7 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
         return SimilarityFit(R=R1, t=t1, s=s1, cost=J, dof=dof, covariance=eps2 * cov_ap,
                              covariance_apriori=cov_ap, iterations=0, converged=True,
                              message="closed form (Method 1)", method=method, n_points=P.n,
-                             fix_scale=fix_scale, gradient=None)
+                             fix_scale=fix_scale, gradient=None, warnings=geometry_warnings)
 
     if init is not None:
         if not isinstance(init, Similarity):
@@ -216,7 +244,7 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
     return SimilarityFit(R=R, t=t, s=s, cost=J, dof=dof, covariance=eps2 * cov_ap,
                          covariance_apriori=cov_ap, iterations=int(iters), converged=converged,
                          message=message, method=method, n_points=P.n, fix_scale=fix_scale,
-                         gradient=gradient)
+                         gradient=gradient, warnings=geometry_warnings)
 
 
 def fit_rotation(src, dst, src_cov=None, dst_cov=None, *, solver="lm", max_iter=100,
@@ -235,6 +263,7 @@ def fit_rotation(src, dst, src_cov=None, dst_cov=None, *, solver="lm", max_iter=
         raise NotImplementedError("solver='fns' is not available yet; use solver='lm'")
     P = _Problem(src, dst, src_cov, dst_cov, centred=False)
     R0, _ = svd_rotation(P.dst.T @ P.src)
+    geometry_warnings = _geometry_warnings(P, R0, 1.0, centred=False)
     R, tau, sigma, acc, iters, status = K.lm_fit(
         *P.args(), np.ascontiguousarray(R0), np.zeros(3), 1.0, 3, int(max_iter), float(gtol), P.nchunks)
     J, _, nbad, g, H = K.unpack(acc)
@@ -250,7 +279,7 @@ def fit_rotation(src, dst, src_cov=None, dst_cov=None, *, solver="lm", max_iter=
     dof = 3 * P.n - 3
     return RotationFit(R=_orthonormalise(R), cost=J, dof=dof, covariance=2.0 * J / dof * Hinv,
                        covariance_apriori=Hinv, iterations=int(iters), converged=converged,
-                       message=message, solver=solver, n_points=P.n)
+                       message=message, solver=solver, n_points=P.n, warnings=geometry_warnings)
 
 
 def kcr_bound(src_true, src_cov, dst_cov, transform, *, fix_scale=False) -> np.ndarray:

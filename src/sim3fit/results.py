@@ -48,6 +48,8 @@ class SimilarityFit:
     iterations, converged, message : how the numerics went (converged is False with a reason in
         message when the iteration stopped for anything but convergence).
     method : "ml", "isotropic" or "ml-rotation".
+    warnings : messages about a poorly conditioned configuration (nearly collinear points, a
+        handedness mismatch); each is also issued as a :class:`sim3fit.GeometryWarning`.
     """
 
     R: np.ndarray
@@ -64,6 +66,7 @@ class SimilarityFit:
     n_points: int
     fix_scale: bool = False
     gradient: np.ndarray = field(default=None, repr=False)
+    warnings: tuple = ()
 
     def __post_init__(self):
         for name in ("R", "t", "covariance", "covariance_apriori", "gradient"):
@@ -102,8 +105,9 @@ class SimilarityFit:
         """Plain-Python dictionary (JSON-ready) of the estimate and its statistics."""
         keys = ("R", "t", "s", "cost", "dof", "noise_level", "covariance", "covariance_apriori",
                 "std_errors", "p_value", "iterations", "converged", "message", "method", "n_points",
-                "fix_scale")
+                "fix_scale", "warnings")
         d = {k: _jsonable(getattr(self, k)) for k in keys}
+        d["warnings"] = list(self.warnings)
         d["parameter_names"] = list(self.parameter_names)
         return d
 
@@ -135,6 +139,7 @@ class RotationFit:
     message: str
     solver: str
     n_points: int
+    warnings: tuple = ()
 
     def __post_init__(self):
         for name in ("R", "covariance", "covariance_apriori"):
@@ -160,5 +165,5 @@ class RotationFit:
 
     def to_dict(self) -> dict:
         keys = ("R", "cost", "dof", "noise_level", "covariance", "covariance_apriori", "std_errors",
-                "p_value", "iterations", "converged", "message", "solver", "n_points")
+                "p_value", "iterations", "converged", "message", "solver", "n_points", "warnings")
         return {k: _jsonable(getattr(self, k)) for k in keys}
