@@ -10,6 +10,7 @@ Conventions, used everywhere in the package:
   * parameter / covariance order (ω, t, s) as in eq. (30), in radians, the user's units and 1.
 """
 
+from .batch import SimilarityFitBatch, fit_similarity_batch
 from .fit import METHODS, fit_rotation, fit_similarity, kcr_bound
 from .results import PARAMETER_NAMES, RotationFit, SimilarityFit
 from .transform import Similarity, rotation_angle, rotation_from_rotvec
@@ -20,6 +21,8 @@ __version__ = "0.1.0"
 __all__ = [
     "fit_similarity",
     "fit_rotation",
+    "fit_similarity_batch",
+    "SimilarityFitBatch",
     "kcr_bound",
     "Similarity",
     "SimilarityFit",

@@ -42,6 +42,8 @@ _JROUND = 64 * np.finfo(np.float64).eps
 # When rounding stops LM before the requested gtol, the gradient must still satisfy this.
 _GTOL_LIMIT = 1e-8
 _POLISH_STEPS = 6
+# Iterations of Gauss–Newton LM before the exact Hessian takes over.
+_EXACT_AFTER = 10
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -268,16 +270,56 @@ def cholesky_solve(A, b, n, x):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _decrement(acc, n, work):
-    """Newton decrement gᵀH⁻¹g (twice the decrease a Newton step predicts); -1 if H is not PD."""
-    H = acc[_H:_H + 49].reshape(7, 7)
-    g = acc[_G:_G + 7]
-    if not cholesky_solve(H, g, n, work):
+def _decrement(Hs, g, n, work):
+    """Newton decrement gᵀHs⁻¹g (twice the decrease a Newton step predicts); -1 if Hs is not PD."""
+    if not cholesky_solve(Hs, g, n, work):
         return -1.0
     d = 0.0
     for i in range(n):
         d += g[i] * work[i]
     return d
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _move(R, tau, sigma, delta, Rt, taut):
+    """The update (32): Rt = exp([δω]×)R, taut = τ + δτ; returns σ + δσ."""
+    dR = np.empty((3, 3))
+    rodrigues(delta[0:3], dR)
+    for r in range(3):
+        for c in range(3):
+            Rt[r, c] = dR[r, 0] * R[0, c] + dR[r, 1] * R[1, c] + dR[r, 2] * R[2, c]
+        taut[r] = tau[r] + delta[3 + r]
+    return sigma + delta[6]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _fd_hessian(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, nfree, nchunks,
+                partial, Hs):
+    """The exact Hessian, by central differences of the exact gradient through the update (32).
+
+    Used once the Gauss–Newton model converges slowly: it neglects the curvature that comes from
+    W depending on R and s, which matters when the residuals are large (a misfitting model)."""
+    h = 1e-5
+    delta = np.zeros(7)
+    Rt = np.empty((3, 3))
+    taut = np.empty(3)
+    gp = np.empty(NACC)
+    gm = np.empty(NACC)
+    for i in range(nfree):
+        delta[:] = 0.0
+        delta[i] = h
+        sp = _move(R, tau, sigma, delta, Rt, taut)
+        evaluate(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, Rt, taut, sp, nchunks, partial, gp)
+        delta[i] = -h
+        sm = _move(R, tau, sigma, delta, Rt, taut)
+        evaluate(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, Rt, taut, sm, nchunks, partial, gm)
+        for j in range(nfree):
+            Hs[j, i] = (gp[_G + j] - gm[_G + j]) / (2.0 * h)
+    for i in range(nfree):
+        for j in range(i):
+            v = 0.5 * (Hs[i, j] + Hs[j, i])
+            Hs[i, j] = v
+            Hs[j, i] = v
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -287,10 +329,13 @@ def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
 
     Steps (31)–(33): solve (H + C·D[H]) δ = -∇J with C starting at 1e-4, divided by 10 after an
     accepted step and multiplied by 10 after a rejected one; R <- exp([δω]×)R, τ += δτ, σ += δσ.
+    H is the Gauss–Newton Hessian (30); after _EXACT_AFTER iterations without convergence
+    (large residuals, where Gauss–Newton is slow) the exact Hessian replaces it.
     The paper's absolute test |J̃ - J| < 1e-10 is replaced by a relative one that also bounds the
     gradient: stop when the Newton decrement gᵀH⁻¹g, twice the decrease of J that a Newton step
-    predicts, is below gtol·J (with J at the rounding floor counting as zero). The final state's
-    J, gradient and H are returned, so the caller never re-evaluates.
+    predicts, is below gtol·J (with J at the rounding floor counting as zero); when J can no
+    longer be lowered measurably, a few undamped steps polish the gradient. The final state's J,
+    gradient and Gauss–Newton H are returned, so the caller never re-evaluates.
 
     Returns (R, τ, σ, acc, iterations, status), acc the accumulator row at the returned state.
     """
@@ -301,10 +346,10 @@ def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
     tau = tau0.copy()
     sigma = sigma0
     Rt = np.empty((3, 3))
-    dR = np.empty((3, 3))
     taut = np.empty(3)
     delta = np.zeros(7)
     work = np.zeros(7)
+    Hs = np.zeros((7, 7))
     Hd = np.empty((7, 7))
     rhs = np.empty(7)
 
@@ -317,10 +362,22 @@ def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
     C = 1e-4
     status = MAX_ITER
     it = 0
+    exact = False
     while True:
         J = acc[_J]
         floor = _FLOOR_FACTOR * acc[_JSCALE]
-        dec = _decrement(acc, nfree, work)
+        g = acc[_G:_G + 7]
+        if it >= _EXACT_AFTER:
+            exact = True
+        if exact:
+            _fd_hessian(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, nfree, nchunks,
+                        partial, Hs)
+        else:
+            Hs[:, :] = acc[_H:_H + 49].reshape(7, 7)
+        dec = _decrement(Hs, g, nfree, work)
+        if dec < 0.0 and exact:
+            # Far from the minimum the exact Hessian may be indefinite: measure with Gauss–Newton.
+            dec = _decrement(acc[_H:_H + 49].reshape(7, 7), g, nfree, work)
         if dec < 0.0:
             status = SINGULAR_HESSIAN
             break
@@ -332,26 +389,21 @@ def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
         it += 1
         hmax = 0.0
         for i in range(nfree):
-            hmax = max(hmax, acc[_H + 8 * i])
+            hmax = max(hmax, abs(Hs[i, i]))
         accepted = False
         while C < 1e16:
             for i in range(nfree):
                 for j in range(nfree):
-                    Hd[i, j] = acc[_H + 7 * i + j]
+                    Hd[i, j] = Hs[i, j]
                 # D[H] of (31), with a tiny floor so that a zero diagonal cannot stall the damping
-                Hd[i, i] += C * (acc[_H + 8 * i] + 1e-15 * hmax)
-                rhs[i] = -acc[_G + i]
+                Hd[i, i] += C * (abs(Hs[i, i]) + 1e-15 * hmax)
+                rhs[i] = -g[i]
             for i in range(nfree, 7):
                 delta[i] = 0.0
             if not cholesky_solve(Hd, rhs, nfree, delta):
                 C *= 10.0
                 continue
-            rodrigues(delta[0:3], dR)
-            for r in range(3):
-                for c in range(3):
-                    Rt[r, c] = dR[r, 0] * R[0, c] + dR[r, 1] * R[1, c] + dR[r, 2] * R[2, c]
-                taut[r] = tau[r] + delta[3 + r]
-            sigt = sigma + delta[6]
+            sigt = _move(R, tau, sigma, delta, Rt, taut)
             if not (sigt > 0.0):
                 C *= 10.0
                 continue
@@ -372,28 +424,34 @@ def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
                 continue
         # J cannot be lowered measurably any more (step (7)'s J̃ ≈ J). Differences of J resolve
         # the optimum only to ~sqrt(eps) of its uncertainty; the gradient resolves it further, so
-        # polish with undamped Gauss–Newton steps while they keep shrinking the decrement.
-        dec = _decrement(acc, nfree, work)
+        # polish with undamped Newton steps while they keep shrinking the decrement.
+        g = acc[_G:_G + 7]
+        if exact:
+            _fd_hessian(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, nfree, nchunks,
+                        partial, Hs)
+        else:
+            Hs[:, :] = acc[_H:_H + 49].reshape(7, 7)
+        dec = _decrement(Hs, g, nfree, work)
         for _ in range(_POLISH_STEPS):
             if dec < 0.0 or dec <= gtol * acc[_J] + floor or it >= max_iter:
                 break
             J = acc[_J]
             for i in range(nfree):
-                rhs[i] = -acc[_G + i]
-            if not cholesky_solve(acc[_H:_H + 49].reshape(7, 7), rhs, nfree, delta):
+                rhs[i] = -g[i]
+            if not cholesky_solve(Hs, rhs, nfree, delta):
                 break
-            rodrigues(delta[0:3], dR)
-            for r in range(3):
-                for c in range(3):
-                    Rt[r, c] = dR[r, 0] * R[0, c] + dR[r, 1] * R[1, c] + dR[r, 2] * R[2, c]
-                taut[r] = tau[r] + delta[3 + r]
-            sigt = sigma + delta[6]
+            sigt = _move(R, tau, sigma, delta, Rt, taut)
             if not (sigt > 0.0):
                 break
             evaluate(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, Rt, taut, sigt, nchunks, partial, trial)
             if trial[_NBAD] > 0 or not (trial[_J] <= J + 2.0 * (_JROUND * J + floor)):
                 break
-            dec_t = _decrement(trial, nfree, work)
+            if exact:
+                _fd_hessian(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, Rt, taut, sigt, nfree,
+                            nchunks, partial, Hd)
+            else:
+                Hd[:, :] = trial[_H:_H + 49].reshape(7, 7)
+            dec_t = _decrement(Hd, trial[_G:_G + 7], nfree, work)
             if not (0.0 <= dec_t < 0.5 * dec):
                 break
             it += 1
@@ -401,6 +459,8 @@ def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
             tau[:] = taut
             sigma = sigt
             acc[:] = trial
+            Hs[:, :] = Hd
+            g = acc[_G:_G + 7]
             dec = dec_t
         # At the precision limit, converged when the gradient is negligible by a looser standard.
         if dec >= 0.0 and dec <= _GTOL_LIMIT * acc[_J] + floor:
@@ -424,3 +484,38 @@ def unpack(acc):
     """(J, jscale, nbad, gradient (7,), H (7, 7)) from an accumulator row."""
     return (float(acc[_J]), float(acc[_JSCALE]), int(acc[_NBAD]),
             np.array(acc[_G:_G + 7]), np.array(acc[_H:_H + 49]).reshape(7, 7))
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def lm_fit_batch(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, active, nfree,
+                 max_iter, gtol):
+    """lm_fit for B independent problems in parallel (one thread per problem, serial inside).
+
+    src, dst: (B, N, 3); Vs, Vd: (Bv, Nv, 3, 3) with Bv in {1, B} and Nv in {1, N} (shared
+    covariances are not copied); per-problem frames csrc, cdst (B, 3), inv_a, inv_b (B,); start
+    values R0 (B, 3, 3), tau0 (B, 3), sigma0 (B,); problems with active[b] False are skipped."""
+    B = src.shape[0]
+    R = np.empty((B, 3, 3))
+    tau = np.empty((B, 3))
+    sigma = np.empty(B)
+    acc = np.zeros((B, NACC))
+    iters = np.zeros(B, dtype=np.int64)
+    status = np.full(B, -1, dtype=np.int64)
+    for b in prange(B):
+        if not active[b]:
+            R[b] = R0[b]
+            tau[b] = tau0[b]
+            sigma[b] = sigma0[b]
+            continue
+        vs = Vs[b] if Vs.shape[0] > 1 else Vs[0]
+        vd = Vd[b] if Vd.shape[0] > 1 else Vd[0]
+        Rb, taub, sb, accb, itb, stb = lm_fit(src[b], dst[b], vs, vd, csrc[b], inv_a[b], cdst[b],
+                                             inv_b[b], R0[b], tau0[b], sigma0[b], nfree, max_iter,
+                                             gtol, 1)
+        R[b] = Rb
+        tau[b] = taub
+        sigma[b] = sb
+        acc[b] = accb
+        iters[b] = itb
+        status[b] = stb
+    return R, tau, sigma, acc, iters, status

@@ -77,6 +77,36 @@ def as_points(x, name, min_points=3) -> np.ndarray:
     return a
 
 
+NONFINITE, ASYMMETRIC, NOT_PSD = 1, 2, 3
+DEFECT_MESSAGES = {NONFINITE: "contains NaN or Inf", ASYMMETRIC: "is not symmetric",
+                   NOT_PSD: "is not positive semi-definite"}
+
+
+def covariance_defects(a):
+    """Per matrix of a (M, 3, 3): 0 if symmetric PSD (to a relative tolerance), else NONFINITE,
+    ASYMMETRIC or NOT_PSD."""
+    codes = np.zeros(a.shape[0], dtype=np.int8)
+    finite = np.isfinite(a).all(axis=(1, 2))
+    a = np.where(finite[:, None, None], a, 0.0)
+    d0, d1, d2 = a[:, 0, 0], a[:, 1, 1], a[:, 2, 2]
+    scale = np.maximum(np.abs(a).max(axis=(1, 2)), np.finfo(float).tiny)
+    asym = np.maximum.reduce([np.abs(a[:, 0, 1] - a[:, 1, 0]), np.abs(a[:, 0, 2] - a[:, 2, 0]),
+                              np.abs(a[:, 1, 2] - a[:, 2, 1])])
+    # PSD <=> every principal minor >= 0 (checked to a relative tolerance).
+    o01, o02, o12 = a[:, 0, 1], a[:, 0, 2], a[:, 1, 2]
+    det = d0 * (d1 * d2 - o12**2) - o01 * (o01 * d2 - o12 * o02) + o02 * (o01 * o12 - d1 * o02)
+    neg = np.zeros(a.shape[0], dtype=bool)
+    for m in (d0, d1, d2):
+        neg |= m < -_PSD_TOL * scale
+    for m in (d0 * d1 - o01**2, d0 * d2 - o02**2, d1 * d2 - o12**2):
+        neg |= m < -_PSD_TOL * scale**2
+    neg |= det < -_PSD_TOL * scale**3
+    codes[neg] = NOT_PSD
+    codes[asym > _SYM_TOL * scale] = ASYMMETRIC
+    codes[~finite] = NONFINITE
+    return codes
+
+
 def as_covariances(c, name, n) -> np.ndarray:
     """(n, 3, 3) or shared (1, 3, 3) C-contiguous float64 symmetric PSD matrices.
 
@@ -89,31 +119,14 @@ def as_covariances(c, name, n) -> np.ndarray:
     if a.ndim != 3 or a.shape[1:] != (3, 3) or a.shape[0] not in (1, n):
         raise ValueError(f"{name} must have shape ({n}, 3, 3) or (3, 3), got {a.shape}")
     a = np.ascontiguousarray(a)
-    bad = ~np.isfinite(a).all(axis=(1, 2))
-    if bad.any():
-        i = int(np.argmax(bad))
-        raise _point_error(f"{name} contains NaN or Inf (first at point {i})", i)
-    d0, d1, d2 = a[:, 0, 0], a[:, 1, 1], a[:, 2, 2]
-    scale = np.maximum(np.abs(a).max(axis=(1, 2)), np.finfo(float).tiny)
-    asym = np.maximum.reduce([np.abs(a[:, 0, 1] - a[:, 1, 0]), np.abs(a[:, 0, 2] - a[:, 2, 0]),
-                              np.abs(a[:, 1, 2] - a[:, 2, 1])])
-    bad = asym > _SYM_TOL * scale
-    if bad.any():
-        i = int(np.argmax(bad))
-        raise _point_error(f"{name}[{i}] is not symmetric (|C - Cᵀ| = {asym[i]:.3g})", i)
-    # PSD <=> every principal minor >= 0 (checked to a relative tolerance).
-    o01, o02, o12 = a[:, 0, 1], a[:, 0, 2], a[:, 1, 2]
-    minors = [d0, d1, d2]
-    minors2 = [d0 * d1 - o01**2, d0 * d2 - o02**2, d1 * d2 - o12**2]
-    det = d0 * (d1 * d2 - o12**2) - o01 * (o01 * d2 - o12 * o02) + o02 * (o01 * o12 - d1 * o02)
-    neg = np.zeros(a.shape[0], dtype=bool)
-    for m in minors:
-        neg |= m < -_PSD_TOL * scale
-    for m in minors2:
-        neg |= m < -_PSD_TOL * scale**2
-    neg |= det < -_PSD_TOL * scale**3
-    if neg.any():
-        i = int(np.argmax(neg))
+    codes = covariance_defects(a)
+    if codes.any():
+        i = int(np.argmax(codes > 0))
+        if codes[i] == NONFINITE:
+            raise _point_error(f"{name} contains NaN or Inf (first at point {i})", i)
+        if codes[i] == ASYMMETRIC:
+            asym = np.abs(a[i] - a[i].T).max()
+            raise _point_error(f"{name}[{i}] is not symmetric (|C - Cᵀ| = {asym:.3g})", i)
         ev = np.linalg.eigvalsh(a[i])
         raise _point_error(
             f"{name}[{i}] is not positive semi-definite (eigenvalues {np.array2string(ev, precision=4)})", i

@@ -71,16 +71,8 @@ class _Problem:
 
     def jacobian(self, R, s, npar):
         """∂(ω, t, s)/∂(ω, τ, σ): covariances map as Jm Σ Jmᵀ."""
-        Jm = np.zeros((npar, npar))
-        Jm[0:3, 0:3] = np.eye(3)
-        if npar >= 6:
-            Rc = R @ self.c
-            Jm[3:6, 0:3] = s * skew(Rc)
-            Jm[3:6, 3:6] = self.b * np.eye(3)
-        if npar == 7:
-            Jm[3:6, 6] = -(self.b / self.a) * Rc
-            Jm[6, 6] = self.b / self.a
-        return Jm
+        return frame_jacobians(R[None], np.array([s]), self.c[None], np.array([self.a]),
+                               np.array([self.b]), npar)[0]
 
     def evaluate(self, R, tau, sigma):
         return K.unpack(K.evaluate_at(*self.args(), np.ascontiguousarray(R), np.asarray(tau, float),
@@ -116,24 +108,54 @@ def _geometry_warnings(P, R, s, centred=True):
     return tuple(out)
 
 
+def frame_jacobians(R, s, c, a, b, npar):
+    """Stacked ∂(ω, t, s)/∂(ω, τ, σ) for the frames u = (r - c)/a, u' = (r' - c')/b (B problems).
+
+    From t = b·τ - s·R·c + c' and s = σ·b/a, with R <- exp([ω]×)R:
+    δt = b·δτ + s·[Rc]×·δω - (b/a)·Rc·δσ,  δs = (b/a)·δσ."""
+    B = R.shape[0]
+    Jm = np.zeros((B, npar, npar))
+    Jm[:, 0:3, 0:3] = np.eye(3)
+    if npar >= 6:
+        Rc = np.einsum("bij,bj->bi", R, c)
+        Jm[:, 3:6, 0:3] = s[:, None, None] * skew(Rc)
+        Jm[:, 3:6, 3:6] = b[:, None, None] * np.eye(3)
+        if npar == 7:
+            Jm[:, 3:6, 6] = -(b / a)[:, None] * Rc
+            Jm[:, 6, 6] = b / a
+    return Jm
+
+
+def inverse_hessians(H):
+    """Stacked H⁻¹ of symmetric (B, n, n) H, via the Jacobi-scaled (correlation) form; the
+    second value flags the problems whose H is numerically singular (their inverse is inf)."""
+    H = 0.5 * (H + np.swapaxes(H, -1, -2))
+    diag = np.diagonal(H, axis1=-2, axis2=-1)
+    ok = np.all(diag > 0, axis=-1)
+    scale = np.sqrt(np.where(diag > 0, diag, 1.0))
+    Hn = H / (scale[..., :, None] * scale[..., None, :])
+    w, U = np.linalg.eigh(np.where(ok[:, None, None], Hn, np.eye(H.shape[-1])))
+    ok &= w[:, 0] > 1e-13 * w[:, -1]
+    w = np.where(ok[:, None], w, 1.0)
+    inv = np.einsum("bik,bk,bjk->bij", U, 1.0 / w, U) / (scale[..., :, None] * scale[..., None, :])
+    inv = 0.5 * (inv + np.swapaxes(inv, -1, -2))
+    inv[~ok] = np.inf
+    return inv, ~ok
+
+
 def _inverse_hessian(H):
-    """H⁻¹ for a symmetric H; None when H is numerically singular."""
-    H = 0.5 * (H + H.T)
-    scale = np.sqrt(np.diag(H))
-    if not np.all(scale > 0):
-        return None
-    Hn = H / np.outer(scale, scale)  # Jacobi scaling: conditioning of the correlation form
-    w, U = np.linalg.eigh(Hn)
-    if w[0] <= 1e-13 * w[-1]:
-        return None
-    inv = (U / w) @ U.T
-    inv = inv / np.outer(scale, scale)
-    return 0.5 * (inv + inv.T)
+    """H⁻¹ for one symmetric H; None when H is numerically singular."""
+    inv, singular = inverse_hessians(H[None])
+    return None if singular[0] else inv[0]
 
 
-def _orthonormalise(R):
+def orthonormalise(R):
+    """Nearest rotation(s) to R (..., 3, 3): removes the drift of repeated products."""
     U, _, Vt = np.linalg.svd(R)
     return U @ Vt
+
+
+
 
 
 def _check_options(method, max_iter):
@@ -224,7 +246,7 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
     J, _, nbad, g, H = K.unpack(acc)
     if status == K.SINGULAR_WEIGHT and iters == 0:
         raise ValueError(P.singular_point(nbad))
-    R = _orthonormalise(R)
+    R = orthonormalise(R)
     t, s = P.from_normalised(R, tau, sigma)
     if fix_scale:
         s = 1.0
@@ -277,7 +299,7 @@ def fit_rotation(src, dst, src_cov=None, dst_cov=None, *, solver="lm", max_iter=
         converged = False
         message = _STATUS_MESSAGES[K.SINGULAR_HESSIAN]
     dof = 3 * P.n - 3
-    return RotationFit(R=_orthonormalise(R), cost=J, dof=dof, covariance=2.0 * J / dof * Hinv,
+    return RotationFit(R=orthonormalise(R), cost=J, dof=dof, covariance=2.0 * J / dof * Hinv,
                        covariance_apriori=Hinv, iterations=int(iters), converged=converged,
                        message=message, solver=solver, n_points=P.n, warnings=geometry_warnings)
 

@@ -1,0 +1,75 @@
+"""fit_similarity_batch: the same answers as fit_similarity, failures kept to their problem."""
+
+import warnings
+
+import numpy as np
+import pytest
+
+import sim3fit
+from sim3fit.problems import random_problem
+
+
+def stack(problems):
+    return tuple(np.stack([getattr(p, k) for p in problems]) for k in ("src", "dst", "src_cov", "dst_cov"))
+
+
+@pytest.mark.parametrize("fix_scale", [False, True])
+def test_batch_equals_single_fits(fix_scale):
+    ps = [random_problem(i, n=12, noise=0.03, condition=100.0, offset=(i % 3) * 1e6) for i in range(40)]
+    src, dst, Vs, Vd = stack(ps)
+    r = sim3fit.fit_similarity_batch(src, dst, Vs, Vd, fix_scale=fix_scale)
+    assert len(r) == 40 and r.converged.all()
+    for i in range(0, 40, 7):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            f = sim3fit.fit_similarity(src[i], dst[i], Vs[i], Vd[i], fix_scale=fix_scale)
+        g = r[i]
+        assert np.abs(f.R - g.R).max() < 1e-12
+        np.testing.assert_allclose(g.t, f.t, rtol=0, atol=1e-9 * max(1.0, np.abs(f.t).max()))
+        assert g.s == pytest.approx(f.s, rel=1e-12)
+        assert g.cost == pytest.approx(f.cost, rel=1e-10)
+        np.testing.assert_allclose(g.covariance, f.covariance, rtol=1e-7, atol=1e-12 * np.abs(f.covariance).max())
+    assert r.std_errors.shape == (40, 6 if fix_scale else 7)
+    assert r.p_value.shape == (40,)
+
+
+def test_one_bad_problem_does_not_stop_the_others():
+    ps = [random_problem(i, n=8, noise=0.02) for i in range(6)]
+    src, dst, Vs, Vd = stack(ps)
+    src[1, 3, 0] = np.nan
+    src[2] = np.outer(np.arange(8.0), [1.0, 2.0, 3.0])
+    Vd[3, 0] = -np.eye(3)
+    Vs[4, :] = 0.0
+    Vd[4, :] = np.diag([1.0, 1.0, 0.0])  # s²RVRᵀ + V' singular for every point
+    r = sim3fit.fit_similarity_batch(src, dst, Vs, Vd)
+    assert list(r.converged) == [True, False, False, False, False, True]
+    assert r.status[1] == sim3fit.batch.BAD_INPUT and "NaN" in r.message[1]
+    assert r.status[2] == sim3fit.batch.DEGENERATE and "line" in r.message[2]
+    assert r.status[3] == sim3fit.batch.BAD_INPUT and "dst_cov[0] is not positive semi-definite" in r.message[3]
+    assert "singular" in r.message[4]
+    for b in (1, 2, 3, 4):
+        assert np.all(np.isfinite(r.R[b])) and not np.isnan(r.cost[b]) and not np.isnan(r.covariance[b]).any()
+    with pytest.raises(ValueError, match=r"src must have shape \(B, N, 3\)"):
+        sim3fit.fit_similarity_batch(src[0], dst[0])
+    with pytest.raises(ValueError, match="src_cov must have shape"):
+        sim3fit.fit_similarity_batch(src, dst, np.ones((5, 8, 3, 3)))
+
+
+def test_shared_covariances_broadcast():
+    ps = [random_problem(i, n=10, noise=0.02) for i in range(5)]
+    src, dst, Vs, Vd = stack(ps)
+    shared = Vd[0]
+    r = sim3fit.fit_similarity_batch(src, dst, None, shared)
+    f = sim3fit.fit_similarity(src[2], dst[2], None, shared)
+    assert r[2].cost == pytest.approx(f.cost, rel=1e-10)
+    r = sim3fit.fit_similarity_batch(src, dst, np.eye(3), Vd[:, :1])
+    f = sim3fit.fit_similarity(src[3], dst[3], np.eye(3), Vd[3, 0])
+    assert r[3].cost == pytest.approx(f.cost, rel=1e-10)
+
+
+def test_other_methods_loop_over_single_fits():
+    ps = [random_problem(i, n=10, noise=0.02) for i in range(4)]
+    src, dst, Vs, Vd = stack(ps)
+    r = sim3fit.fit_similarity_batch(src, dst, Vs, Vd, method="isotropic")
+    f = sim3fit.fit_similarity(src[1], dst[1], Vs[1], Vd[1], method="isotropic")
+    assert r[1].s == f.s and np.array_equal(r[1].R, f.R)
