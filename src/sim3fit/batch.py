@@ -198,6 +198,7 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
     H = acc[:, K._H:K._H + 49].reshape(B, 7, 7)[:, :npar, :npar]
     Hinv, singular_h = inverse_hessians(np.where(ok[:, None, None], H, np.eye(npar)))
     Jm = frame_jacobians(R, s, c, a, bb, npar)
+    Hinv[singular_h] = 0.0  # placeholders: inf·0 would be NaN in the product
     cov_ap = Jm @ Hinv @ np.swapaxes(Jm, 1, 2)
     cov_ap[singular_h] = np.inf
     cost = np.where(ok, acc[:, K._J], np.inf)
