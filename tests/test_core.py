@@ -262,3 +262,82 @@ def test_rotation_only_lm_is_a_minimum():
     res = minimize(J_at, np.zeros(3), method="BFGS", options={"gtol": 1e-12})
     assert res.fun >= f.cost * (1 - 1e-10)
     assert f.dof == 33
+
+
+def _estimator_jacobian_covariance(p, method, R_ref, h=1e-6):
+    """Σ_α J_α V_α J_αᵀ with J_α the central-difference Jacobian of the whole estimator."""
+
+    def params(src, dst):
+        g = sim3fit.fit_similarity(src, dst, p.src_cov, p.dst_cov, method=method)
+        w = Rotation.from_matrix(g.R @ R_ref.T).as_rotvec()
+        return np.concatenate([w, g.t, [g.s]])
+
+    cov = np.zeros((7, 7))
+    for which, V in ((0, p.src_cov), (1, p.dst_cov)):
+        for a in range(len(p.src)):
+            Ja = np.zeros((7, 3))
+            for k in range(3):
+                pts = [p.src.copy(), p.dst.copy()]
+                pts[which][a, k] += h
+                plus = params(*pts)
+                pts[which][a, k] -= 2 * h
+                minus = params(*pts)
+                Ja[:, k] = (plus - minus) / (2 * h)
+            cov += Ja @ V[a] @ Ja.T
+    return cov
+
+
+def test_ml_rotation_covariance_against_numerical_jacobian():
+    """Method 2's first-order covariance (exact in the limit of small noise)."""
+    p = random_problem(17, n=8, noise=1e-6, condition=30.0, offset=20.0)
+    f = sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov, method="ml-rotation")
+    assert f.converged, f.message
+    cov = _estimator_jacobian_covariance(p, "ml-rotation", f.R, h=1e-5)
+    np.testing.assert_allclose(f.covariance_apriori, cov, rtol=1e-4, atol=1e-7 * np.abs(cov).max())
+
+
+def test_ml_covariance_is_the_estimators_first_order_covariance():
+    """For Method 3 too, H⁻¹ is the first-order covariance of the estimate (small noise)."""
+    p = random_problem(19, n=7, noise=1e-6, condition=30.0, offset=-5.0)
+    f = sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov)
+    cov = _estimator_jacobian_covariance(p, "ml", f.R, h=1e-5)
+    np.testing.assert_allclose(f.covariance_apriori, cov, rtol=1e-4, atol=1e-7 * np.abs(cov).max())
+
+
+def test_method_2_is_fns_on_centred_rms_scaled_data():
+    from sim3fit._fns import fns_rotation
+
+    p = random_problem(23, n=25, noise=0.05, condition=100.0)
+    f = sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov, method="ml-rotation")
+    c, cp = p.src.mean(0), p.dst.mean(0)
+    u, up = p.src - c, p.dst - cp
+    s = np.sqrt((up**2).sum() / (u**2).sum())
+    R, _, ok, _ = fns_rotation(u, up / s, p.src_cov, p.dst_cov / s**2)
+    assert ok and rotation_angle(R @ f.R.T) < 1e-10
+    assert f.s == pytest.approx(s, rel=1e-14)
+    np.testing.assert_allclose(f.t, cp - s * f.R @ c, atol=1e-12)
+    assert f.cost == pytest.approx(twins.cost(p.src, p.dst, p.src_cov, p.dst_cov, f.R, f.t, f.s), rel=1e-12)
+    ml = sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov)
+    iso = sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov, method="isotropic")
+    assert ml.cost <= f.cost <= iso.cost
+
+
+@pytest.mark.parametrize("angle", [0.3, np.pi - 1e-6])
+def test_fit_rotation_solvers_agree(angle):
+    p = random_problem(29, n=20, noise=0.05, condition=300.0, angle=angle, scale=1.0)
+    dst = p.dst - p.truth.t
+    a = sim3fit.fit_rotation(p.src, dst, p.src_cov, p.dst_cov, solver="fns")
+    b = sim3fit.fit_rotation(p.src, dst, p.src_cov, p.dst_cov, solver="lm")
+    assert a.converged and b.converged
+    assert rotation_angle(a.R @ b.R.T) <= 1e-9
+    assert a.cost == pytest.approx(b.cost, rel=1e-10)
+    np.testing.assert_allclose(a.covariance, b.covariance, rtol=1e-6)
+
+
+def test_isotropic_equal_covariances_make_method_2_method_1():
+    p = random_problem(31, n=15, noise=0.05)
+    b = sim3fit.fit_similarity(p.src, p.dst, method="isotropic")
+    # with V' = s²·V (s Method 1's scale) the weights are uniform: the ML rotation is the SVD one
+    s = b.s
+    a = sim3fit.fit_similarity(p.src, p.dst, np.eye(3), np.eye(3) * s**2, method="ml-rotation")
+    assert rotation_angle(a.R @ b.R.T) < 1e-12

@@ -80,3 +80,17 @@ def test_table2_json_is_serialisable(result):
     text = json.dumps(result)
     back = json.loads(text)
     assert set(back["methods"]) >= {"isotropic", "ml"}
+
+
+def test_method_2_reproduces_the_printed_column(result):
+    """All printed digits of s, l, Ω; t to 3e-8 m (float64 noise of this geometry, see Method 1),
+    with the sign erratum of t2."""
+    m = result["methods"]["ml-rotation"]
+    paper = m["paper"]
+    assert m["paper_as_printed"]["t"][1] == pytest.approx(-paper["t"][1])
+    assert round(m["s"], 8) == pytest.approx(paper["s"], abs=1e-12)
+    for i in range(3):
+        assert round(m["axis"][i], 8) == pytest.approx(paper["l"][i], abs=1e-12)
+    assert round(m["angle_deg"], 8) == pytest.approx(paper["angle_deg"], abs=1e-12)
+    np.testing.assert_allclose(m["t"], paper["t"], atol=3e-8, rtol=0)
+    assert result["methods"]["ml"]["cost"] < m["cost"] < result["methods"]["isotropic"]["cost"]

@@ -1,10 +1,10 @@
-"""Method 1 of §6: the isotropic closed form, and its first-order covariance."""
+"""Method 1 of §6 (the isotropic closed form), and the first-order covariances of Methods 1 and 2."""
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["svd_rotation", "isotropic_fit", "isotropic_covariance", "skew"]
+__all__ = ["svd_rotation", "isotropic_fit", "isotropic_covariance", "ml_rotation_covariance", "skew"]
 
 
 def skew(v):
@@ -60,22 +60,17 @@ def isotropic_fit(u, up, fix_scale=False):
     return R, s, reflected
 
 
-def isotropic_covariance(u, up, Vs, Vd, R, s, c, fix_scale=False, chunk=65536):
-    """First-order covariance (per unit ε²) of Method 1's (ω, t, s) under the given covariances.
+def _propagate(u, up, Vs, Vd, R, s, c, fix_scale, rotation_jacobians, chunk=65536):
+    """First-order covariance of (ω, t, s) for estimators that take the centroids, the RMS scale
+    and some rotation: Σ_α J_α V_α J_αᵀ + J'_α V'_α J'_αᵀ over the data's covariances.
 
-    u, up: centred data ũ = r - r_c, ũ' = r' - r'_c; c the source centroid r_c (t = r'_c - sRr_c).
-    Derivatives (left perturbation R <- exp([ω]×)R):
-      R maximises tr(RᵀK); stationarity makes B = K Rᵀ symmetric, and linearising it gives
-      (tr B·I - B) δω = vee(δK Rᵀ - R δKᵀ), with δK = ũ'_α δr_αᵀ or δr'_α ũ_αᵀ:
-        ∂ω/∂r_α  = -G⁻¹ [ũ'_α]× R,   ∂ω/∂r'_α = G⁻¹ [R ũ_α]×,   G = tr B·I - B.
-      s² = S'/S, S = Σ‖ũ‖²:  ∂s/∂r_α = -s ũ_α / S,   ∂s/∂r'_α = ũ'_α / (s S).
+    u, up: centred data ũ = r - r_c, ũ' = r' - r'_c; c the source centroid r_c.
+    rotation_jacobians(lo, hi) gives ∂ω/∂r_α and ∂ω/∂r'_α (m, 3, 3) for α in [lo, hi).
+    The rest is common (left perturbation R <- exp([ω]×)R):
+      s² = S'/S, S = Σ‖ũ‖²:  ∂s/∂r_α = -s ũ_α / S,   ∂s/∂r'_α = ũ'_α / (s S);
       t = r'_c - sRr_c:  δt = δr'_c - δs·Rr_c + s [Rr_c]× δω.
-    Returns the (7, 7) matrix Σ_α J_α V_α J_αᵀ + J'_α V'_α J'_αᵀ (6×6 without s when fix_scale)."""
+    Returns (7, 7), or (6, 6) without s when fix_scale (s = 1)."""
     n = u.shape[0]
-    K = up.T @ u
-    B = K @ R.T
-    B = 0.5 * (B + B.T)
-    G_inv = np.linalg.inv(np.trace(B) * np.eye(3) - B)
     S = float((u**2).sum())
     Rc = R @ c
     Rc_x = skew(Rc)
@@ -90,8 +85,7 @@ def isotropic_covariance(u, up, Vs, Vd, R, s, c, fix_scale=False, chunk=65536):
         # Jacobians w.r.t. the source point r_α (m, npar, 3) and the destination point r'_α.
         Js = np.zeros((m, npar, 3))
         Jd = np.zeros((m, npar, 3))
-        Js[:, 0:3] = -G_inv @ skew(vv) @ R
-        Jd[:, 0:3] = G_inv @ skew(uu @ R.T)
+        Js[:, 0:3], Jd[:, 0:3] = rotation_jacobians(lo, hi)
         sr = 1.0 if fix_scale else s
         Js[:, 3:6] = -sr * R / n + sr * Rc_x @ Js[:, 0:3]
         Jd[:, 3:6] = np.eye(3) / n + sr * Rc_x @ Jd[:, 0:3]
@@ -105,3 +99,54 @@ def isotropic_covariance(u, up, Vs, Vd, R, s, c, fix_scale=False, chunk=65536):
         cov += np.einsum("nik,nkl,njl->ij", Js, np.broadcast_to(Vs_c, (m, 3, 3)), Js, optimize=True)
         cov += np.einsum("nik,nkl,njl->ij", Jd, np.broadcast_to(Vd_c, (m, 3, 3)), Jd, optimize=True)
     return 0.5 * (cov + cov.T)
+
+
+def isotropic_covariance(u, up, Vs, Vd, R, s, c, fix_scale=False):
+    """First-order covariance (per unit ε²) of Method 1's (ω, t, s) under the given covariances.
+
+    R maximises tr(RᵀK), K = Σ ũ'_α ũ_αᵀ; stationarity makes B = K Rᵀ symmetric, and linearising
+    it gives (tr B·I - B) δω = vee(δK Rᵀ - R δKᵀ) with δK = ũ'_α δr_αᵀ or δr'_α ũ_αᵀ (the
+    centring terms cancel since Σ ũ_α = 0):
+        ∂ω/∂r_α = -G⁻¹ [ũ'_α]× R,   ∂ω/∂r'_α = G⁻¹ [R ũ_α]×,   G = tr B·I - B.
+    The scale does not enter R. See _propagate for t and s."""
+    B = up.T @ u @ R.T
+    B = 0.5 * (B + B.T)
+    G_inv = np.linalg.inv(np.trace(B) * np.eye(3) - B)
+
+    def rotation_jacobians(lo, hi):
+        return -G_inv @ skew(up[lo:hi]) @ R, G_inv @ skew(u[lo:hi] @ R.T)
+
+    return _propagate(u, up, Vs, Vd, R, s, c, fix_scale, rotation_jacobians)
+
+
+def ml_rotation_covariance(u, up, Vs, Vd, R, s, c, fix_scale=False):
+    """First-order covariance (per unit ε²) of Method 2's (ω, t, s): the ML rotation of
+    x_α = ũ_α, y_α = ũ'_α/s with covariances V_α, V'_α/s², after centring and the RMS scale.
+
+    R solves g(ω) = Σ A_αᵀ W_α e_α = 0 with e_α = y_α - R x_α, A_α = [R x_α]×,
+    W_α = (R V_α Rᵀ + V'_α/s²)⁻¹; to first order in the noise (terms in e_α dropped, as in the
+    Gauss–Newton H = Σ A_αᵀ W_α A_α) δω = -H⁻¹ Σ_α G_α δe_α with G_α = A_αᵀ W_α and
+    δe_α = (δr'_α - δr'_c)/s - ũ'_α δs/s² - R (δr_α - δr_c): centring and scale now matter."""
+    sr = 1.0 if fix_scale else s
+    n = u.shape[0]
+    Vs_all = np.broadcast_to(Vs, (n, 3, 3))
+    Vd_all = np.broadcast_to(Vd, (n, 3, 3))
+    x = u @ R.T
+    W = np.linalg.inv(R @ Vs_all @ R.T + Vd_all / sr**2)
+    G = skew(x).transpose(0, 2, 1) @ W  # A_αᵀ W_α
+    H_inv = np.linalg.inv(np.einsum("nij,njk->ik", G, skew(x)))
+    G_sum = G.sum(axis=0)
+    # ∂(Σ G δe)/∂s · ∂s/∂r: the derivative in s of Σ G_α y_α (y = ũ'/s)
+    g_s = -np.einsum("nij,nj->i", G, up) / sr**2
+    S = float((u**2).sum())
+
+    def rotation_jacobians(lo, hi):
+        Gc = G[lo:hi] - G_sum / n
+        d_src = -Gc @ R
+        d_dst = Gc / sr
+        if not fix_scale:
+            d_src = d_src + g_s[None, :, None] * (-s * u[lo:hi] / S)[:, None, :]
+            d_dst = d_dst + g_s[None, :, None] * (up[lo:hi] / (s * S))[:, None, :]
+        return -H_inv @ d_src, -H_inv @ d_dst
+
+    return _propagate(u, up, Vs, Vd, R, s, c, fix_scale, rotation_jacobians)

@@ -14,7 +14,9 @@ import numpy as np
 from . import _kernels as K
 import warnings as _warnings
 
-from ._closed_form import isotropic_covariance, isotropic_fit, reflection_fits_better, skew, svd_rotation
+from ._closed_form import (isotropic_covariance, isotropic_fit, ml_rotation_covariance,
+                           reflection_fits_better, skew, svd_rotation)
+from ._fns import fns_rotation
 from ._validate import (NEAR_COLLINEAR_RATIO, GeometryWarning, as_covariances, as_points,
                         check_geometry, whitened_collinearity)
 from .results import RotationFit, SimilarityFit
@@ -205,11 +207,6 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
         semi-definite, s²RVRᵀ + V' singular, coincident or collinear points.
     """
     _check_options(method, max_iter)
-    if method == "ml-rotation":
-        raise NotImplementedError(
-            "method='ml-rotation' (Method 2, FNS on quaternions) is not available yet; "
-            "use method='ml' (Method 3) or 'isotropic' (Method 1)"
-        )
     P = _Problem(src, dst, src_cov, dst_cov)
     npar = 6 if fix_scale else 7
     dof = 3 * P.n - npar
@@ -221,16 +218,17 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
     geometry_warnings = _geometry_warnings(P, R1, P.b / P.a)
 
     if method == "isotropic":
-        J, _, nbad, g, H = P.evaluate(R1, tau1, sigma1)
-        if nbad:
-            raise ValueError(P.singular_point(nbad))
-        cov_ap = isotropic_covariance(P.src - P.c, P.dst - P.cp, P.Vs, P.Vd, R1, s1, P.c, fix_scale)
-        t1, _ = P.from_normalised(R1, tau1, sigma1)
-        eps2 = 2.0 * J / dof
-        return SimilarityFit(R=R1, t=t1, s=s1, cost=J, dof=dof, covariance=eps2 * cov_ap,
-                             covariance_apriori=cov_ap, iterations=0, converged=True,
-                             message="closed form (Method 1)", method=method, n_points=P.n,
-                             fix_scale=fix_scale, gradient=None, warnings=geometry_warnings)
+        return _closed_form_result(P, R1, s1, method, fix_scale, isotropic_covariance, 0, True,
+                                   "closed form (Method 1)", geometry_warnings)
+    if method == "ml-rotation":
+        # Method 2 (§6): the ML rotation of {r̃_α} and {r̃'_α/s} with V0[r_α] and V0[r'_α]/s², by
+        # FNS (Method 1's t and s). Lengths divided by a keep the data O(1).
+        sa = s1 * P.a
+        R2, iters, ok, msg = fns_rotation(u, np.ascontiguousarray((P.dst - P.cp) / sa),
+                                          _per_point(P.Vs, P.n) / P.a**2, _per_point(P.Vd, P.n) / sa**2,
+                                          max_iter=max(int(max_iter), 1))
+        return _closed_form_result(P, R2, s1, method, fix_scale, ml_rotation_covariance, iters, ok,
+                                   f"FNS rotation (Method 2): {msg}", geometry_warnings)
 
     if init is not None:
         if not isinstance(init, Similarity):
@@ -269,31 +267,63 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
                          gradient=gradient, warnings=geometry_warnings)
 
 
+def _per_point(V, n):
+    """(n, 3, 3) C-contiguous, broadcasting a shared (1, 3, 3) covariance."""
+    return np.ascontiguousarray(np.broadcast_to(V, (n, 3, 3)))
+
+
+def _closed_form_result(P, R, s, method, fix_scale, covariance_of, iterations, converged, message,
+                        geometry_warnings):
+    """SimilarityFit of the methods that take the centroids and RMS scale (Methods 1 and 2):
+    t = r'_c - sRr_c, J (9) at the estimate, first-order covariance by `covariance_of`."""
+    npar = 6 if fix_scale else 7
+    dof = 3 * P.n - npar
+    t = P.cp - s * (R @ P.c)
+    tau, sigma = P.to_normalised(R, t, s)
+    J, _, nbad, _, _ = P.evaluate(R, tau, sigma)
+    if nbad:
+        raise ValueError(P.singular_point(nbad))
+    cov_ap = covariance_of(P.src - P.c, P.dst - P.cp, P.Vs, P.Vd, R, s, P.c, fix_scale)
+    return SimilarityFit(R=R, t=t, s=s, cost=J, dof=dof, covariance=2.0 * J / dof * cov_ap,
+                         covariance_apriori=cov_ap, iterations=int(iterations),
+                         converged=bool(converged), message=message, method=method, n_points=P.n,
+                         fix_scale=fix_scale, gradient=None, warnings=geometry_warnings)
+
+
 def fit_rotation(src, dst, src_cov=None, dst_cov=None, *, solver="lm", max_iter=100,
                  gtol=_DEFAULT_GTOL) -> RotationFit:
     """Maximum-likelihood rotation dst ≈ R·src (no translation, no scale) with covariances.
 
     Minimises J(R) = ½ Σ (r'_α - R r_α)ᵀ (R V0[r_α] Rᵀ + V0[r'_α])⁻¹ (r'_α - R r_α).
-    solver "lm": the rotation-only case of Method 3's Levenberg–Marquardt, started from the SVD
-    rotation of the uncentred points. Returns a RotationFit; covariance is over ω (radians).
+    solver "fns": FNS on the quaternion (the authors' previous work; derivation in
+    docs/method2.md), which needs no initial value; solver "lm": the rotation-only case of
+    Method 3's Levenberg–Marquardt, started from the SVD rotation of the uncentred points.
+    Both minimise the same J and agree to rounding. Returns a RotationFit; its covariance is
+    over ω (radians), H⁻¹ of the Gauss–Newton Hessian at the estimate (scaled by ε̂² = 2J/dof).
     """
     if solver not in ("lm", "fns"):
         raise ValueError(f"solver must be 'lm' or 'fns', got {solver!r}")
     if not (isinstance(max_iter, (int, np.integer)) and max_iter >= 1):
         raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
-    if solver == "fns":
-        raise NotImplementedError("solver='fns' is not available yet; use solver='lm'")
     P = _Problem(src, dst, src_cov, dst_cov, centred=False)
     R0, _ = svd_rotation(P.dst.T @ P.src)
     geometry_warnings = _geometry_warnings(P, R0, 1.0, centred=False)
-    R, tau, sigma, acc, iters, status = K.lm_fit(
-        *P.args(), np.ascontiguousarray(R0), np.zeros(3), 1.0, 3, int(max_iter), float(gtol), P.nchunks)
-    J, _, nbad, g, H = K.unpack(acc)
-    if status == K.SINGULAR_WEIGHT and iters == 0:
-        raise ValueError(P.singular_point(nbad))
+    if solver == "fns":
+        R, iters, converged, message = fns_rotation(
+            np.ascontiguousarray(P.src / P.a), np.ascontiguousarray(P.dst / P.a),
+            _per_point(P.Vs, P.n) / P.a**2, _per_point(P.Vd, P.n) / P.a**2, max_iter=int(max_iter))
+        J, _, nbad, g, H = P.evaluate(R, np.zeros(3), 1.0)
+        if nbad:
+            raise ValueError(P.singular_point(nbad))
+    else:
+        R, tau, sigma, acc, iters, status = K.lm_fit(
+            *P.args(), np.ascontiguousarray(R0), np.zeros(3), 1.0, 3, int(max_iter), float(gtol), P.nchunks)
+        J, _, nbad, g, H = K.unpack(acc)
+        if status == K.SINGULAR_WEIGHT and iters == 0:
+            raise ValueError(P.singular_point(nbad))
+        converged = status == K.CONVERGED
+        message = _STATUS_MESSAGES[status].format(max_iter=max_iter, nbad=nbad)
     Hinv = _inverse_hessian(H[:3, :3])
-    converged = status == K.CONVERGED
-    message = _STATUS_MESSAGES[status].format(max_iter=max_iter, nbad=nbad)
     if Hinv is None:
         Hinv = np.full((3, 3), np.inf)
         converged = False
