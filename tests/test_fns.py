@@ -88,12 +88,14 @@ def fd_gradient(u, up, V, Vp, R, h):
 
 
 def polish(u, up, V, Vp, R0):
-    """Generic optimiser: BFGS over w in R = exp([w]x) R0, restarted once from its own result."""
+    """Generic optimiser: BFGS (central-difference gradients) over w in R = exp([w]x) R0,
+    restarted once from its own result."""
     R = R0
     for _ in range(2):
         Rs = R
         res = minimize(lambda w: J_direct(u, up, V, Vp, rot(w) @ Rs), np.zeros(3), method="BFGS",
-                       options=dict(gtol=1e-12 * max(1.0, J_direct(u, up, V, Vp, Rs)), maxiter=500))
+                       jac="3-point",
+                       options=dict(gtol=1e-9 * max(1.0, J_direct(u, up, V, Vp, Rs)), maxiter=500))
         R = rot(res.x) @ Rs
     return R, J_direct(u, up, V, Vp, R)
 
@@ -248,6 +250,11 @@ def test_gradient_is_X_q_and_q_X_q_is_zero():
         np.testing.assert_allclose(X @ q, g, rtol=0, atol=1e-6 * np.abs(g).max())
         # and M alone is not the gradient (L matters): guard against a vacuous test
         assert np.abs(M @ q - g).max() > 1e-3 * np.abs(g).max()
+        # chain rule to the left perturbation R <- exp([w]x) R:  dq = (0, w/2) o q, so
+        # dJ/dw_i = (X q, (0, e_i) o q) / 2
+        Rq = np.column_stack([qmul(pure(e), q) for e in np.eye(3)])
+        g_w = fd_gradient(u, up, V, Vp, scipy_quat_matrix(q), h=1e-6)
+        np.testing.assert_allclose(0.5 * Rq.T @ X @ q, g_w, rtol=0, atol=1e-6 * np.abs(g_w).max())
 
 
 # ---------------------------------------------------------------------------------------------
@@ -427,6 +434,15 @@ def test_singular_weights_reported():
     Z = np.zeros((10, 3, 3))
     R, it, ok, msg = fns_rotation(u, up, Z, Z)
     assert not ok and "singular" in msg
+    _assert_rotation(R)
+
+
+def test_nonfinite_input_reported():
+    rng = np.random.default_rng(21)
+    u, up, V, Vp, _ = make_problem(rng, 10)
+    V[3, 1, 1] = np.nan
+    R, it, ok, msg = fns_rotation(u, up, V, Vp)
+    assert not ok and "non-finite" in msg
     _assert_rotation(R)
 
 

@@ -5,7 +5,7 @@ Problem (rotation only; the caller has centred the data and divided out the scal
     J(R) = 1/2 sum_a (u'_a - R u_a)^T (R V_a R^T + V'_a)^{-1} (u'_a - R u_a)  -> min over R in SO(3).
 
 The paper only cites this step (its ref. 7, "the previous paper"); the derivation used here is
-written out in ``docs/method2.md`` and the equation labels (D1)...(D9) in the comments refer to it.
+written out in ``docs/method2.md`` and the equation labels (D1)...(D10) in the comments refer to it.
 
 Quaternion convention used in this module (and only here)
 ---------------------------------------------------------
@@ -18,7 +18,8 @@ and R(q) x = q o x o conj(q) for a pure quaternion x.  This is the same rotation
 
 Public (private-module) API
 ---------------------------
-``fns_rotation(u, up, V, Vp, *, q0=None, max_iter=100, tol=1e-12) -> (R, iterations, converged, message)``
+``fns_rotation(u, up, V, Vp, *, q0=None, max_iter=100, tol=1e-12, reweight_tol=1e-2)``
+    ``-> (R, iterations, converged, message)``
 ``fns_cost(u, up, V, Vp, q) -> J``   (J evaluated through the quaternion formulation (D4))
 ``fns_matrices(u, up, V, Vp, q) -> (M, L, J)``   (the FNS matrices (D6), for tests)
 ``quat_to_matrix(q)``, ``matrix_to_quat(R)``
@@ -269,7 +270,7 @@ def _accumulate(u, up, V, Vp, q, M, L):
 
 @njit(cache=True, nogil=True)
 def _fns_kernel(u, up, V, Vp, q_init, use_init, max_iter, tol, rw_tol, rw_max):
-    """The whole iteration (D7)-(D9) in one compiled call.
+    """The whole iteration (D7)-(D10) in one compiled call.
 
     Phase 1 (only while |dq| >= rw_tol and at most rw_max steps): iterative reweighting,
     q <- smallest eigenvector of M(q).  Phase 2: FNS, q <- smallest eigenvector of
@@ -482,6 +483,9 @@ def fns_rotation(u, up, V, Vp, *, q0=None, max_iter=100, tol=1e-12, reweight_tol
     converge, R is the iterate with the smallest J seen.  No input validation is done here.
     """
     u, up, V, Vp = _prep(u, up, V, Vp)
+    if not (np.isfinite(u).all() and np.isfinite(up).all() and np.isfinite(V).all()
+            and np.isfinite(Vp).all()):
+        return np.eye(3), 0, False, "non-finite input data (NaN or Inf); nothing computed"
     if q0 is None:
         qi = np.array([1.0, 0.0, 0.0, 0.0])
         use_init = False
@@ -577,23 +581,26 @@ def _table(n_per_category=125, seed=20110601):
         ("random R, cond 1e4", dict(angle=None, cond=1e4, sigma=0.01)),
         ("random R, cond 1e4, σ=0.1", dict(angle=None, cond=1e4, sigma=0.1)),
         ("one set exact (V = 0), cond 1e3", dict(angle=None, cond=1e3, sigma=0.01, exact_src=True)),
-        ("nearly exact, σ=1e-9", dict(angle=None, cond=1e3, sigma=1e-9)),
-        ("N = 3, cond 100, σ=0.01", dict(angle=None, cond=100.0, sigma=0.01, n=3)),
+        ("nearly exact, σ=1e-9, cond 1e3", dict(angle=None, cond=1e3, sigma=1e-9)),
+        ("N = 3, cond 100, σ=0.01", dict(angle=None, cond=100.0, sigma=0.01, n=(3, 4))),
+        ("stress: N = 3..10, cond 1e4, σ=0.3", dict(angle=None, cond=1e4, sigma=0.3, n=(3, 11))),
     ]
     rows = []
     for name, kw in cats:
         kw = dict(kw)
-        nfix = kw.pop("n", None)
+        nrange = kw.pop("n", (3, 201))
         its = {"isotropic": [], "identity": []}
         fails = {"isotropic": 0, "identity": 0}
+        relaxed = {"isotropic": 0, "identity": 0}
         for _ in range(n_per_category):
-            n = nfix if nfix is not None else int(rng.integers(3, 201))
+            n = int(rng.integers(*nrange))
             u, up, V, Vp, _R = _random_problem(rng, n, **kw)
             for start, q0 in (("isotropic", None), ("identity", (1.0, 0.0, 0.0, 0.0))):
                 R, it, ok, msg = fns_rotation(u, up, V, Vp, q0=q0)
                 its[start].append(it)
                 fails[start] += not ok
-        rows.append((name, its, fails))
+                relaxed[start] += "step factor reduced" in msg
+        rows.append((name, its, fails, relaxed))
     return rows
 
 
@@ -602,16 +609,17 @@ def _main():  # pragma: no cover - exercised by hand / docs
 
     t0 = time.perf_counter()
     rows = _table()
-    print("| category | start | problems | not converged | iterations: min | median | mean | max |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| category | start | runs | not converged | relaxed (μ < 1) | iterations: min | median | mean | max |")
+    print("|---|---|---|---|---|---|---|---|---|")
     total = 0
-    for name, its, fails in rows:
+    for name, its, fails, relaxed in rows:
         for start in ("isotropic", "identity"):
             a = np.asarray(its[start])
             total += a.size
-            print(f"| {name} | {start} | {a.size} | {fails[start]} | {a.min()} | "
+            print(f"| {name} | {start} | {a.size} | {fails[start]} | {relaxed[start]} | {a.min()} | "
                   f"{np.median(a):g} | {a.mean():.2f} | {a.max()} |")
-    print(f"\n{total} FNS runs in {time.perf_counter() - t0:.1f} s (seed 20110601)")
+    print(f"\n{total} FNS runs on {total // 2} problems in {time.perf_counter() - t0:.1f} s "
+          "(seed 20110601, max_iter 100, tol 1e-12)")
 
 
 if __name__ == "__main__":  # pragma: no cover
