@@ -94,6 +94,15 @@ def test_method3_no_worse_than_method2(result):
             assert paired_z(result, i, "ml", "ml-rotation", q) < 3.0, (SIGMAS[i], q)
 
 
+def test_rotation_method3_better_than_method2(result):
+    # The paper: Method 3 improves the rotation further. Here E_R ≈ 1.2× the bound for Method 2
+    # and ≈ 1.03× for Method 3 (300 trials, another seed; paired z ≈ −6 there, so ≈ −4.5 ± 1
+    # expected at n = 150): z < −2 is a one-sided 2.3 % significance test.
+    need_method2(result)
+    for i in range(len(SIGMAS)):
+        assert paired_z(result, i, "ml", "ml-rotation", "R") < -2.0, SIGMAS[i]
+
+
 def test_scale_method3_better_than_method1(result):
     # Method 1's RMS scale is biased by the noise (E‖r̃‖² = ‖r̄̃‖² + tr V), a σ² effect: at 1 px
     # E_s is ≈ 1.23× the bound against ≈ 0.96–1.0× for Method 3 (600 trials, another seed),
@@ -122,8 +131,8 @@ def test_method1_rotation_well_above_bound(result):
 def test_errors_linear_in_sigma_at_small_sigma():
     # Same (seed, σ index 0, trial) → the same standard-normal noise, scaled by σ: to first
     # order every per-trial error doubles with σ, so the RMS ratio is 2 up to O(σ) terms.
-    a = _run(sigmas=(0.05,), trials=60, seed=7, workers=2)
-    b = _run(sigmas=(0.1,), trials=60, seed=7, workers=2)
+    a = _run(sigmas=(0.05,), trials=60, seed=7, workers=1)
+    b = _run(sigmas=(0.1,), trials=60, seed=7, workers=1)
     np.testing.assert_allclose(b.rms / a.rms, 2.0, rtol=0.01)
     np.testing.assert_allclose(b.kcr / a.kcr, 2.0, rtol=1e-12)
 
@@ -185,32 +194,29 @@ def test_reproducible_across_workers_and_backends():
     kw = dict(sigmas=(0.2, 0.6), trials=24, seed=3)
     serial = _run(workers=1, **kw)
     threads = _run(workers=2, backend="thread", **kw)
-    assert serial.backend == "serial" and threads.backend == "thread"
+    procs = _run(workers=2, backend="process", **kw)
+    assert (serial.backend, threads.backend, procs.backend) == ("serial", "thread", "process")
     np.testing.assert_array_equal(serial.errors, threads.errors)
-    np.testing.assert_array_equal(serial.rms, threads.rms)
-    again = _run(workers=2, **kw)
-    np.testing.assert_array_equal(serial.errors, again.errors)
+    np.testing.assert_array_equal(serial.errors, procs.errors)
+    np.testing.assert_array_equal(serial.rms, procs.rms)
+    np.testing.assert_array_equal(serial.not_converged, procs.not_converged)
     other_seed = _run(workers=1, **{**kw, "seed": 4})
     assert not np.array_equal(serial.errors, other_seed.errors)
 
 
-def test_process_backend_identical():
-    kw = dict(sigmas=(0.4,), trials=12, seed=9, methods=("isotropic", "ml"))
-    serial = _run(workers=1, **kw)
-    procs = _run(workers=2, backend="process", **kw)
-    assert procs.backend == "process"
-    np.testing.assert_array_equal(serial.errors, procs.errors)
+def test_small_runs_default_to_serial():
+    assert _run(sigmas=(0.2,), trials=3, methods=("isotropic",)).workers == 1
 
 
 def test_trial_data_independent_of_trial_count():
     short = _run(sigmas=(0.5,), trials=5, seed=1, methods=("ml",), workers=1)
-    long = _run(sigmas=(0.5,), trials=13, seed=1, methods=("ml",), workers=2)
+    long = _run(sigmas=(0.5,), trials=13, seed=1, methods=("ml",), workers=2, backend="thread")
     np.testing.assert_array_equal(short.errors[0, 0], long.errors[0, 0, :5])
 
 
 def test_progress_callback():
     calls = []
-    res = _run(sigmas=(0.2, 0.4), trials=7, methods=("isotropic",), workers=2,
+    res = _run(sigmas=(0.2, 0.4), trials=7, methods=("isotropic",), workers=2, backend="thread",
                progress=lambda d, t: calls.append((d, t)))
     assert calls[0] == (0, 14) and calls[-1] == (14, 14)
     assert all(t == 14 for _, t in calls)

@@ -60,8 +60,13 @@ DEFAULT_METHODS = ("isotropic", "ml-rotation", "ml")
 QUANTITIES = ("R", "t", "s")  # E_R [deg], E_t [world units], E_s [1]
 
 _BACKENDS = ("thread", "process")
-# Threads: measured faster than processes on the 2-core development machine (docs/fig2.md).
-_DEFAULT_BACKEND = "thread"
+# Processes: a trial spends ~97 % of its time in numpy calls on tiny arrays (triangulation,
+# Method 1's covariance) that hold the GIL; only the LM kernel releases it. On the 2-core machine
+# two threads were slower than one, two processes 1.5–1.9× faster (docs/fig2.md).
+_DEFAULT_BACKEND = "process"
+# With workers=None, runs with fewer trials than this stay in the calling thread: starting the
+# process pool costs ~0.6–1.2 s, what about 500 trials gain from a second core.
+_AUTO_SERIAL_BELOW = 1000
 
 
 # ---------------------------------------------------------------------------------------------
@@ -463,13 +468,16 @@ def run_fig2(scene=None, sigmas=None, trials=None, seed=0, methods=DEFAULT_METHO
         Methods 1, 2, 3 of §6. A method that raises NotImplementedError is skipped with a
         RuntimeWarning and listed in ``result.skipped``.
     workers : int, optional
-        Parallel workers; default the number of usable cores. 1 runs in the calling thread.
+        Parallel workers. 1 runs in the calling thread. Default: the number of usable cores, or
+        1 when there are fewer than 1000 trials in all (the pool would cost more than it saves).
     progress : callable(done, total) or None
         Called from the calling thread with the number of finished trials (e.g.
         :func:`print_progress`).
-    backend : {"thread", "process"}, optional
-        How workers run; default threads (the numba kernels release the GIL; see docs/fig2.md
-        for the measurement).
+    backend : {"process", "thread"}, optional
+        How several workers run; default processes (started by a forkserver, so a script that
+        calls run_fig2 needs the usual ``if __name__ == "__main__":`` guard). Threads share the
+        GIL, which the per-trial numpy work holds most of the time: they do not speed it up
+        (docs/fig2.md has the measurement).
     keep_trials : bool
         Keep the per-trial errors in ``result.errors`` (S·M·trials·3 floats).
 
@@ -496,6 +504,8 @@ def run_fig2(scene=None, sigmas=None, trials=None, seed=0, methods=DEFAULT_METHO
             workers = len(os.sched_getaffinity(0))
         except AttributeError:
             workers = os.cpu_count() or 1
+        if sigmas.size * trials < _AUTO_SERIAL_BELOW:
+            workers = 1
     if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
         raise ValueError(f"workers must be a positive integer or None, got {workers!r}")
     workers = int(workers)
