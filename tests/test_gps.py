@@ -66,8 +66,7 @@ def test_method_3_is_a_verified_minimum_near_the_paper(data, result):
         assert res.fun >= f.cost - 1e-7 * f.cost
     # within its standard errors of the printed column, in every parameter
     m = result["methods"]["ml"]
-    assert max(m["difference_in_std_errors"]) < 1.0
-    assert m["mahalanobis_to_paper"] < 1.0
+    assert max(m["difference_in_std_errors"]) < 0.1
     # the statistics reported with it
     assert f.dof == 8
     assert f.noise_level == pytest.approx(np.sqrt(2 * f.cost / 8))

@@ -84,8 +84,9 @@ def table2(methods=("isotropic", "ml-rotation", "ml")):
         col = corrected[method]
         ref = _paper_transform(col)
         d_omega = Similarity(f.R @ ref.R.T, np.zeros(3)).rotvec  # left difference, radians
+        # Per parameter only: a joint (Mahalanobis) distance would be dominated by the rounding of
+        # the printed s (1e-8 moves a station by 6 cm at 6.4e6 m) along the near-singular t–ω direction.
         delta = np.concatenate([d_omega, f.t - ref.t, [f.s - ref.s]])
-        maha = float(delta @ np.linalg.solve(f.covariance, delta))
         out["methods"][method] = {
             "label": _METHOD_LABELS[method],
             "t": f.t.tolist(), "s": f.s, "axis": axis.tolist(), "angle_deg": float(np.degrees(angle)),
@@ -100,7 +101,6 @@ def table2(methods=("isotropic", "ml-rotation", "ml")):
             "difference": {"t": (f.t - ref.t).tolist(), "s": f.s - ref.s,
                            "rotation_deg": float(np.degrees(np.linalg.norm(d_omega)))},
             "difference_in_std_errors": (np.abs(delta) / se).tolist(),
-            "mahalanobis_to_paper": float(np.sqrt(maha)),
         }
     return out
 
