@@ -15,6 +15,7 @@ from .fit import METHODS, fit_rotation, fit_similarity, kcr_bound
 from .results import PARAMETER_NAMES, RotationFit, SimilarityFit
 from .transform import Similarity, rotation_angle, rotation_from_rotvec
 from ._validate import GeometryError, GeometryWarning
+from . import problems
 
 __version__ = "0.1.0"
 
