@@ -14,9 +14,16 @@ $(PY):
 
 venv: $(PY)
 	$(PY) -m pip install --quiet -e ".[plot]"
+	mkdir -p $(OUT)
 
 demo: venv
-	$(VENV)/bin/sim3fit reproduce table2
+	$(VENV)/bin/sim3fit reproduce table2 | tee $(OUT)/table2.txt
+	$(VENV)/bin/sim3fit reproduce table2 --json > $(OUT)/table2.json
+	$(VENV)/bin/sim3fit reproduce fig1 --out $(OUT)
+	$(VENV)/bin/sim3fit reproduce fig2 --trials 1000 --out $(OUT)
+	@echo
+	@echo "Done. Table 2: $(OUT)/table2.txt, $(OUT)/table2.json; Fig. 1: $(OUT)/fig1.png (.svg);"
+	@echo "Fig. 2: $(OUT)/fig2.png (.svg), its table $(OUT)/fig2.csv and $(OUT)/fig2.json."
 
 test: $(PY)
 	$(PY) -m pip install --quiet -e ".[dev]"

@@ -77,7 +77,8 @@ class StereoScene:
     f0 : float
         Scale constant of the optimal correction (the appendix's f0), 600 px.
     sigmas : tuple of floats
-        Noise levels σ (pixels) for the Fig. 2 sweep: 0.1, 0.2, …, 1.0 (not stated in the paper).
+        Noise levels σ (pixels) for the Fig. 2 sweep: 0.2, 0.4, …, 2.0 (ten values up to 2 px;
+        the paper does not state its range).
     n_trials : int
         Trials per σ (1000, as in the paper).
     """
@@ -95,7 +96,7 @@ class StereoScene:
     translation: tuple = (10.0, -5.0, 20.0)
     scale: float = 0.9
     f0: float = 600.0
-    sigmas: tuple = field(default=tuple(round(0.1 * k, 10) for k in range(1, 11)))
+    sigmas: tuple = field(default=tuple(round(0.2 * k, 10) for k in range(1, 11)))
     n_trials: int = 1000
 
     def __post_init__(self):
