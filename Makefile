@@ -17,7 +17,7 @@ venv: $(PY)
 	mkdir -p $(OUT)
 
 demo: venv
-	$(VENV)/bin/sim3fit reproduce table2 | tee $(OUT)/table2.txt
+	$(VENV)/bin/sim3fit reproduce table2 > $(OUT)/table2.txt && cat $(OUT)/table2.txt
 	$(VENV)/bin/sim3fit reproduce table2 --json > $(OUT)/table2.json
 	$(VENV)/bin/sim3fit reproduce fig1 --out $(OUT)
 	$(VENV)/bin/sim3fit reproduce fig2 --trials 1000 --out $(OUT)
