@@ -26,7 +26,7 @@ from sim3fit.montecarlo import (Fig2Result, fig2_kcr_per_unit_sigma, plot_fig1, 
                                 print_progress, run_fig2, trial_rng)
 from sim3fit.simulation import StereoScene, default_scene, true_covariances, true_points
 
-SIGMAS = (0.1, 1.0)      # the two ends of the default sweep
+SIGMAS = (0.1, 1.0)      # small noise, and mid-range of the default 0.2–2 px sweep
 TRIALS = 150
 Q = {"R": 0, "t": 1, "s": 2}
 

@@ -599,9 +599,11 @@ def _save(fig, canvas_cls, out_dir, stem):
     return tuple(paths)
 
 
-_STYLE = {"isotropic": dict(color="tab:red", marker="o"),
-          "ml-rotation": dict(color="tab:blue", marker="s"),
-          "ml": dict(color="tab:green", marker="^")}
+# Method 1 widest and underneath: Method 2 keeps Method 1's scale, so in panel (c) their curves
+# coincide and Method 1's must still show around Method 2's.
+_STYLE = {"isotropic": dict(color="tab:red", marker="o", linewidth=3.2, markersize=8, zorder=2),
+          "ml-rotation": dict(color="tab:blue", marker="s", linewidth=1.6, markersize=4.5, zorder=3),
+          "ml": dict(color="tab:green", marker="^", linewidth=1.4, markersize=4.5, zorder=4)}
 
 
 def plot_fig2(result: Fig2Result, out_dir) -> tuple:
@@ -618,8 +620,16 @@ def plot_fig2(result: Fig2Result, out_dir) -> tuple:
     for q, ax in enumerate(axes):
         for j, m in enumerate(result.methods):
             ax.plot(result.sigmas, result.rms[:, j, q], label=METHOD_LABELS.get(m, m),
-                    markersize=4, linewidth=1.4, **_STYLE.get(m, {}))
-        ax.plot(result.sigmas, result.kcr[:, q], "k--", linewidth=1.2, label="KCR lower bound")
+                    **_STYLE.get(m, dict(linewidth=1.4, markersize=4.5)))
+        ax.plot(result.sigmas, result.kcr[:, q], "k--", linewidth=1.2, label="KCR lower bound",
+                zorder=5)
+        same = [(a, b) for a in range(len(result.methods)) for b in range(a + 1, len(result.methods))
+                if np.array_equal(result.rms[:, a, q], result.rms[:, b, q])]
+        if same:
+            ax.text(0.97, 0.03, "; ".join(
+                f"{METHOD_LABELS.get(result.methods[a], '?').split()[0]} and "
+                f"{METHOD_LABELS.get(result.methods[b], '?').split()[0]} coincide"
+                for a, b in same), transform=ax.transAxes, ha="right", va="bottom", fontsize=9)
         ax.set_title(titles[q])
         ax.set_xlabel(r"$\sigma$ [pixels]")
         ax.set_xlim(0, result.sigmas.max() * 1.03 if result.sigmas.max() > 0 else 1)
