@@ -341,3 +341,43 @@ def test_isotropic_equal_covariances_make_method_2_method_1():
     s = b.s
     a = sim3fit.fit_similarity(p.src, p.dst, np.eye(3), np.eye(3) * s**2, method="ml-rotation")
     assert rotation_angle(a.R @ b.R.T) < 1e-12
+
+
+@pytest.mark.parametrize("case", ["per-point", "shared", "shared-small", "rigid", "ecef", "src-exact"])
+def test_compiled_pipeline_equals_stepwise_reference(case):
+    """sim3fit._kernels (one compiled call) against the step-by-step numpy path of fit.py,
+    including the 12-pseudo-point reduction for shared covariances."""
+    from sim3fit.fit import _fit_stepwise
+
+    n = 9 if case == "shared-small" else 40
+    p = random_problem(41, n=n, noise=0.05, condition=100.0, offset=4e6 if case == "ecef" else 0.0,
+                       extent=300.0 if case == "ecef" else 1.0, exact_src=case == "src-exact")
+    Vs, Vd = p.src_cov, p.dst_cov
+    if case.startswith("shared"):
+        Vs, Vd = p.src_cov[0], p.dst_cov[0]
+    fix_scale = case == "rigid"
+    a = sim3fit.fit_similarity(p.src, p.dst, Vs, Vd, fix_scale=fix_scale)
+    b = _fit_stepwise(p.src, p.dst, Vs, Vd, "ml", fix_scale, None, 100, 0.0)
+    assert a.converged and b.converged
+    assert rotation_angle(a.R @ b.R.T) < 1e-12
+    assert a.s == pytest.approx(b.s, rel=1e-13)
+    np.testing.assert_allclose(a.t, b.t, rtol=0, atol=1e-12 * max(1.0, np.abs(p.dst).max()))
+    assert a.cost == pytest.approx(b.cost, rel=1e-11)
+    np.testing.assert_allclose(a.covariance_apriori, b.covariance_apriori, rtol=1e-9,
+                               atol=1e-12 * np.abs(b.covariance_apriori).max())
+    np.testing.assert_allclose(a.gradient, b.gradient, rtol=0, atol=1e-9 * max(1.0, np.abs(b.gradient).max()))
+    assert a.warnings == b.warnings
+
+
+def test_eigh3_against_lapack():
+    from sim3fit._kernels import eigh3
+
+    rng = np.random.default_rng(0)
+    for cond in (1.0, 1e3, 1e8, 1e14):
+        for _ in range(20):
+            Q = Rotation.random(random_state=rng).as_matrix()
+            S = Q @ np.diag([1.0, rng.uniform(1 / cond, 1), 1 / cond]) @ Q.T
+            w, E = eigh3(S)
+            np.testing.assert_allclose(w, np.linalg.eigvalsh(S), rtol=0, atol=1e-14)
+            np.testing.assert_allclose(E @ np.diag(w) @ E.T, S, atol=1e-14)
+            np.testing.assert_allclose(E.T @ E, np.eye(3), atol=1e-14)

@@ -1,6 +1,8 @@
 """Private compiled kernels for the Mahalanobis cost (9) and its Levenberg–Marquardt minimisation (§5).
 
-No policy lives here: inputs are validated C-contiguous float64 arrays, and trouble is returned as
+All compiled code of the estimator lives in this one file on purpose: numba invalidates its cache
+per source file, and a kernel cached against an older version of a kernel it calls in another file
+can crash. No policy lives here: inputs are validated C-contiguous float64 arrays, and trouble is returned as
 a status code that the public layer turns into a message.
 
 Frame. The kernels work in a *normalised* frame, u = (r - c)/a and u' = (r' - c')/b, computed on
@@ -43,7 +45,7 @@ _JROUND = 64 * np.finfo(np.float64).eps
 _GTOL_LIMIT = 1e-8
 _POLISH_STEPS = 6
 # Iterations of Gauss–Newton LM before the exact Hessian takes over.
-_EXACT_AFTER = 10
+_EXACT_AFTER = 20
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -519,3 +521,452 @@ def lm_fit_batch(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, a
         iters[b] = itb
         status[b] = stb
     return R, tau, sigma, acc, iters, status
+
+
+# ==================================================================================================
+# End-to-end Method 3: checks, frame, Method-1 start, LM, covariance — one call per fit.
+#
+# Returns codes and numbers that sim3fit.fit turns into messages and results.
+# Everything that fit.py's step-by-step numpy path does for method "ml" is done here in compiled
+# code, so a fit of 10 points costs about as much as a numpy Umeyama, and the batch runs one of
+# these per thread. The numpy path remains the reference (tests compare the two).
+#
+# Shared covariances. When every point has the same V0[r] and the same V0[r'], W is the same for
+# all points and J, its gradient and H depend on the data only through the centroids and the 6×6
+# second moment M of the stacked centred points (u, u'). Twelve pseudo-points ±sqrt(6/N)·z_k
+# (M = Σ z_k z_kᵀ) with covariances scaled by 12/N reproduce every sum exactly, so the LM runs on
+# 12 points whatever N is: the cost of the fit is one pass over the data, like Umeyama's.
+# ==================================================================================================
+
+
+
+# Problem codes (before fitting); 0 = fine.
+OK = 0
+SRC_NONFINITE = 1
+DST_NONFINITE = 2
+SRC_COV_DEFECT = 3
+DST_COV_DEFECT = 4
+SRC_COINCIDENT = 5
+SRC_COLLINEAR = 6
+DST_COINCIDENT = 7
+DST_COLLINEAR = 8
+SINGULAR_START = 9
+# covariance defect kinds (as sim3fit._validate)
+NONFINITE, ASYMMETRIC, NOT_PSD = 1, 2, 3
+
+_SYM_TOL = 1e-9
+_PSD_TOL = 1e-10
+_COLLINEAR_TOL = 1e-9
+_JACOBI_SINGULAR = 1e-13
+
+# Layout of the diagnostics vector `info`.
+I_CODE, I_INDEX, I_DEFECT, I_ITER, I_STATUS, I_NBAD, I_REFLECT, I_COLLIN, I_SINGULAR_H, I_RATIO = range(10)
+NINFO = 10
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _defect(C):
+    """0 if the 3×3 C is finite, symmetric and PSD (relative tolerances), else its defect kind."""
+    scale = 0.0
+    for i in range(3):
+        for j in range(3):
+            v = C[i, j]
+            if not np.isfinite(v):
+                return NONFINITE
+            scale = max(scale, abs(v))
+    scale = max(scale, 1e-308)
+    if (abs(C[0, 1] - C[1, 0]) > _SYM_TOL * scale or abs(C[0, 2] - C[2, 0]) > _SYM_TOL * scale
+            or abs(C[1, 2] - C[2, 1]) > _SYM_TOL * scale):
+        return ASYMMETRIC
+    d0, d1, d2 = C[0, 0], C[1, 1], C[2, 2]
+    o01, o02, o12 = C[0, 1], C[0, 2], C[1, 2]
+    t1 = -_PSD_TOL * scale
+    t2 = -_PSD_TOL * scale * scale
+    t3 = -_PSD_TOL * scale * scale * scale
+    det = d0 * (d1 * d2 - o12 * o12) - o01 * (o01 * d2 - o12 * o02) + o02 * (o01 * o12 - d1 * o02)
+    if (d0 < t1 or d1 < t1 or d2 < t1 or d0 * d1 - o01 * o01 < t2 or d0 * d2 - o02 * o02 < t2
+            or d1 * d2 - o12 * o12 < t2 or det < t3):
+        return NOT_PSD
+    return 0
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def eigh3(S):
+    """Eigen-decomposition of a symmetric 3×3 matrix by cyclic Jacobi rotations.
+
+    Returns (w ascending, E with eigenvectors in columns). Accurate to a few eps of ‖S‖ and much
+    cheaper than a LAPACK call for one small matrix."""
+    A = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            A[i, j] = 0.5 * (S[i, j] + S[j, i])
+    E = np.eye(3)
+    for _ in range(50):
+        off = A[0, 1] * A[0, 1] + A[0, 2] * A[0, 2] + A[1, 2] * A[1, 2]
+        diag = A[0, 0] * A[0, 0] + A[1, 1] * A[1, 1] + A[2, 2] * A[2, 2]
+        if off <= 1e-36 * diag or off == 0.0:
+            break
+        for p in range(2):
+            for q in range(p + 1, 3):
+                apq = A[p, q]
+                if apq == 0.0:
+                    continue
+                theta = (A[q, q] - A[p, p]) / (2.0 * apq)
+                tt = (1.0 if theta >= 0 else -1.0) / (abs(theta) + np.sqrt(theta * theta + 1.0))
+                cs = 1.0 / np.sqrt(tt * tt + 1.0)
+                sn = tt * cs
+                for k in range(3):
+                    akp = A[k, p]
+                    akq = A[k, q]
+                    A[k, p] = cs * akp - sn * akq
+                    A[k, q] = sn * akp + cs * akq
+                for k in range(3):
+                    apk = A[p, k]
+                    aqk = A[q, k]
+                    A[p, k] = cs * apk - sn * aqk
+                    A[q, k] = sn * apk + cs * aqk
+                for k in range(3):
+                    ekp = E[k, p]
+                    ekq = E[k, q]
+                    E[k, p] = cs * ekp - sn * ekq
+                    E[k, q] = sn * ekp + cs * ekq
+    w = np.array([A[0, 0], A[1, 1], A[2, 2]])
+    order = np.argsort(w)
+    return w[order], E[:, order]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _det3(A):
+    return (A[0, 0] * (A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1])
+            - A[0, 1] * (A[1, 0] * A[2, 2] - A[1, 2] * A[2, 0])
+            + A[0, 2] * (A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]))
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _spreads(P, c, axes):
+    """Centroid c, RMS distance from it (returned) and principal RMS spreads (descending) of P.
+
+    The spreads are measured along the eigenvectors of the scatter in a second pass, so a spread
+    far below sqrt(eps) of the largest is still resolved (as by a QR of the centred points)."""
+    n = P.shape[0]
+    for k in range(3):
+        acc = 0.0
+        for i in range(n):
+            acc += P[i, k]
+        c[k] = acc / n
+    S = np.zeros((3, 3))
+    for i in range(n):
+        d0 = P[i, 0] - c[0]
+        d1 = P[i, 1] - c[1]
+        d2 = P[i, 2] - c[2]
+        S[0, 0] += d0 * d0; S[0, 1] += d0 * d1; S[0, 2] += d0 * d2
+        S[1, 1] += d1 * d1; S[1, 2] += d1 * d2; S[2, 2] += d2 * d2
+    S[1, 0] = S[0, 1]; S[2, 0] = S[0, 2]; S[2, 1] = S[1, 2]
+    total = S[0, 0] + S[1, 1] + S[2, 2]
+    w, E = eigh3(S)
+    along = np.zeros(3)
+    for i in range(n):
+        d0 = P[i, 0] - c[0]
+        d1 = P[i, 1] - c[1]
+        d2 = P[i, 2] - c[2]
+        for k in range(3):
+            p = d0 * E[0, k] + d1 * E[1, k] + d2 * E[2, k]
+            along[k] += p * p
+    # eigh is ascending: axes descending
+    for k in range(3):
+        axes[k] = np.sqrt(along[2 - k] / n)
+    return np.sqrt(total / n), S
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _frame_jacobian(R, s, c, a, b, npar, Jm):
+    """∂(ω, t, s)/∂(ω, τ, σ), as sim3fit.fit.frame_jacobians."""
+    for i in range(7):
+        for j in range(7):
+            Jm[i, j] = 0.0
+    for i in range(3):
+        Jm[i, i] = 1.0
+    Rc = R @ c
+    if npar >= 6:
+        Jm[3, 1] = -s * Rc[2]; Jm[3, 2] = s * Rc[1]
+        Jm[4, 0] = s * Rc[2]; Jm[4, 2] = -s * Rc[0]
+        Jm[5, 0] = -s * Rc[1]; Jm[5, 1] = s * Rc[0]
+        for i in range(3):
+            Jm[3 + i, 3 + i] = b
+    if npar == 7:
+        for i in range(3):
+            Jm[3 + i, 6] = -(b / a) * Rc[i]
+        Jm[6, 6] = b / a
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _inverse_jacobi(H, n, out):
+    """out[:n,:n] = H⁻¹ through the Cholesky factor of the Jacobi-scaled (unit-diagonal) H;
+    False when a pivot falls below _JACOBI_SINGULAR (numerically singular)."""
+    d = np.empty(n)
+    for i in range(n):
+        if not (H[i, i] > 0.0):
+            return False
+        d[i] = np.sqrt(H[i, i])
+    L = np.zeros((n, n))
+    for i in range(n):
+        for j in range(i + 1):
+            acc = 0.5 * (H[i, j] + H[j, i]) / (d[i] * d[j])
+            for k in range(j):
+                acc -= L[i, k] * L[j, k]
+            if i == j:
+                if not (acc > _JACOBI_SINGULAR):
+                    return False
+                L[i, i] = np.sqrt(acc)
+            else:
+                L[i, j] = acc / L[j, j]
+    # inverse of L (lower), then H⁻¹ = L⁻ᵀ L⁻¹, unscaled
+    Li = np.zeros((n, n))
+    for i in range(n):
+        Li[i, i] = 1.0 / L[i, i]
+        for j in range(i):
+            acc = 0.0
+            for k in range(j, i):
+                acc -= L[i, k] * Li[k, j]
+            Li[i, j] = acc / L[i, i]
+    for i in range(n):
+        for j in range(n):
+            acc = 0.0
+            for k in range(max(i, j), n):
+                acc += Li[k, i] * Li[k, j]
+            out[i, j] = acc / (d[i] * d[j])
+    return True
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _check_inputs(src, dst, Vs, Vd, info):
+    """Finite points, finite symmetric PSD covariances; True (with info filled) on a problem."""
+    n = src.shape[0]
+    for i in range(n):
+        for k in range(3):
+            if not np.isfinite(src[i, k]):
+                info[I_CODE] = SRC_NONFINITE
+                info[I_INDEX] = i
+                return True
+            if not np.isfinite(dst[i, k]):
+                info[I_CODE] = DST_NONFINITE
+                info[I_INDEX] = i
+                return True
+    for i in range(Vs.shape[0]):
+        d = _defect(Vs[i])
+        if d != 0:
+            info[I_CODE] = SRC_COV_DEFECT
+            info[I_INDEX] = i
+            info[I_DEFECT] = d
+            return True
+    for i in range(Vd.shape[0]):
+        d = _defect(Vd[i])
+        if d != 0:
+            info[I_CODE] = DST_COV_DEFECT
+            info[I_INDEX] = i
+            info[I_DEFECT] = d
+            return True
+    return False
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _geometry_code(a, c, axes_s, b, cp, axes_d, info):
+    """Coincident or collinear src/dst (cf. _validate.check_geometry); OK otherwise."""
+    for which in range(2):
+        rms = a if which == 0 else b
+        axes = axes_s if which == 0 else axes_d
+        cc = c if which == 0 else cp
+        mag = max(abs(cc[0]), abs(cc[1]), abs(cc[2]))
+        if rms == 0.0 or rms <= 1e-12 * mag:
+            return SRC_COINCIDENT if which == 0 else DST_COINCIDENT
+        if axes[1] <= _COLLINEAR_TOL * axes[0]:
+            info[I_RATIO] = axes[1] / axes[0]
+            return SRC_COLLINEAR if which == 0 else DST_COLLINEAR
+    return OK
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def fit_ml(src, dst, Vs, Vd, nfree, max_iter, gtol, nchunks):
+    """Method 3 for one problem. Returns (info, R, t, s, cost, cov_apriori, gradient_user).
+
+    info[I_CODE] is a problem code (see the top of the module) with info[I_INDEX] the offending
+    point and info[I_DEFECT] the covariance defect kind; otherwise info holds the iteration count,
+    the LM status, the number of singular points, the warning flags (reflection, near-collinear
+    with its whitened ratio) and whether H was singular. nfree: 7 similarity, 6 rigid."""
+    info = np.zeros(NINFO)
+    R = np.eye(3)
+    t = np.zeros(3)
+    cov = np.full((7, 7), np.inf)
+    grad = np.zeros(7)
+    n = src.shape[0]
+    # --- checks -------------------------------------------------------------------------
+    if _check_inputs(src, dst, Vs, Vd, info):
+        return info, R, t, 1.0, np.inf, cov, grad
+    c = np.empty(3)
+    cp = np.empty(3)
+    axes_s = np.empty(3)
+    axes_d = np.empty(3)
+    a, S_src = _spreads(src, c, axes_s)
+    b, _ = _spreads(dst, cp, axes_d)
+    code = _geometry_code(a, c, axes_s, b, cp, axes_d, info)
+    if code != OK:
+        info[I_CODE] = code
+        return info, R, t, 1.0, np.inf, cov, grad
+    # --- Method 1 start (§6) in the frame u = (r - c)/a, u' = (r' - c')/b ------------------
+    inv_a = 1.0 / a
+    inv_b = 1.0 / b
+    Kc = np.zeros((3, 3))
+    for i in range(n):
+        for j in range(3):
+            vj = (dst[i, j] - cp[j]) * inv_b
+            for k in range(3):
+                Kc[j, k] += vj * (src[i, k] - c[k]) * inv_a
+    U, Sv, Vt = np.linalg.svd(Kc)
+    det = _det3(U) * _det3(Vt)
+    if det < 0:
+        for j in range(3):
+            U[j, 2] = -U[j, 2]
+        # a reflection fits far better (cf. _closed_form.reflection_fits_better; Σ‖u‖² = Σ‖u'‖² = n)
+        rot = (Sv[0] + Sv[1] - Sv[2]) / n
+        ref = (Sv[0] + Sv[1] + Sv[2]) / n
+        if 1.0 - ref * ref < 0.5 * (1.0 - rot * rot):
+            info[I_REFLECT] = 1.0
+    R1 = U @ Vt
+    s1 = 1.0 if nfree == 6 else b / a
+    sigma1 = s1 * a / b
+    # near-collinear on the data whitened by the mean covariance (cf. _validate.whitened_collinearity)
+    Vm = np.zeros((3, 3))
+    Vdm = np.zeros((3, 3))
+    for i in range(Vs.shape[0]):
+        for j in range(3):
+            for k in range(3):
+                Vm[j, k] += Vs[i, j, k]
+    for i in range(Vd.shape[0]):
+        for j in range(3):
+            for k in range(3):
+                Vdm[j, k] += Vd[i, j, k]
+    Vm /= Vs.shape[0]
+    Vdm /= Vd.shape[0]
+    ss = b / a
+    Vm += R1.T @ Vdm @ R1 / (ss * ss)
+    Vm = 0.5 * (Vm + Vm.T)
+    w, E = eigh3(Vm)
+    Sw = S_src
+    if w[0] > 1e-12 * w[2]:
+        T = np.empty((3, 3))
+        for j in range(3):
+            for k in range(3):
+                T[j, k] = E[j, k] / np.sqrt(w[k])
+        Sw = T.T @ S_src @ T
+    ew, _ = eigh3(Sw)
+    ratio = np.sqrt(max(ew[1], 0.0) / ew[2]) if ew[2] > 0 else 0.0
+    info[I_COLLIN] = ratio
+    # --- LM -------------------------------------------------------------------------------
+    tau0 = np.zeros(3)
+    shared = Vs.shape[0] == 1 and Vd.shape[0] == 1 and n > 12
+    if shared:
+        # twelve pseudo-points with the data's centroid (zero) and second moment in the frame
+        M = np.zeros((6, 6))
+        z = np.empty(6)
+        for i in range(n):
+            for k in range(3):
+                z[k] = (src[i, k] - c[k]) * inv_a
+                z[3 + k] = (dst[i, k] - cp[k]) * inv_b
+            for j in range(6):
+                for k in range(6):
+                    M[j, k] += z[j] * z[k]
+        lam, Z = np.linalg.eigh(M)
+        ps = np.empty((12, 3))
+        pd = np.empty((12, 3))
+        for kk in range(6):
+            f = np.sqrt(max(lam[kk], 0.0) * 6.0 / n)
+            for j in range(3):
+                ps[2 * kk, j] = f * Z[j, kk]
+                ps[2 * kk + 1, j] = -f * Z[j, kk]
+                pd[2 * kk, j] = f * Z[3 + j, kk]
+                pd[2 * kk + 1, j] = -f * Z[3 + j, kk]
+        w12 = 12.0 / n
+        Vs_p = np.empty((1, 3, 3))
+        Vd_p = np.empty((1, 3, 3))
+        Vs_p[0] = Vs[0] * (w12 * inv_a * inv_a)
+        Vd_p[0] = Vd[0] * (w12 * inv_b * inv_b)
+        zero = np.zeros(3)
+        Rf, tau, sigma, acc, it, st = lm_fit(ps, pd, Vs_p, Vd_p, zero, 1.0, zero, 1.0, R1, tau0,
+                                              sigma1, nfree, max_iter, gtol, 1)
+    else:
+        Rf, tau, sigma, acc, it, st = lm_fit(src, dst, Vs, Vd, c, inv_a, cp, inv_b, R1, tau0,
+                                              sigma1, nfree, max_iter, gtol, nchunks)
+    info[I_ITER] = it
+    info[I_STATUS] = st
+    info[I_NBAD] = acc[_NBAD]
+    if st == SINGULAR_WEIGHT and it == 0:
+        info[I_CODE] = SINGULAR_START
+        return info, R, t, 1.0, np.inf, cov, grad
+    # --- back to the user's frame ------------------------------------------------------------
+    # re-orthonormalise R (products of rotations drift by rounding): one Newton–Schulz step of
+    # the polar decomposition, R <- R (3I - RᵀR)/2, squares the (tiny) deviation
+    R = 0.5 * Rf @ (3.0 * np.eye(3) - Rf.T @ Rf)
+    s = 1.0 if nfree == 6 else sigma * b / a
+    Rc = R @ c
+    for j in range(3):
+        t[j] = b * tau[j] - s * Rc[j] + cp[j]
+    Jm = np.zeros((7, 7))
+    _frame_jacobian(R, s, c, a, b, nfree, Jm)
+    H = acc[_H:_H + 49].reshape(7, 7)
+    Hinv = np.zeros((7, 7))
+    if _inverse_jacobi(H, nfree, Hinv):
+        for i in range(nfree):
+            for j in range(nfree):
+                acc2 = 0.0
+                for k in range(nfree):
+                    for l in range(nfree):
+                        acc2 += Jm[i, k] * Hinv[k, l] * Jm[j, l]
+                cov[i, j] = acc2
+        for i in range(nfree):
+            for j in range(i):
+                v = 0.5 * (cov[i, j] + cov[j, i])
+                cov[i, j] = v
+                cov[j, i] = v
+    else:
+        info[I_SINGULAR_H] = 1.0
+    # gradient in the user's frame: Jmᵀ g_user = g_normalised, solved block by block
+    # (Jm = [[I, 0, 0], [A, bI, c], [0, 0, b/a]])
+    g = acc[_G:_G + 7]
+    for i in range(3):
+        grad[3 + i] = g[3 + i] / b
+    if nfree == 7:
+        acc3 = 0.0
+        for i in range(3):
+            acc3 += Jm[3 + i, 6] * grad[3 + i]
+        grad[6] = (g[6] - acc3) * a / b
+    for i in range(3):
+        acc3 = 0.0
+        for k in range(3):
+            acc3 += Jm[3 + k, i] * grad[3 + k]
+        grad[i] = g[i] - acc3
+    return info, R, t, s, acc[_J], cov, grad
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def fit_ml_batch(src, dst, Vs, Vd, nfree, max_iter, gtol):
+    """fit_ml for B problems, one per thread: src, dst (B, N, 3); Vs, Vd (Bv, Nv, 3, 3)."""
+    B = src.shape[0]
+    info = np.zeros((B, NINFO))
+    R = np.empty((B, 3, 3))
+    t = np.empty((B, 3))
+    s = np.empty(B)
+    cost = np.empty(B)
+    cov = np.empty((B, 7, 7))
+    grad = np.empty((B, 7))
+    for b in prange(B):
+        vs = Vs[b] if Vs.shape[0] > 1 else Vs[0]
+        vd = Vd[b] if Vd.shape[0] > 1 else Vd[0]
+        ib, Rb, tb, sb, cb, covb, gb = fit_ml(src[b], dst[b], vs, vd, nfree, max_iter, gtol, 1)
+        info[b] = ib
+        R[b] = Rb
+        t[b] = tb
+        s[b] = sb
+        cost[b] = cb
+        cov[b] = covb
+        grad[b] = gb
+    return info, R, t, s, cost, cov, grad

@@ -13,9 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _kernels as K
-from ._validate import DEFECT_MESSAGES, _COLLINEAR_TOL, _as_float_array, covariance_defects
-from .fit import (_STATUS_MESSAGES, METHODS, fit_similarity, frame_jacobians, inverse_hessians,
-                  orthonormalise)
+from ._validate import _as_float_array
+from .fit import METHODS, fit_similarity, pipeline_problem, pipeline_status
 from .results import PARAMETER_NAMES, SimilarityFit, _frozen
 
 __all__ = ["fit_similarity_batch", "SimilarityFitBatch", "BAD_INPUT", "DEGENERATE"]
@@ -91,9 +90,10 @@ class SimilarityFitBatch:
 
 
 def _batch_covariances(c, name, B, N):
-    """(Bv, Nv, 3, 3) with Bv in {1, B}, Nv in {1, N}, and a per-problem defect message (or None)."""
+    """(Bv, Nv, 3, 3) C-contiguous float64 with Bv in {1, B} and Nv in {1, N} (shared covariances
+    are not copied); their defects are found per problem by the compiled pipeline."""
     if c is None:
-        return np.eye(3).reshape(1, 1, 3, 3).copy(), [None] * B
+        return np.eye(3).reshape(1, 1, 3, 3)
     a = _as_float_array(c, name)
     if a.shape == (3, 3):
         a = a.reshape(1, 1, 3, 3)
@@ -102,15 +102,7 @@ def _batch_covariances(c, name, B, N):
     elif not (a.ndim == 4 and a.shape[2:] == (3, 3) and a.shape[0] in (1, B) and a.shape[1] in (1, N)):
         raise ValueError(f"{name} must have shape (3, 3), ({N}, 3, 3), ({B}, {N}, 3, 3) or "
                          f"({B}, 1, 3, 3), got {a.shape}")
-    a = np.ascontiguousarray(a)
-    codes = covariance_defects(a.reshape(-1, 3, 3)).reshape(a.shape[:2])
-    per_problem = [None] * B
-    for bv in np.flatnonzero(codes.any(axis=1)):
-        k = int(np.argmax(codes[bv] > 0))
-        msg = f"{name}[{k}] {DEFECT_MESSAGES[int(codes[bv, k])]}"
-        for b in (range(B) if a.shape[0] == 1 else [bv]):
-            per_problem[b] = msg
-    return a, per_problem
+    return np.ascontiguousarray(a)
 
 
 def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_scale=False,
@@ -122,12 +114,15 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
     src, dst : (B, N, 3) array_like, N >= 3.
     src_cov, dst_cov : None (identity), (3, 3) for all, (N, 3, 3) shared by the problems,
         (B, 1, 3, 3) one per problem, or (B, N, 3, 3).
-    method, fix_scale, max_iter, gtol : as in :func:`sim3fit.fit_similarity`. "ml" is fitted in
-        parallel in one compiled call; the other methods loop over fit_similarity.
+    method, fix_scale, max_iter, gtol : as in :func:`sim3fit.fit_similarity`. "ml" runs every
+        problem's compiled pipeline in parallel in one call; the other methods loop over
+        fit_similarity.
 
     Returns
     -------
     SimilarityFitBatch
+        A problem's bad input (NaN, a covariance that is not PSD), degenerate geometry or
+        numerical failure is reported on that problem only.
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
@@ -142,97 +137,52 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
     B, N = src.shape[:2]
     if N < 3:
         raise ValueError(f"src has {N} points per problem; at least 3 are needed")
-    Vs, bad_s = _batch_covariances(src_cov, "src_cov", B, N)
-    Vd, bad_d = _batch_covariances(dst_cov, "dst_cov", B, N)
+    Vs = _batch_covariances(src_cov, "src_cov", B, N)
+    Vd = _batch_covariances(dst_cov, "dst_cov", B, N)
     npar = 6 if fix_scale else 7
     dof = 3 * N - npar
-    status = np.full(B, -1, dtype=np.int64)
-    messages = [None] * B
-
-    finite_src = np.isfinite(src).all(axis=(1, 2))
-    finite_dst = np.isfinite(dst).all(axis=(1, 2))
-    for b in range(B):
-        why = ("src contains NaN or Inf" if not finite_src[b] else
-               "dst contains NaN or Inf" if not finite_dst[b] else bad_s[b] or bad_d[b])
-        if why:
-            status[b], messages[b] = BAD_INPUT, why
-
     if method != "ml":
-        return _loop(src, dst, Vs, Vd, status, messages, method, fix_scale, max_iter, gtol, dof, npar)
+        return _loop(src, dst, Vs, Vd, method, fix_scale, max_iter, gtol, dof, npar)
 
-    ok = status < 0
-    srcz = np.where(ok[:, None, None], src, 0.0)
-    dstz = np.where(ok[:, None, None], dst, 0.0)
-    c = srcz.mean(axis=1)
-    cp = dstz.mean(axis=1)
-    u = srcz - c[:, None]
-    up = dstz - cp[:, None]
-    # Degenerate geometry per problem, from the principal spreads (cf. _validate.check_geometry)
-    for name, d, centre in (("src", u, c), ("dst", up, cp)):
-        sv = np.linalg.svd(d, compute_uv=False) / np.sqrt(N)
-        rms = np.sqrt((sv**2).sum(axis=1))
-        coincident = (rms == 0) | (rms <= 1e-12 * np.abs(centre).max(axis=1))
-        collinear = sv[:, 1] <= _COLLINEAR_TOL * sv[:, 0]
-        for b in np.flatnonzero(ok & (coincident | collinear)):
-            status[b] = DEGENERATE
-            messages[b] = (f"{name}: all points coincide" if coincident[b] else
-                           f"{name}: the points lie on a line; the rotation about it is undetermined")
-        ok = status < 0
-    a = np.where(ok, np.sqrt((u**2).sum(axis=(1, 2)) / N), 1.0)
-    bb = np.where(ok, np.sqrt((up**2).sum(axis=(1, 2)) / N), 1.0)
-    # Method 1 start (§6): SVD rotation with det +1; in the normalised frame τ = 0, σ = 1 (or a/b rigid)
-    U, _, Vt = np.linalg.svd(np.einsum("bni,bnj->bij", up, u))
-    d = np.sign(np.linalg.det(U) * np.linalg.det(Vt))
-    U[:, :, 2] *= np.where(d == 0, 1.0, d)[:, None]
-    R1 = np.ascontiguousarray(U @ Vt)
-    sigma1 = a / bb if fix_scale else np.ones(B)
-    R, tau, sigma, acc, iters, kstatus = K.lm_fit_batch(
-        src, dst, Vs, Vd, np.ascontiguousarray(c), 1.0 / a, np.ascontiguousarray(cp), 1.0 / bb,
-        R1, np.zeros((B, 3)), sigma1, ok, npar, int(max_iter), float(gtol))
-    status = np.where(ok, kstatus, status)
-    singular_start = ok & (kstatus == K.SINGULAR_WEIGHT) & (iters == 0)
-
-    R = orthonormalise(R)
-    s = np.where(fix_scale, 1.0, sigma * bb / a)
-    t = bb[:, None] * tau - s[:, None] * np.einsum("bij,bj->bi", R, c) + cp
-    H = acc[:, K._H:K._H + 49].reshape(B, 7, 7)[:, :npar, :npar]
-    Hinv, singular_h = inverse_hessians(np.where(ok[:, None, None], H, np.eye(npar)))
-    Jm = frame_jacobians(R, s, c, a, bb, npar)
-    Hinv[singular_h] = 0.0  # placeholders: inf·0 would be NaN in the product
-    cov_ap = Jm @ Hinv @ np.swapaxes(Jm, 1, 2)
-    cov_ap[singular_h] = np.inf
-    cost = np.where(ok, acc[:, K._J], np.inf)
-    converged = ok & (status == K.CONVERGED) & ~singular_h
-    for b in range(B):
-        if messages[b] is None:
-            if singular_start[b]:
-                messages[b] = ("s²·R·V0[r]·Rᵀ + V0[r'] is singular at the initial estimate for "
-                               f"{int(acc[b, K._NBAD])} point(s)")
-            elif singular_h[b] and status[b] == K.CONVERGED:
-                status[b] = K.SINGULAR_HESSIAN
-                messages[b] = _STATUS_MESSAGES[K.SINGULAR_HESSIAN]
-            else:
-                messages[b] = _STATUS_MESSAGES[int(status[b])].format(max_iter=max_iter,
-                                                                      nbad=int(acc[b, K._NBAD]))
-    R[~ok] = np.eye(3)
-    t[~ok] = 0.0
-    s = np.where(ok, s, 1.0)
-    cov_ap[~ok] = np.inf
-    eps2 = 2.0 * np.where(ok, cost, 0.0) / dof
+    info, R, t, s, cost, cov_ap, _ = K.fit_ml_batch(src, dst, Vs, Vd, npar, int(max_iter), float(gtol))
+    status = info[:, K.I_STATUS].astype(np.int64)
+    plain = (info[:, K.I_CODE] == K.OK) & (status == K.CONVERGED) & (info[:, K.I_SINGULAR_H] == 0)
+    converged = plain.copy()
+    messages = ["converged"] * B
+    for b in np.flatnonzero(~plain):  # messages only where something happened
+        vs = Vs[b if Vs.shape[0] > 1 else 0]
+        vd = Vd[b if Vd.shape[0] > 1 else 0]
+        problem = pipeline_problem(info[b], vs, vd)
+        code = int(info[b, K.I_CODE])
+        if problem is not None:
+            status[b] = (K.SINGULAR_WEIGHT if code == K.SINGULAR_START else
+                         DEGENERATE if code in _GEOMETRY_CODES else BAD_INPUT)
+            messages[b] = problem
+            continue
+        converged[b], messages[b] = pipeline_status(info[b], max_iter)
+        if info[b, K.I_SINGULAR_H] and status[b] == K.CONVERGED:
+            status[b] = K.SINGULAR_HESSIAN
+    cov_ap = np.ascontiguousarray(cov_ap[:, :npar, :npar])
     finite = np.isfinite(cov_ap)
+    eps2 = 2.0 * np.where(np.isfinite(cost), cost, 0.0) / dof
     cov = np.full_like(cov_ap, np.inf)
-    cov[finite] = (np.broadcast_to(eps2[:, None, None], cov_ap.shape) * np.where(finite, cov_ap, 0.0))[finite]
+    cov[finite] = (np.broadcast_to(eps2[:, None, None], cov_ap.shape))[finite] * cov_ap[finite]
     return SimilarityFitBatch(R=R, t=t, s=s, cost=cost, dof=dof, covariance=cov,
-                              covariance_apriori=cov_ap, iterations=iters, converged=converged,
-                              status=status, message=tuple(messages), method=method, n_points=N,
-                              fix_scale=fix_scale)
+                              covariance_apriori=cov_ap, iterations=info[:, K.I_ITER].astype(np.int64),
+                              converged=converged, status=status, message=tuple(messages),
+                              method=method, n_points=N, fix_scale=fix_scale)
 
 
-def _loop(src, dst, Vs, Vd, status, messages, method, fix_scale, max_iter, gtol, dof, npar):
+_GEOMETRY_CODES = (K.SRC_COINCIDENT, K.SRC_COLLINEAR, K.DST_COINCIDENT, K.DST_COLLINEAR)
+
+
+def _loop(src, dst, Vs, Vd, method, fix_scale, max_iter, gtol, dof, npar):
     """The methods without a batched kernel: one fit_similarity per problem, failures recorded."""
     import warnings
 
     B, N = src.shape[:2]
+    status = np.full(B, -1, dtype=np.int64)
+    messages = [None] * B
     R = np.tile(np.eye(3), (B, 1, 1))
     t = np.zeros((B, 3))
     s = np.ones(B)
@@ -242,8 +192,6 @@ def _loop(src, dst, Vs, Vd, status, messages, method, fix_scale, max_iter, gtol,
     iters = np.zeros(B, dtype=np.int64)
     converged = np.zeros(B, dtype=bool)
     for b in range(B):
-        if status[b] >= 0:
-            continue
         vs = Vs[b if Vs.shape[0] > 1 else 0]
         vd = Vd[b if Vd.shape[0] > 1 else 0]
         try:

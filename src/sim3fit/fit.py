@@ -17,8 +17,9 @@ import warnings as _warnings
 from ._closed_form import (isotropic_covariance, isotropic_fit, ml_rotation_covariance,
                            reflection_fits_better, skew, svd_rotation)
 from ._fns import fns_rotation
-from ._validate import (NEAR_COLLINEAR_RATIO, GeometryWarning, as_covariances, as_points,
-                        check_geometry, whitened_collinearity)
+from ._validate import (DEFECT_MESSAGES, NEAR_COLLINEAR_RATIO, GeometryError, GeometryWarning,
+                        _as_float_array, as_covariances, as_points, check_geometry,
+                        whitened_collinearity)
 from .results import RotationFit, SimilarityFit
 from .transform import Similarity
 
@@ -86,25 +87,29 @@ class _Problem:
                 "one of them a positive variance there")
 
 
+_REFLECTION_WARNING = (
+    "dst looks like a mirror image of src: a reflection fits far better than any rotation "
+    "(handedness mismatch, e.g. left- vs right-handed frames); the result is the best proper rotation")
+
+
+def _collinear_warning(ratio):
+    return (f"src: the points are nearly collinear (whitened spread across/along the line = "
+            f"{ratio:.2e} < {NEAR_COLLINEAR_RATIO:g}); the rotation about that line is poorly "
+            "determined — see std_errors")
+
+
 def _geometry_warnings(P, R, s, centred=True):
     """Warnings (strings) about a configuration that determines the transformation only poorly."""
     out = []
     u = P.src - P.c
     up = P.dst - P.cp
     if reflection_fits_better(u, up):
-        out.append(
-            "dst looks like a mirror image of src: a reflection fits far better than any rotation "
-            "(handedness mismatch, e.g. left- vs right-handed frames); the result is the best proper rotation"
-        )
+        out.append(_REFLECTION_WARNING)
     if centred:
         mean_cov = P.Vs.mean(axis=0) + R.T @ P.Vd.mean(axis=0) @ R / s**2
         ratio = whitened_collinearity(P.src, mean_cov)
         if ratio < NEAR_COLLINEAR_RATIO:
-            out.append(
-                f"src: the points are nearly collinear (whitened spread across/along the line = "
-                f"{ratio:.2e} < {NEAR_COLLINEAR_RATIO:g}); the rotation about that line is poorly "
-                "determined — see std_errors"
-            )
+            out.append(_collinear_warning(ratio))
     for w in out:
         _warnings.warn(w, GeometryWarning, stacklevel=3)
     return tuple(out)
@@ -207,6 +212,15 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
         semi-definite, s²RVRᵀ + V' singular, coincident or collinear points.
     """
     _check_options(method, max_iter)
+    if method == "ml" and init is None:
+        return _fit_ml_compiled(src, dst, src_cov, dst_cov, fix_scale, max_iter, gtol)
+    return _fit_stepwise(src, dst, src_cov, dst_cov, method, fix_scale, init, max_iter, gtol)
+
+
+def _fit_stepwise(src, dst, src_cov, dst_cov, method, fix_scale, init, max_iter, gtol):
+    """Every method step by step in numpy around the compiled LM: the reference for the
+    compiled Method-3 pipeline (sim3fit._kernels), and the path of Methods 1 and 2 and of "ml"
+    with an initial value."""
     P = _Problem(src, dst, src_cov, dst_cov)
     npar = 6 if fix_scale else 7
     dof = 3 * P.n - npar
@@ -265,6 +279,110 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
                          covariance_apriori=cov_ap, iterations=int(iters), converged=converged,
                          message=message, method=method, n_points=P.n, fix_scale=fix_scale,
                          gradient=gradient, warnings=geometry_warnings)
+
+
+def _light_points(x, name):
+    """as_points without the finiteness pass (the compiled pipeline checks that)."""
+    a = x if isinstance(x, np.ndarray) and x.dtype == np.float64 else _as_float_array(x, name)
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3), got {a.shape}")
+    if a.shape[0] < 3:
+        raise ValueError(f"{name} has {a.shape[0]} points; at least 3 are needed")
+    return np.ascontiguousarray(a)
+
+
+def _light_covariances(c, name, n):
+    """as_covariances without the defect checks (the compiled pipeline does them)."""
+    if c is None:
+        return np.eye(3).reshape(1, 3, 3)
+    a = c if isinstance(c, np.ndarray) and c.dtype == np.float64 else _as_float_array(c, name)
+    if a.shape == (3, 3):
+        a = a.reshape(1, 3, 3)
+    if a.ndim != 3 or a.shape[1:] != (3, 3) or a.shape[0] not in (1, n):
+        raise ValueError(f"{name} must have shape ({n}, 3, 3) or (3, 3), got {a.shape}")
+    return np.ascontiguousarray(a)
+
+
+def pipeline_problem(info, Vs, Vd, names=("src", "dst")):
+    """The message of a problem code of sim3fit._kernels (None when there is none)."""
+    code = int(info[K.I_CODE])
+    i = int(info[K.I_INDEX])
+    if code == K.OK:
+        return None
+    if code in (K.SRC_NONFINITE, K.DST_NONFINITE):
+        return f"{names[code - 1]} contains NaN or Inf (first at point {i})"
+    if code in (K.SRC_COV_DEFECT, K.DST_COV_DEFECT):
+        name, V = ("src_cov", Vs) if code == K.SRC_COV_DEFECT else ("dst_cov", Vd)
+        kind = int(info[K.I_DEFECT])
+        if kind == K.NOT_PSD and np.all(np.isfinite(V[i])):
+            ev = np.linalg.eigvalsh(0.5 * (V[i] + V[i].T))
+            return f"{name}[{i}] is not positive semi-definite (eigenvalues {np.array2string(ev, precision=4)})"
+        if kind == K.NONFINITE:
+            return f"{name} contains NaN or Inf (first at point {i})"
+        return f"{name}[{i}] {DEFECT_MESSAGES[kind]}"
+    if code in (K.SRC_COINCIDENT, K.DST_COINCIDENT):
+        return f"{names[0] if code == K.SRC_COINCIDENT else names[1]}: all points coincide; the transformation is undetermined"
+    if code in (K.SRC_COLLINEAR, K.DST_COLLINEAR):
+        return (f"{names[0] if code == K.SRC_COLLINEAR else names[1]}: the points lie on a line "
+                f"(spread across it / along it = {info[K.I_RATIO]:.2e}); the rotation about that "
+                "line is undetermined")
+    if code == K.SINGULAR_START:
+        return (f"src_cov/dst_cov: s²·R·V0[r]·Rᵀ + V0[r'] is singular for {int(info[K.I_NBAD])} "
+                "point(s) at the initial estimate (both covariances vanish in a common direction); "
+                "give at least one of them a positive variance there")
+    return f"unknown problem code {code}"
+
+
+def pipeline_warnings(info):
+    """GeometryWarning texts from the flags of sim3fit._kernels."""
+    out = []
+    if info[K.I_REFLECT]:
+        out.append(_REFLECTION_WARNING)
+    ratio = info[K.I_COLLIN]
+    if ratio < NEAR_COLLINEAR_RATIO:
+        out.append(_collinear_warning(ratio))
+    return tuple(out)
+
+
+def pipeline_status(info, max_iter):
+    """(converged, message) from the LM status of sim3fit._kernels."""
+    status = int(info[K.I_STATUS])
+    if info[K.I_SINGULAR_H] and status == K.CONVERGED:
+        return False, _STATUS_MESSAGES[K.SINGULAR_HESSIAN]
+    message = _STATUS_MESSAGES[status].format(max_iter=max_iter, nbad=int(info[K.I_NBAD]))
+    return status == K.CONVERGED, message
+
+
+def _fit_ml_compiled(src, dst, src_cov, dst_cov, fix_scale, max_iter, gtol):
+    src = _light_points(src, "src")
+    dst = _light_points(dst, "dst")
+    if src.shape != dst.shape:
+        raise ValueError(f"src and dst must have the same shape, got {src.shape} and {dst.shape}")
+    n = src.shape[0]
+    Vs = _light_covariances(src_cov, "src_cov", n)
+    Vd = _light_covariances(dst_cov, "dst_cov", n)
+    npar = 6 if fix_scale else 7
+    nchunks = numba.get_num_threads() if n >= _PARALLEL_MIN_POINTS else 1
+    info, R, t, s, J, cov, grad = K.fit_ml(src, dst, Vs, Vd, npar, int(max_iter), float(gtol), nchunks)
+    problem = pipeline_problem(info, Vs, Vd)
+    if problem is not None:
+        code = int(info[K.I_CODE])
+        if code in (K.SRC_COINCIDENT, K.DST_COINCIDENT, K.SRC_COLLINEAR, K.DST_COLLINEAR):
+            raise GeometryError(problem)
+        err = ValueError(problem)
+        err.index = int(info[K.I_INDEX])
+        raise err
+    geometry_warnings = pipeline_warnings(info)
+    for w in geometry_warnings:
+        _warnings.warn(w, GeometryWarning, stacklevel=3)
+    converged, message = pipeline_status(info, max_iter)
+    cov_ap = cov[:npar, :npar]
+    dof = 3 * n - npar
+    return SimilarityFit(R=R, t=t, s=float(s), cost=float(J), dof=dof,
+                         covariance=cov_ap if not np.isfinite(cov_ap).all() else 2.0 * J / dof * cov_ap,
+                         covariance_apriori=cov_ap, iterations=int(info[K.I_ITER]),
+                         converged=converged, message=message, method="ml", n_points=n,
+                         fix_scale=fix_scale, gradient=grad[:npar], warnings=geometry_warnings)
 
 
 def _per_point(V, n):
