@@ -589,18 +589,31 @@ def _table(n_per_category=125, seed=20110601):
     for name, kw in cats:
         kw = dict(kw)
         nrange = kw.pop("n", (3, 201))
-        its = {"isotropic": [], "identity": []}
-        fails = {"isotropic": 0, "identity": 0}
-        relaxed = {"isotropic": 0, "identity": 0}
+        its = {"isotropic": [], "identity": [], "LM": []}
+        fails = {"isotropic": 0, "identity": 0, "LM": 0}
+        relaxed = {"isotropic": 0, "identity": 0, "LM": 0}
+        worst = 0.0  # largest FNS–LM rotation difference where both converged (radians)
         for _ in range(n_per_category):
             n = int(rng.integers(*nrange))
             u, up, V, Vp, _R = _random_problem(rng, n, **kw)
+            R_fns = None
             for start, q0 in (("isotropic", None), ("identity", (1.0, 0.0, 0.0, 0.0))):
                 R, it, ok, msg = fns_rotation(u, up, V, Vp, q0=q0)
                 its[start].append(it)
                 fails[start] += not ok
                 relaxed[start] += "step factor reduced" in msg
-        rows.append((name, its, fails, relaxed))
+                if start == "isotropic" and ok:
+                    R_fns = R
+            # the same problem by the rotation-only LM of Method 3 (sim3fit.fit_rotation)
+            from .fit import fit_rotation
+            from .transform import rotation_angle
+
+            lm = fit_rotation(u, up, V, Vp, solver="lm")
+            its["LM"].append(lm.iterations)
+            fails["LM"] += not lm.converged
+            if lm.converged and R_fns is not None:
+                worst = max(worst, rotation_angle(R_fns @ lm.R.T))
+        rows.append((name, its, fails, relaxed, worst))
     return rows
 
 
@@ -609,17 +622,19 @@ def _main():  # pragma: no cover - exercised by hand / docs
 
     t0 = time.perf_counter()
     rows = _table()
-    print("| category | start | runs | not converged | relaxed (μ < 1) | iterations: min | median | mean | max |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| category | solver (start) | runs | not converged | relaxed (μ < 1) | iterations: min | median | mean | max | max FNS–LM difference [rad] |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     total = 0
-    for name, its, fails, relaxed in rows:
-        for start in ("isotropic", "identity"):
+    for name, its, fails, relaxed, worst in rows:
+        for start in ("isotropic", "identity", "LM"):
             a = np.asarray(its[start])
             total += a.size
-            print(f"| {name} | {start} | {a.size} | {fails[start]} | {relaxed[start]} | {a.min()} | "
-                  f"{np.median(a):g} | {a.mean():.2f} | {a.max()} |")
-    print(f"\n{total} FNS runs on {total // 2} problems in {time.perf_counter() - t0:.1f} s "
-          "(seed 20110601, max_iter 100, tol 1e-12)")
+            label = "LM (SVD start)" if start == "LM" else f"FNS ({start})"
+            diff = f"{worst:.1e}" if start == "LM" else ""
+            print(f"| {name} | {label} | {a.size} | {fails[start]} | {relaxed[start] if start != 'LM' else ''} | "
+                  f"{a.min()} | {np.median(a):g} | {a.mean():.2f} | {a.max()} | {diff} |")
+    print(f"\n{total} runs on {total // 3} problems in {time.perf_counter() - t0:.1f} s "
+          "(seed 20110601, max_iter 100, FNS tol 1e-12, LM to machine precision)")
 
 
 if __name__ == "__main__":  # pragma: no cover
