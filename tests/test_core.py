@@ -322,16 +322,24 @@ def test_method_2_is_fns_on_centred_rms_scaled_data():
     assert ml.cost <= f.cost <= iso.cost
 
 
-@pytest.mark.parametrize("angle", [0.3, np.pi - 1e-6])
-def test_fit_rotation_solvers_agree(angle):
-    p = random_problem(29, n=20, noise=0.05, condition=300.0, angle=angle, scale=1.0)
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("angle,noise", [(None, 0.05), (0.3, 0.05), (np.pi - 1e-6, 0.05), (1e-6, 0.02),
+                                         (None, 1e-5)])
+def test_fit_rotation_solvers_agree(angle, noise, seed):
+    """FNS and LM minimise the same J. Nearly exact data use noise 1e-5: with smaller residuals
+    the rounding of J itself (relative ~eps·|u|/|e|) exceeds the 1e-10 compared here."""
+    p = random_problem(29 + seed, n=8 + 10 * seed, noise=noise, condition=300.0, angle=angle, scale=1.0)
     dst = p.dst - p.truth.t
     a = sim3fit.fit_rotation(p.src, dst, p.src_cov, p.dst_cov, solver="fns")
     b = sim3fit.fit_rotation(p.src, dst, p.src_cov, p.dst_cov, solver="lm")
     assert a.converged and b.converged
     assert rotation_angle(a.R @ b.R.T) <= 1e-9
     assert a.cost == pytest.approx(b.cost, rel=1e-10)
-    np.testing.assert_allclose(a.covariance, b.covariance, rtol=1e-6)
+    np.testing.assert_allclose(a.covariance_apriori, b.covariance_apriori, rtol=1e-6)
+    # an independent optimiser from the FNS result finds nothing lower
+    J_at = lambda w: twins.cost(p.src, dst, p.src_cov, p.dst_cov, Rotation.from_rotvec(w).as_matrix() @ a.R, np.zeros(3), 1.0)
+    res = minimize(J_at, np.zeros(3), method="BFGS", options={"gtol": 1e-14})
+    assert res.fun >= a.cost * (1 - 1e-10)
 
 
 def test_isotropic_equal_covariances_make_method_2_method_1():
