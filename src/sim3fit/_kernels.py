@@ -44,8 +44,10 @@ _JROUND = 64 * np.finfo(np.float64).eps
 # When rounding stops LM before the requested gtol, the gradient must still satisfy this.
 _GTOL_LIMIT = 1e-8
 _POLISH_STEPS = 6
+# Correct the Gauss–Newton model by secant updates (_secant_update).
+_SECANT = True
 # Iterations of Gauss–Newton LM before the exact Hessian takes over.
-_EXACT_AFTER = 20
+_EXACT_AFTER = 12
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -325,6 +327,57 @@ def _fd_hessian(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, nfree
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def _secant_update(S, acc, trial, delta, n):
+    """Structured secant update of the correction S to the Gauss–Newton model (after Dennis, Gay &
+    Welsch's NL2SOL): make (H_GN(new) + S) δ = y hold for the accepted step δ, y the change of the
+    exact gradient, by a symmetric rank-2 change of S, sized down first when S overshoots.
+
+    Gauss–Newton misses the curvature from W's dependence on R and s, which is of the order of the
+    residuals; it converges linearly at a rate of that order. The correction learns the missing
+    part from the gradients the LM computes anyway, making the convergence superlinear."""
+    y = np.empty(n)
+    z = np.empty(n)
+    Sd = np.empty(n)
+    ys = 0.0
+    yy = 0.0
+    dd = 0.0
+    for i in range(n):
+        y[i] = trial[_G + i] - acc[_G + i]
+        hd = 0.0
+        for j in range(n):
+            hd += trial[_H + 7 * i + j] * delta[j]
+        z[i] = y[i] - hd  # what S δ should be
+        ys += y[i] * delta[i]
+        yy += y[i] * y[i]
+        dd += delta[i] * delta[i]
+    if not (ys > 1e-12 * np.sqrt(yy * dd)):
+        return
+    dz = 0.0
+    dSd = 0.0
+    for i in range(n):
+        acc_i = 0.0
+        for j in range(n):
+            acc_i += S[i, j] * delta[j]
+        Sd[i] = acc_i
+        dz += delta[i] * z[i]
+        dSd += delta[i] * acc_i
+    if dSd != 0.0:
+        size = min(1.0, abs(dz / dSd))
+        for i in range(n):
+            Sd[i] *= size
+            for j in range(n):
+                S[i, j] *= size
+    vd = 0.0
+    v = np.empty(n)
+    for i in range(n):
+        v[i] = z[i] - Sd[i]
+        vd += v[i] * delta[i]
+    for i in range(n):
+        for j in range(n):
+            S[i, j] += (v[i] * y[j] + y[i] * v[j]) / ys - vd * y[i] * y[j] / (ys * ys)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
            max_iter, gtol, nchunks):
     """Levenberg–Marquardt of §5 on (ω, τ, σ)[:nfree], started at (R0, τ0, σ0).
@@ -365,6 +418,7 @@ def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
     status = MAX_ITER
     it = 0
     exact = False
+    S = np.zeros((7, 7))  # secant correction of the Gauss–Newton model (see _secant_update)
     while True:
         J = acc[_J]
         floor = _FLOOR_FACTOR * acc[_JSCALE]
@@ -375,8 +429,13 @@ def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
             _fd_hessian(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, nfree, nchunks,
                         partial, Hs)
         else:
-            Hs[:, :] = acc[_H:_H + 49].reshape(7, 7)
+            Hs[:, :] = acc[_H:_H + 49].reshape(7, 7) + S
         dec = _decrement(Hs, g, nfree, work)
+        if dec < 0.0 and not exact and _SECANT:
+            # the corrected model is not positive definite here: drop the correction
+            S[:, :] = 0.0
+            Hs[:, :] = acc[_H:_H + 49].reshape(7, 7)
+            dec = _decrement(Hs, g, nfree, work)
         if dec < 0.0 and exact:
             # Far from the minimum the exact Hessian may be indefinite: measure with Gauss–Newton.
             dec = _decrement(acc[_H:_H + 49].reshape(7, 7), g, nfree, work)
@@ -417,6 +476,8 @@ def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
                 break
             C *= 10.0
         if accepted:
+            if _SECANT and not exact:
+                _secant_update(S, acc, trial, delta, nfree)
             R[:, :] = Rt
             tau[:] = taut
             sigma = sigt
@@ -432,8 +493,12 @@ def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
             _fd_hessian(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, nfree, nchunks,
                         partial, Hs)
         else:
-            Hs[:, :] = acc[_H:_H + 49].reshape(7, 7)
+            Hs[:, :] = acc[_H:_H + 49].reshape(7, 7) + S
         dec = _decrement(Hs, g, nfree, work)
+        if dec < 0.0 and not exact:
+            S[:, :] = 0.0
+            Hs[:, :] = acc[_H:_H + 49].reshape(7, 7)
+            dec = _decrement(Hs, g, nfree, work)
         for _ in range(_POLISH_STEPS):
             if dec < 0.0 or dec <= gtol * acc[_J] + floor or it >= max_iter:
                 break
@@ -452,7 +517,7 @@ def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
                 _fd_hessian(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, Rt, taut, sigt, nfree,
                             nchunks, partial, Hd)
             else:
-                Hd[:, :] = trial[_H:_H + 49].reshape(7, 7)
+                Hd[:, :] = trial[_H:_H + 49].reshape(7, 7) + S
             dec_t = _decrement(Hd, trial[_G:_G + 7], nfree, work)
             if not (0.0 <= dec_t < 0.5 * dec):
                 break
