@@ -19,7 +19,7 @@ IDENTITY_FRAME = (np.zeros(3), 1.0, np.zeros(3), 1.0)
 def kernel_row(p, R, t, s, frame=IDENTITY_FRAME):
     c, ia, cp, ib = frame
     return K.evaluate_at(p.src, p.dst, np.ascontiguousarray(p.src_cov), np.ascontiguousarray(p.dst_cov),
-                         c, ia, cp, ib, np.ascontiguousarray(R), np.asarray(t, float), float(s), 1)
+                         c, ia, cp, ib, np.ascontiguousarray(R), np.asarray(t, float), float(s))
 
 
 @pytest.fixture(scope="module", params=[0, 1, 2])
@@ -42,9 +42,9 @@ def test_shared_covariance_equals_per_point(problem):
     p = problem
     C = p.dst_cov[0]
     args = (p.src, p.dst, np.zeros((1, 3, 3)), C.reshape(1, 3, 3)) + IDENTITY_FRAME
-    shared = K.evaluate_at(*args, p.truth.R.copy(), p.truth.t.copy(), p.truth.s, 1)
+    shared = K.evaluate_at(*args, p.truth.R.copy(), p.truth.t.copy(), p.truth.s)
     args = (p.src, p.dst, np.zeros((15, 3, 3)), np.repeat(C[None], 15, axis=0)) + IDENTITY_FRAME
-    per_point = K.evaluate_at(*args, p.truth.R.copy(), p.truth.t.copy(), p.truth.s, 1)
+    per_point = K.evaluate_at(*args, p.truth.R.copy(), p.truth.t.copy(), p.truth.s)
     np.testing.assert_allclose(shared, per_point, rtol=1e-14, atol=0)
 
 

@@ -200,26 +200,14 @@ def accumulate_range(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, 
             out[_H + 7 * c + r] = H[r, c]
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
-def _accumulate_chunks(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, nchunks, partial, out):
-    n = src.shape[0]
-    for c in prange(nchunks):
-        accumulate_range(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma,
-                         c * n // nchunks, (c + 1) * n // nchunks, partial[c])
-    for k in range(out.shape[0]):
-        acc = 0.0
-        for c in range(nchunks):
-            acc += partial[c, k]
-        out[k] = acc
-
-
 @njit(cache=True, nogil=True, error_model="numpy")
-def evaluate(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, nchunks, partial, out):
-    """J, gradient and H at (R, τ, σ); over `nchunks` threads when nchunks > 1."""
-    if nchunks <= 1:
-        accumulate_range(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, 0, src.shape[0], out)
-    else:
-        _accumulate_chunks(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, nchunks, partial, out)
+def evaluate(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, out):
+    """J, gradient and H at (R, τ, σ), over all points.
+
+    Serial on purpose: a cached function that calls a parallel=True one crashes when loaded from
+    numba's cache (numba issue #8578, seen here in CI), so parallelism lives only in top-level
+    kernels over independent problems (lm_fit_batch, fit_ml_batch)."""
+    accumulate_range(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, 0, src.shape[0], out)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -297,8 +285,7 @@ def _move(R, tau, sigma, delta, Rt, taut):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _fd_hessian(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, nfree, nchunks,
-                partial, Hs):
+def _fd_hessian(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, nfree, Hs):
     """The exact Hessian, by central differences of the exact gradient through the update (32).
 
     Used once the Gauss–Newton model converges slowly: it neglects the curvature that comes from
@@ -313,10 +300,10 @@ def _fd_hessian(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, nfree
         delta[:] = 0.0
         delta[i] = h
         sp = _move(R, tau, sigma, delta, Rt, taut)
-        evaluate(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, Rt, taut, sp, nchunks, partial, gp)
+        evaluate(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, Rt, taut, sp, gp)
         delta[i] = -h
         sm = _move(R, tau, sigma, delta, Rt, taut)
-        evaluate(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, Rt, taut, sm, nchunks, partial, gm)
+        evaluate(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, Rt, taut, sm, gm)
         for j in range(nfree):
             Hs[j, i] = (gp[_G + j] - gm[_G + j]) / (2.0 * h)
     for i in range(nfree):
@@ -379,7 +366,7 @@ def _secant_update(S, acc, trial, delta, n):
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
-           max_iter, gtol, nchunks):
+           max_iter, gtol):
     """Levenberg–Marquardt of §5 on (ω, τ, σ)[:nfree], started at (R0, τ0, σ0).
 
     Steps (31)–(33): solve (H + C·D[H]) δ = -∇J with C starting at 1e-4, divided by 10 after an
@@ -394,7 +381,6 @@ def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
 
     Returns (R, τ, σ, acc, iterations, status), acc the accumulator row at the returned state.
     """
-    partial = np.zeros((max(nchunks, 1), NACC))
     acc = np.empty(NACC)
     trial = np.empty(NACC)
     R = R0.copy()
@@ -408,7 +394,7 @@ def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
     Hd = np.empty((7, 7))
     rhs = np.empty(7)
 
-    evaluate(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, nchunks, partial, acc)
+    evaluate(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, acc)
     if acc[_NBAD] > 0:
         return R, tau, sigma, acc, 0, SINGULAR_WEIGHT
     if not np.isfinite(acc[_J]):
@@ -426,8 +412,7 @@ def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
         if it >= _EXACT_AFTER:
             exact = True
         if exact:
-            _fd_hessian(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, nfree, nchunks,
-                        partial, Hs)
+            _fd_hessian(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, nfree, Hs)
         else:
             Hs[:, :] = acc[_H:_H + 49].reshape(7, 7) + S
         dec = _decrement(Hs, g, nfree, work)
@@ -468,7 +453,7 @@ def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
             if not (sigt > 0.0):
                 C *= 10.0
                 continue
-            evaluate(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, Rt, taut, sigt, nchunks, partial, trial)
+            evaluate(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, Rt, taut, sigt, trial)
             Jt = trial[_J]
             # Step (6): accept J̃ < J, or J̃ ≈ J to within the rounding of J itself.
             if trial[_NBAD] == 0 and np.isfinite(Jt) and Jt <= J + _JROUND * J + floor:
@@ -490,8 +475,7 @@ def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
         # polish with undamped Newton steps while they keep shrinking the decrement.
         g = acc[_G:_G + 7]
         if exact:
-            _fd_hessian(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, nfree, nchunks,
-                        partial, Hs)
+            _fd_hessian(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, nfree, Hs)
         else:
             Hs[:, :] = acc[_H:_H + 49].reshape(7, 7) + S
         dec = _decrement(Hs, g, nfree, work)
@@ -510,12 +494,11 @@ def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
             sigt = _move(R, tau, sigma, delta, Rt, taut)
             if not (sigt > 0.0):
                 break
-            evaluate(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, Rt, taut, sigt, nchunks, partial, trial)
+            evaluate(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, Rt, taut, sigt, trial)
             if trial[_NBAD] > 0 or not (trial[_J] <= J + 2.0 * (_JROUND * J + floor)):
                 break
             if exact:
-                _fd_hessian(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, Rt, taut, sigt, nfree,
-                            nchunks, partial, Hd)
+                _fd_hessian(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, Rt, taut, sigt, nfree, Hd)
             else:
                 Hd[:, :] = trial[_H:_H + 49].reshape(7, 7) + S
             dec_t = _decrement(Hd, trial[_G:_G + 7], nfree, work)
@@ -539,11 +522,10 @@ def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def evaluate_at(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, nchunks):
+def evaluate_at(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma):
     """The accumulator row (J, gradient, H, ...) at one state: for costs of other methods and KCR."""
-    partial = np.zeros((max(nchunks, 1), NACC))
     out = np.empty(NACC)
-    evaluate(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, nchunks, partial, out)
+    evaluate(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, out)
     return out
 
 
@@ -551,41 +533,6 @@ def unpack(acc):
     """(J, jscale, nbad, gradient (7,), H (7, 7)) from an accumulator row."""
     return (float(acc[_J]), float(acc[_JSCALE]), int(acc[_NBAD]),
             np.array(acc[_G:_G + 7]), np.array(acc[_H:_H + 49]).reshape(7, 7))
-
-
-@njit(cache=True, parallel=True, error_model="numpy")
-def lm_fit_batch(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, active, nfree,
-                 max_iter, gtol):
-    """lm_fit for B independent problems in parallel (one thread per problem, serial inside).
-
-    src, dst: (B, N, 3); Vs, Vd: (Bv, Nv, 3, 3) with Bv in {1, B} and Nv in {1, N} (shared
-    covariances are not copied); per-problem frames csrc, cdst (B, 3), inv_a, inv_b (B,); start
-    values R0 (B, 3, 3), tau0 (B, 3), sigma0 (B,); problems with active[b] False are skipped."""
-    B = src.shape[0]
-    R = np.empty((B, 3, 3))
-    tau = np.empty((B, 3))
-    sigma = np.empty(B)
-    acc = np.zeros((B, NACC))
-    iters = np.zeros(B, dtype=np.int64)
-    status = np.full(B, -1, dtype=np.int64)
-    for b in prange(B):
-        if not active[b]:
-            R[b] = R0[b]
-            tau[b] = tau0[b]
-            sigma[b] = sigma0[b]
-            continue
-        vs = Vs[b] if Vs.shape[0] > 1 else Vs[0]
-        vd = Vd[b] if Vd.shape[0] > 1 else Vd[0]
-        Rb, taub, sb, accb, itb, stb = lm_fit(src[b], dst[b], vs, vd, csrc[b], inv_a[b], cdst[b],
-                                             inv_b[b], R0[b], tau0[b], sigma0[b], nfree, max_iter,
-                                             gtol, 1)
-        R[b] = Rb
-        tau[b] = taub
-        sigma[b] = sb
-        acc[b] = accb
-        iters[b] = itb
-        status[b] = stb
-    return R, tau, sigma, acc, iters, status
 
 
 # ==================================================================================================
@@ -851,7 +798,7 @@ def _geometry_code(a, c, axes_s, b, cp, axes_d, info):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def fit_ml(src, dst, Vs, Vd, nfree, max_iter, gtol, nchunks):
+def fit_ml(src, dst, Vs, Vd, nfree, max_iter, gtol):
     """Method 3 for one problem. Returns (info, R, t, s, cost, cov_apriori, gradient_user).
 
     info[I_CODE] is a problem code (see the top of the module) with info[I_INDEX] the offending
@@ -957,10 +904,10 @@ def fit_ml(src, dst, Vs, Vd, nfree, max_iter, gtol, nchunks):
         Vd_p[0] = Vd[0] * (w12 * inv_b * inv_b)
         zero = np.zeros(3)
         Rf, tau, sigma, acc, it, st = lm_fit(ps, pd, Vs_p, Vd_p, zero, 1.0, zero, 1.0, R1, tau0,
-                                              sigma1, nfree, max_iter, gtol, 1)
+                                              sigma1, nfree, max_iter, gtol)
     else:
         Rf, tau, sigma, acc, it, st = lm_fit(src, dst, Vs, Vd, c, inv_a, cp, inv_b, R1, tau0,
-                                              sigma1, nfree, max_iter, gtol, nchunks)
+                                              sigma1, nfree, max_iter, gtol)
     info[I_ITER] = it
     info[I_STATUS] = st
     info[I_NBAD] = acc[_NBAD]
@@ -1026,7 +973,7 @@ def fit_ml_batch(src, dst, Vs, Vd, nfree, max_iter, gtol):
     for b in prange(B):
         vs = Vs[b] if Vs.shape[0] > 1 else Vs[0]
         vd = Vd[b] if Vd.shape[0] > 1 else Vd[0]
-        ib, Rb, tb, sb, cb, covb, gb = fit_ml(src[b], dst[b], vs, vd, nfree, max_iter, gtol, 1)
+        ib, Rb, tb, sb, cb, covb, gb = fit_ml(src[b], dst[b], vs, vd, nfree, max_iter, gtol)
         info[b] = ib
         R[b] = Rb
         t[b] = tb

@@ -8,7 +8,6 @@ radians, the user's units, and 1.
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 
 from . import _kernels as K
@@ -27,8 +26,6 @@ __all__ = ["fit_similarity", "fit_rotation", "kcr_bound", "METHODS"]
 
 METHODS = ("ml", "isotropic", "ml-rotation")
 
-# Above this many points the accumulation is split over numba's threads.
-_PARALLEL_MIN_POINTS = 20000
 _DEFAULT_GTOL = 0.0  # iterate to machine precision (the polish phase of lm_fit ends it)
 
 _STATUS_MESSAGES = {
@@ -59,7 +56,6 @@ class _Problem:
         if not centred:
             # rotation only: one common scale keeps σ = 1
             self.a = self.b = float(np.sqrt(0.5 * (self.a**2 + self.b**2)))
-        self.nchunks = numba.get_num_threads() if self.n >= _PARALLEL_MIN_POINTS else 1
 
     def args(self):
         return (self.src, self.dst, self.Vs, self.Vd, self.c, 1.0 / self.a, self.cp, 1.0 / self.b)
@@ -78,8 +74,9 @@ class _Problem:
                                np.array([self.b]), npar)[0]
 
     def evaluate(self, R, tau, sigma):
-        return K.unpack(K.evaluate_at(*self.args(), np.ascontiguousarray(R), np.asarray(tau, float),
-                                      float(sigma), self.nchunks))
+        # fresh writable copies: read-only arrays would compile (and cache) separate overloads
+        return K.unpack(K.evaluate_at(*self.args(), np.array(R, dtype=float), np.array(tau, dtype=float),
+                                      float(sigma)))
 
     def singular_point(self, nbad):
         return (f"src_cov/dst_cov: s²·R·V0[r]·Rᵀ + V0[r'] is singular for {nbad} point(s) at the "
@@ -253,8 +250,8 @@ def _fit_stepwise(src, dst, src_cov, dst_cov, method, fix_scale, init, max_iter,
     else:
         R0, tau0, sigma0 = R1, tau1, sigma1
     R, tau, sigma, acc, iters, status = K.lm_fit(
-        *P.args(), np.ascontiguousarray(R0), np.ascontiguousarray(tau0, dtype=float),
-        float(sigma0), npar, int(max_iter), float(gtol), P.nchunks)
+        *P.args(), np.array(R0, dtype=float), np.ascontiguousarray(tau0, dtype=float),
+        float(sigma0), npar, int(max_iter), float(gtol))
     J, _, nbad, g, H = K.unpack(acc)
     if status == K.SINGULAR_WEIGHT and iters == 0:
         raise ValueError(P.singular_point(nbad))
@@ -362,8 +359,7 @@ def _fit_ml_compiled(src, dst, src_cov, dst_cov, fix_scale, max_iter, gtol):
     Vs = _light_covariances(src_cov, "src_cov", n)
     Vd = _light_covariances(dst_cov, "dst_cov", n)
     npar = 6 if fix_scale else 7
-    nchunks = numba.get_num_threads() if n >= _PARALLEL_MIN_POINTS else 1
-    info, R, t, s, J, cov, grad = K.fit_ml(src, dst, Vs, Vd, npar, int(max_iter), float(gtol), nchunks)
+    info, R, t, s, J, cov, grad = K.fit_ml(src, dst, Vs, Vd, npar, int(max_iter), float(gtol))
     problem = pipeline_problem(info, Vs, Vd)
     if problem is not None:
         code = int(info[K.I_CODE])
@@ -435,7 +431,7 @@ def fit_rotation(src, dst, src_cov=None, dst_cov=None, *, solver="lm", max_iter=
             raise ValueError(P.singular_point(nbad))
     else:
         R, tau, sigma, acc, iters, status = K.lm_fit(
-            *P.args(), np.ascontiguousarray(R0), np.zeros(3), 1.0, 3, int(max_iter), float(gtol), P.nchunks)
+            *P.args(), np.array(R0, dtype=float), np.zeros(3), 1.0, 3, int(max_iter), float(gtol))
         J, _, nbad, g, H = K.unpack(acc)
         if status == K.SINGULAR_WEIGHT and iters == 0:
             raise ValueError(P.singular_point(nbad))
