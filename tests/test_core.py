@@ -389,3 +389,14 @@ def test_eigh3_against_lapack():
             np.testing.assert_allclose(w, np.linalg.eigvalsh(S), rtol=0, atol=1e-14)
             np.testing.assert_allclose(E @ np.diag(w) @ E.T, S, atol=1e-14)
             np.testing.assert_allclose(E.T @ E, np.eye(3), atol=1e-14)
+
+
+def test_status_codes_are_distinct_and_all_have_messages():
+    from sim3fit.fit import _STATUS_MESSAGES
+
+    codes = [K.CONVERGED, K.MAX_ITER, K.STALLED, K.SINGULAR_WEIGHT, K.NONFINITE, K.SINGULAR_HESSIAN]
+    assert len(set(codes)) == len(codes)
+    assert set(_STATUS_MESSAGES) == set(codes)
+    p = random_problem(2, n=12, noise=0.05, condition=100.0)
+    f = sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov, max_iter=1)
+    assert not f.converged and f.message.startswith("maximum number of iterations (1)")

@@ -160,6 +160,8 @@ def accumulate_range(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, 
         yy = w01 * ex + w11 * ey + w12 * ez
         yz = w02 * ex + w12 * ey + w22 * ez
         J += 0.5 * (ex * yx + ey * yy + ez * yz)
+        # J's size if the residuals were as large as the (centred) data: the scale of J's rounding.
+        # The rounding of the centring itself is the same at every evaluation, so it is not noise.
         jscale += (vx * vx + vy * vy + vz * vz + s2 * (qx * qx + qy * qy + qz * qz)) * (w00 + w11 + w22) / 6.0
 
         pyx = p00 * yx + p01 * yy + p02 * yz
@@ -262,6 +264,14 @@ def cholesky_solve(A, b, n, x):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def _jtol(J, jscale):
+    """Changes of J below this are rounding: relative rounding of the sum, the cross term of the
+    residuals' own rounding (e is computed to ~eps of the centred data: 2·|e|·δe), and the floor."""
+    eps = 2.220446049250313e-16
+    return _JROUND * J + 8.0 * eps * np.sqrt(max(J, 0.0) * jscale) + _FLOOR_FACTOR * jscale
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def _decrement(Hs, g, n, work):
     """Newton decrement gᵀHs⁻¹g (twice the decrease a Newton step predicts); -1 if Hs is not PD."""
     if not cholesky_solve(Hs, g, n, work):
@@ -289,8 +299,11 @@ def _fd_hessian(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, nfree
     """The exact Hessian, by central differences of the exact gradient through the update (32).
 
     Used once the Gauss–Newton model converges slowly: it neglects the curvature that comes from
-    W depending on R and s, which matters when the residuals are large (a misfitting model)."""
-    h = 1e-5
+    W depending on R and s, which matters when the residuals are large (a misfitting model).
+    The step is small because W can vary quickly: with covariances of condition κ a rotation by h
+    changes W by ~h·sqrt(κ), so h = 1e-7 keeps the truncation error small up to κ ~ 1e8 while the
+    rounding error, ~eps/h relative, stays near 1e-9."""
+    h = 1e-7
     delta = np.zeros(7)
     Rt = np.empty((3, 3))
     taut = np.empty(3)
@@ -456,7 +469,7 @@ def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
             evaluate(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, Rt, taut, sigt, trial)
             Jt = trial[_J]
             # Step (6): accept J̃ < J, or J̃ ≈ J to within the rounding of J itself.
-            if trial[_NBAD] == 0 and np.isfinite(Jt) and Jt <= J + _JROUND * J + floor:
+            if trial[_NBAD] == 0 and np.isfinite(Jt) and Jt <= J + _jtol(J, acc[_JSCALE]):
                 accepted = True
                 break
             C *= 10.0
@@ -468,7 +481,7 @@ def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
             sigma = sigt
             acc[:] = trial
             C = max(C / 10.0, 1e-12)
-            if J - acc[_J] > _JROUND * J + floor:
+            if J - acc[_J] > _jtol(J, acc[_JSCALE]):
                 continue
         # J cannot be lowered measurably any more (step (7)'s J̃ ≈ J). Differences of J resolve
         # the optimum only to ~sqrt(eps) of its uncertainty; the gradient resolves it further, so
@@ -495,7 +508,7 @@ def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
             if not (sigt > 0.0):
                 break
             evaluate(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, Rt, taut, sigt, trial)
-            if trial[_NBAD] > 0 or not (trial[_J] <= J + 2.0 * (_JROUND * J + floor)):
+            if trial[_NBAD] > 0 or not (trial[_J] <= J + 2.0 * _jtol(J, acc[_JSCALE])):
                 break
             if exact:
                 _fd_hessian(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, Rt, taut, sigt, nfree, Hd)
@@ -512,7 +525,10 @@ def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
             Hs[:, :] = Hd
             g = acc[_G:_G + 7]
             dec = dec_t
-        # At the precision limit, converged when the gradient is negligible by a looser standard.
+        # At the precision limit, converged when the gradient is negligible by a looser standard
+        # (measured with Gauss–Newton where the exact Hessian is not positive definite).
+        if dec < 0.0:
+            dec = _decrement(acc[_H:_H + 49].reshape(7, 7), acc[_G:_G + 7], nfree, work)
         if dec >= 0.0 and dec <= _GTOL_LIMIT * acc[_J] + floor:
             status = CONVERGED
         else:
@@ -564,7 +580,7 @@ DST_COINCIDENT = 7
 DST_COLLINEAR = 8
 SINGULAR_START = 9
 # covariance defect kinds (as sim3fit._validate)
-NONFINITE, ASYMMETRIC, NOT_PSD = 1, 2, 3
+DEFECT_NONFINITE, DEFECT_ASYMMETRIC, DEFECT_NOT_PSD = 1, 2, 3
 
 _SYM_TOL = 1e-9
 _PSD_TOL = 1e-10
@@ -584,12 +600,12 @@ def _defect(C):
         for j in range(3):
             v = C[i, j]
             if not np.isfinite(v):
-                return NONFINITE
+                return DEFECT_NONFINITE
             scale = max(scale, abs(v))
     scale = max(scale, 1e-308)
     if (abs(C[0, 1] - C[1, 0]) > _SYM_TOL * scale or abs(C[0, 2] - C[2, 0]) > _SYM_TOL * scale
             or abs(C[1, 2] - C[2, 1]) > _SYM_TOL * scale):
-        return ASYMMETRIC
+        return DEFECT_ASYMMETRIC
     d0, d1, d2 = C[0, 0], C[1, 1], C[2, 2]
     o01, o02, o12 = C[0, 1], C[0, 2], C[1, 2]
     t1 = -_PSD_TOL * scale
@@ -598,7 +614,7 @@ def _defect(C):
     det = d0 * (d1 * d2 - o12 * o12) - o01 * (o01 * d2 - o12 * o02) + o02 * (o01 * o12 - d1 * o02)
     if (d0 < t1 or d1 < t1 or d2 < t1 or d0 * d1 - o01 * o01 < t2 or d0 * d2 - o02 * o02 < t2
             or d1 * d2 - o12 * o12 < t2 or det < t3):
-        return NOT_PSD
+        return DEFECT_NOT_PSD
     return 0
 
 

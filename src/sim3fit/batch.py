@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _kernels as K
-from ._validate import _as_float_array
-from .fit import METHODS, fit_similarity, pipeline_problem, pipeline_status
+from ._validate import NEAR_COLLINEAR_RATIO, _as_float_array
+from .fit import METHODS, fit_similarity, pipeline_problem, pipeline_status, pipeline_warnings
 from .results import PARAMETER_NAMES, SimilarityFit, _frozen
 
 __all__ = ["fit_similarity_batch", "SimilarityFitBatch", "BAD_INPUT", "DEGENERATE"]
@@ -33,7 +33,9 @@ class SimilarityFitBatch:
     0 converged, 1 iteration limit, 2 stalled, 3 singular weight, 4 non-finite, 5 singular Hessian,
     10 bad input, 11 degenerate geometry — and message (B strings). Problems that could not be
     fitted have converged False and NaN-free placeholders: identity R, zero t, s = 1, cost inf,
-    covariances inf. ``batch[i]`` gives problem i as a SimilarityFit."""
+    covariances inf. warnings (B tuples of strings) are the GeometryWarning texts of each problem
+    (collected, not issued, so that a batch does not flood the warning machinery).
+    ``batch[i]`` gives problem i as a SimilarityFit."""
 
     R: np.ndarray
     t: np.ndarray
@@ -49,6 +51,7 @@ class SimilarityFitBatch:
     method: str
     n_points: int
     fix_scale: bool = False
+    warnings: tuple = ()
 
     def __post_init__(self):
         for name in ("R", "t", "s", "cost", "covariance", "covariance_apriori"):
@@ -86,7 +89,8 @@ class SimilarityFitBatch:
                              covariance_apriori=self.covariance_apriori[i],
                              iterations=int(self.iterations[i]), converged=bool(self.converged[i]),
                              message=self.message[i], method=self.method, n_points=self.n_points,
-                             fix_scale=self.fix_scale)
+                             fix_scale=self.fix_scale,
+                             warnings=self.warnings[i] if self.warnings else ())
 
 
 def _batch_covariances(c, name, B, N):
@@ -167,10 +171,14 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
     eps2 = 2.0 * np.where(np.isfinite(cost), cost, 0.0) / dof
     cov = np.full_like(cov_ap, np.inf)
     cov[finite] = (np.broadcast_to(eps2[:, None, None], cov_ap.shape))[finite] * cov_ap[finite]
+    flagged = (info[:, K.I_REFLECT] != 0) | (info[:, K.I_COLLIN] < NEAR_COLLINEAR_RATIO)
+    warns = [()] * B
+    for b in np.flatnonzero(flagged & (info[:, K.I_CODE] == K.OK)):
+        warns[b] = pipeline_warnings(info[b])
     return SimilarityFitBatch(R=R, t=t, s=s, cost=cost, dof=dof, covariance=cov,
                               covariance_apriori=cov_ap, iterations=info[:, K.I_ITER].astype(np.int64),
                               converged=converged, status=status, message=tuple(messages),
-                              method=method, n_points=N, fix_scale=fix_scale)
+                              method=method, n_points=N, fix_scale=fix_scale, warnings=tuple(warns))
 
 
 _GEOMETRY_CODES = (K.SRC_COINCIDENT, K.SRC_COLLINEAR, K.DST_COINCIDENT, K.DST_COLLINEAR)
@@ -191,6 +199,7 @@ def _loop(src, dst, Vs, Vd, method, fix_scale, max_iter, gtol, dof, npar):
     cov_ap = np.full((B, npar, npar), np.inf)
     iters = np.zeros(B, dtype=np.int64)
     converged = np.zeros(B, dtype=bool)
+    warns = [()] * B
     for b in range(B):
         vs = Vs[b if Vs.shape[0] > 1 else 0]
         vd = Vd[b if Vd.shape[0] > 1 else 0]
@@ -207,7 +216,8 @@ def _loop(src, dst, Vs, Vd, method, fix_scale, max_iter, gtol, dof, npar):
         cov[b], cov_ap[b], iters[b], converged[b] = f.covariance, f.covariance_apriori, f.iterations, f.converged
         status[b] = K.CONVERGED if f.converged else K.MAX_ITER
         messages[b] = f.message
+        warns[b] = f.warnings
     return SimilarityFitBatch(R=R, t=t, s=s, cost=cost, dof=dof, covariance=cov,
                               covariance_apriori=cov_ap, iterations=iters, converged=converged,
                               status=status, message=tuple(messages), method=method, n_points=N,
-                              fix_scale=fix_scale)
+                              fix_scale=fix_scale, warnings=tuple(warns))

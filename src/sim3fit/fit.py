@@ -311,10 +311,10 @@ def pipeline_problem(info, Vs, Vd, names=("src", "dst")):
     if code in (K.SRC_COV_DEFECT, K.DST_COV_DEFECT):
         name, V = ("src_cov", Vs) if code == K.SRC_COV_DEFECT else ("dst_cov", Vd)
         kind = int(info[K.I_DEFECT])
-        if kind == K.NOT_PSD and np.all(np.isfinite(V[i])):
+        if kind == K.DEFECT_NOT_PSD and np.all(np.isfinite(V[i])):
             ev = np.linalg.eigvalsh(0.5 * (V[i] + V[i].T))
             return f"{name}[{i}] is not positive semi-definite (eigenvalues {np.array2string(ev, precision=4)})"
-        if kind == K.NONFINITE:
+        if kind == K.DEFECT_NONFINITE:
             return f"{name} contains NaN or Inf (first at point {i})"
         return f"{name}[{i}] {DEFECT_MESSAGES[kind]}"
     if code in (K.SRC_COINCIDENT, K.DST_COINCIDENT):
@@ -409,10 +409,13 @@ def fit_rotation(src, dst, src_cov=None, dst_cov=None, *, solver="lm", max_iter=
     """Maximum-likelihood rotation dst ≈ R·src (no translation, no scale) with covariances.
 
     Minimises J(R) = ½ Σ (r'_α - R r_α)ᵀ (R V0[r_α] Rᵀ + V0[r'_α])⁻¹ (r'_α - R r_α).
-    solver "fns": FNS on the quaternion (the authors' previous work; derivation in
-    docs/method2.md), which needs no initial value; solver "lm": the rotation-only case of
-    Method 3's Levenberg–Marquardt, started from the SVD rotation of the uncentred points.
-    Both minimise the same J and agree to rounding. Returns a RotationFit; its covariance is
+    solver "lm" (default): the rotation-only case of Method 3's Levenberg–Marquardt, started
+    from the SVD rotation of the uncentred points; it decreases J at every step and converges
+    on every problem tested. solver "fns": FNS on the quaternion (the authors' previous work;
+    derivation in docs/method2.md), which needs no initial value. Where both converge they agree
+    to rounding; FNS can fail to converge when the noise is large compared with the point spread
+    and the covariances are very anisotropic (condition ≳ 1e4): it then returns converged=False
+    and its lowest-J iterate, which may be above the LM's minimum. Returns a RotationFit; its covariance is
     over ω (radians), H⁻¹ of the Gauss–Newton Hessian at the estimate (scaled by ε̂² = 2J/dof).
     """
     if solver not in ("lm", "fns"):

@@ -78,6 +78,10 @@ class Similarity:
     def __setattr__(self, name, value):
         raise AttributeError("Similarity is immutable")
 
+    def __reduce__(self):
+        # pickle and copy rebuild through the validating constructor (__setattr__ is blocked)
+        return (Similarity, (np.array(self._R), np.array(self._t), self._s))
+
     # --- accessors -------------------------------------------------------
     @property
     def R(self) -> np.ndarray:
