@@ -96,8 +96,9 @@ def _propagate(u, up, Vs, Vd, R, s, c, fix_scale, rotation_jacobians, chunk=6553
             Jd[:, 6] = ds_dst
             Js[:, 3:6] -= Rc[None, :, None] * ds_src[:, None, :]
             Jd[:, 3:6] -= Rc[None, :, None] * ds_dst[:, None, :]
-        cov += np.einsum("nik,nkl,njl->ij", Js, np.broadcast_to(Vs_c, (m, 3, 3)), Js, optimize=True)
-        cov += np.einsum("nik,nkl,njl->ij", Jd, np.broadcast_to(Vd_c, (m, 3, 3)), Jd, optimize=True)
+        # Σ_α J_α V_α J_αᵀ as one contraction over (α, k) (faster than einsum's path search)
+        cov += np.tensordot(Js @ Vs_c, Js, axes=([0, 2], [0, 2]))
+        cov += np.tensordot(Jd @ Vd_c, Jd, axes=([0, 2], [0, 2]))
     return 0.5 * (cov + cov.T)
 
 
