@@ -372,13 +372,14 @@ def _fit_ml_compiled(src, dst, src_cov, dst_cov, fix_scale, max_iter, gtol):
     for w in geometry_warnings:
         _warnings.warn(w, GeometryWarning, stacklevel=3)
     converged, message = pipeline_status(info, max_iter)
-    cov_ap = cov[:npar, :npar]
+    cov_ap = np.ascontiguousarray(cov[:npar, :npar])
     dof = 3 * n - npar
-    return SimilarityFit(R=R, t=t, s=float(s), cost=float(J), dof=dof,
-                         covariance=cov_ap if not np.isfinite(cov_ap).all() else 2.0 * J / dof * cov_ap,
-                         covariance_apriori=cov_ap, iterations=int(info[K.I_ITER]),
-                         converged=converged, message=message, method="ml", n_points=n,
-                         fix_scale=fix_scale, gradient=grad[:npar], warnings=geometry_warnings)
+    return SimilarityFit._trusted(
+        R=R, t=t, s=float(s), cost=float(J), dof=dof,
+        covariance=cov_ap.copy() if not np.isfinite(cov_ap).all() else (2.0 * J / dof) * cov_ap,
+        covariance_apriori=cov_ap, iterations=int(info[K.I_ITER]), converged=converged,
+        message=message, method="ml", n_points=n, fix_scale=fix_scale,
+        gradient=np.ascontiguousarray(grad[:npar]), warnings=geometry_warnings)
 
 
 def _per_point(V, n):

@@ -74,6 +74,17 @@ class SimilarityFit:
             if v is not None:
                 object.__setattr__(self, name, _frozen(v))
 
+    @classmethod
+    def _trusted(cls, **fields):
+        """Build from arrays the caller owns and will not touch again (the compiled pipeline's
+        fresh outputs): marks them read-only instead of copying them."""
+        obj = cls.__new__(cls)
+        for name, value in fields.items():
+            if isinstance(value, np.ndarray):
+                value.setflags(write=False)
+            object.__setattr__(obj, name, value)
+        return obj
+
     @property
     def transform(self) -> Similarity:
         return Similarity(self.R, self.t, self.s)
