@@ -168,10 +168,9 @@ def test_json_output_is_complete_and_errors_stay_on_stderr(capsys, monkeypatch):
     assert code == BAD and out == "" and len(err.splitlines()) == 1
 
 
-@pytest.mark.xfail(strict=True, reason="_kernels.py rebinds NONFINITE (LM status 4) to the covariance defect "
-                   "code 1 (= MAX_ITER), so fit._STATUS_MESSAGES maps status 1 to 'J is not finite at the "
-                   "initial estimate': every iteration-limit failure is reported with that wrong message")
 def test_iteration_limit_is_reported_as_such(capsys, monkeypatch):
+    # Used to say "J is not finite at the initial estimate": _kernels.py rebound NONFINITE (LM
+    # status 4) to the covariance defect code 1 (= MAX_ITER).
     monkeypatch.chdir(CORPUS)
     code, out, err = run_main(["fit", GOOD_SRC, GOOD_DST, "--max-iter", "1"], capsys)
     assert code == FAILED and len(err.splitlines()) == 1
