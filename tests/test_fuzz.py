@@ -424,8 +424,8 @@ def test_batch_overflow_is_reported():
 
 
 @pytest.mark.xfail(strict=True, reason="a problem whose J is not finite at the start (denormal covariances, "
-                   "1e-320) is fitted in the batch with status 1 and cost NaN, against the batch's "
-                   "'NaN-free placeholders' (the status collides with MAX_ITER, see test_corpus)")
+                   "1e-320) is reported by the batch with status 4 but cost NaN, against the batch's "
+                   "'NaN-free placeholders' (cost inf)")
 def test_batch_never_returns_nan_cost():
     from sim3fit.problems import random_problem
 
