@@ -7,7 +7,7 @@ The contract checked (docs/contract.md):
   * fit_similarity / fit_similarity_batch raise only ValueError (numpy's LinAlgError is one), or
     return finite R, t, s; a non-finite cost only with converged False and a message saying so;
     covariances finite or inf (singular), never NaN.
-Known violations are pinned by strict xfail tests at the end; the fuzz strategies stay clear of
+Violations found by the fuzzing are pinned by regression tests at the end; the fuzz strategies stay clear of
 exactly those inputs (denormal covariances, |x| ≳ 1e150), each place says so.
 """
 
@@ -338,10 +338,9 @@ def test_batch_arguments(src, dst, cov, method):
     assert all(isinstance(m, str) and m for m in r.message)
 
 
-@pytest.mark.xfail(strict=True, reason="the CLI lets numpy's RuntimeWarnings through: a covariance of 1e300 "
-                   "in a file makes _validate.covariance_defects overflow (products of entries, no "
-                   "np.errstate) and prints 8 warning lines on stderr besides the result")
-def test_cli_prints_no_numpy_warnings(tmp_path):
+def test_cli_rejects_out_of_range_covariances_in_one_line(tmp_path):
+    """(Was: numpy's RuntimeWarnings on stderr for a covariance of 1e300.) Covariances beyond
+    float64's safe range are a bad input: one line, exit 2, no warnings."""
     import subprocess
     import sys
     from pathlib import Path
@@ -352,85 +351,72 @@ def test_cli_prints_no_numpy_warnings(tmp_path):
     big.write_text("\n".join(["x,y,z," + ",".join(COV_COLUMNS)] + [r + ",1e300,0,0,1e300,0,1e300" for r in lines[1:]]) + "\n")
     proc = subprocess.run([sys.executable, "-m", "sim3fit.cli", "fit", str(corpus / "good_src.csv"), str(big)],
                           capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0
-    assert proc.stderr == "", proc.stderr
+    assert proc.returncode == 2
+    assert proc.stderr.count("\n") == 1 and "outside [1e-150, 1e+150]" in proc.stderr, proc.stderr
 
 
-@pytest.mark.xfail(strict=True, reason="_validate.covariance_defects accepts a non-PSD covariance whose entries "
-                   "are large: its principal minors overflow to inf - inf = NaN and NaN < -tol is False")
 def test_large_non_psd_covariance_is_rejected():
+    """(Was: the minors overflowed to NaN and a non-PSD matrix of 1e200 passed.) The minors are
+    now taken of the matrix scaled to unit size; beyond 1e150 the size itself is rejected."""
     from sim3fit._validate import as_covariances
 
-    C = np.array([[1e200, 2e200, 0.0], [2e200, 1e200, 0.0], [0.0, 0.0, 1e200]])  # eigenvalue -1e200
+    C = np.array([[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]])  # eigenvalue -1
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
+        warnings.simplefilter("error")
         with pytest.raises(ValueError, match=r"src_cov\[0\] is not positive semi-definite"):
-            as_covariances(C, "src_cov", 6)
+            as_covariances(C * 1e140, "src_cov", 6)
+        with pytest.raises(ValueError, match=r"src_cov\[0\] has entries outside"):
+            as_covariances(C * 1e200, "src_cov", 6)
+        for method in ("ml", "isotropic"):
+            with pytest.raises(ValueError, match=r"src_cov\[0\] is not positive semi-definite"):
+                sim3fit.fit_similarity(np.eye(3) * 5 + np.arange(9).reshape(3, 3), np.eye(3), C * 1e140,
+                                       None, method=method)
 
 
-@pytest.mark.xfail(strict=True, reason="denormal covariances (1e-320, PSD) pass the checks, W = M⁻¹ overflows "
-                   "to inf and J is NaN: method 'isotropic' then returns converged=True with cost and "
-                   "covariance NaN, 'ml-rotation' a NaN covariance")
-@pytest.mark.parametrize("method", ["isotropic", "ml-rotation"])
-def test_denormal_covariances_give_no_nan(method):
+@pytest.mark.parametrize("method", ["ml", "isotropic", "ml-rotation"])
+def test_denormal_covariances_are_rejected(method):
+    """(Was: W overflowed and 'isotropic' returned converged=True with a NaN cost.)"""
     from sim3fit.problems import random_problem
 
     p = random_problem(0, n=3, noise=0.01)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        try:
-            f = sim3fit.fit_similarity(p.src, p.dst, p.src_cov * 1e-320, np.zeros((3, 3)), method=method)
-        except ValueError:
-            return  # rejecting them would be fine too
-    assert not np.isnan(f.cost) and not np.isnan(f.covariance).any(), (f.converged, f.cost)
+    with pytest.raises(ValueError, match=r"src_cov\[0\] has entries outside \[1e-150, 1e\+150\]"):
+        sim3fit.fit_similarity(p.src, p.dst, p.src_cov * 1e-320, np.zeros((3, 3)), method=method)
 
 
-@pytest.mark.xfail(strict=True, reason="coordinates of magnitude ~1e150 and more overflow in Method 1's "
-                   "closed form and covariance propagation: method 'isotropic' returns converged=True with "
-                   "a NaN covariance instead of an error")
-@pytest.mark.parametrize("magnitude", [1e154])
-def test_closed_form_overflow_gives_no_nan(magnitude):
+@pytest.mark.parametrize("method", ["ml", "isotropic", "ml-rotation"])
+def test_huge_coordinates_are_rejected(method):
+    """(Was: Method 1 at 1e154 returned converged=True with a NaN covariance.)"""
     from sim3fit.problems import random_problem
 
     p = random_problem(0, n=3, noise=0.01)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        try:
-            f = sim3fit.fit_similarity(p.src * magnitude, p.dst * magnitude, None, np.zeros((3, 3)),
-                                       method="isotropic")
-        except ValueError:
-            return
-    assert not np.isnan(f.cost) and not np.isnan(f.covariance).any(), (f.converged, f.cost)
+    with pytest.raises(ValueError, match=r"src has coordinates of magnitude .* > 1e\+150"):
+        sim3fit.fit_similarity(p.src * 1e154, p.dst * 1e154, None, np.zeros((3, 3)), method=method)
 
 
-@pytest.mark.xfail(strict=True, reason="coordinates near the float64 limit (±1e308, 1.8e308) overflow in "
-                   "the batch kernel's centring/spread, Kc becomes NaN and numba's SVD raises inside the "
-                   "parallel kernel: SystemError (or, on a first call, status 0 'converged' with R "
-                   "entries ~1e223, not a rotation); fit_similarity raises numba's 'Array must not "
-                   "contain infs or NaNs.'")
-def test_batch_overflow_is_reported():
+def test_batch_overflow_is_reported_per_problem():
+    """(Was: SystemError, or status 0 with a non-rotation R, near ±1e308.)"""
     src = np.array([[1.9928662403478299, 1e308, 1.2297518927508762],
                     [8.457470697772823, -1e308, -1e308],
                     [3.250624394712925e16, -1e308, 5e-324],
                     [9.999999999999998, -6.082335972473229, 6.4889405707718424e16],
                     [5e-324, 1.7976931348623157e308, -3.2427257282858304]])
     dst = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 2, 3]])
-    for _ in range(2):  # the first and later calls fail differently
+    good = np.array([[0.0, 0, 0], [2, 0, 0], [0, 2, 0], [0, 0, 2], [2, 4, 6]])
+    for _ in range(2):
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            r = sim3fit.fit_similarity_batch(src[None], dst[None])
-        assert r.status[0] != 0 or abs(np.linalg.det(r.R[0]) - 1.0) < 1e-9, (r.status, r.R[0])
+            warnings.simplefilter("error")
+            r = sim3fit.fit_similarity_batch(np.stack([src, good]), np.stack([dst, dst]))
+        assert r.status[0] == sim3fit.batch.BAD_INPUT and "magnitude" in r.message[0]
+        assert r.converged[1] and abs(r.s[1] - 0.5) < 1e-12
         assert np.isfinite(r.R).all() and np.isfinite(r.t).all() and not np.isnan(r.cost).any()
 
 
-@pytest.mark.xfail(strict=True, reason="a problem whose J is not finite at the start (denormal covariances, "
-                   "1e-320) is reported by the batch with status 4 but cost NaN, against the batch's "
-                   "'NaN-free placeholders' (cost inf)")
 def test_batch_never_returns_nan_cost():
+    """(Was: status 4 with a NaN cost for denormal covariances.) Now a per-problem bad input."""
     from sim3fit.problems import random_problem
 
     p = random_problem(0, n=6, noise=0.01)
     r = sim3fit.fit_similarity_batch(p.src[None], p.dst[None], p.src_cov[None] * 1e-320, p.dst_cov[None] * 1e-320)
     assert not r.converged[0]
-    assert not math.isnan(r.cost[0])
-    assert r.status[0] == 4  # "non-finite", as documented
+    assert not math.isnan(r.cost[0]) and not np.isnan(r.covariance).any()
+    assert r.status[0] == sim3fit.batch.BAD_INPUT and "outside" in r.message[0]

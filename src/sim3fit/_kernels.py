@@ -580,7 +580,12 @@ DST_COINCIDENT = 7
 DST_COLLINEAR = 8
 SINGULAR_START = 9
 # covariance defect kinds (as sim3fit._validate)
-DEFECT_NONFINITE, DEFECT_ASYMMETRIC, DEFECT_NOT_PSD = 1, 2, 3
+DEFECT_NONFINITE, DEFECT_ASYMMETRIC, DEFECT_NOT_PSD, DEFECT_RANGE = 1, 2, 3, 4
+SRC_RANGE = 10
+DST_RANGE = 11
+# Magnitudes float64 can square and invert without overflow or denormals (as sim3fit._validate)
+RANGE_MIN = 1e-150
+RANGE_MAX = 1e150
 
 _SYM_TOL = 1e-9
 _PSD_TOL = 1e-10
@@ -602,18 +607,21 @@ def _defect(C):
             if not np.isfinite(v):
                 return DEFECT_NONFINITE
             scale = max(scale, abs(v))
-    scale = max(scale, 1e-308)
-    if (abs(C[0, 1] - C[1, 0]) > _SYM_TOL * scale or abs(C[0, 2] - C[2, 0]) > _SYM_TOL * scale
-            or abs(C[1, 2] - C[2, 1]) > _SYM_TOL * scale):
+    if scale != 0.0 and not (RANGE_MIN <= scale <= RANGE_MAX):
+        return DEFECT_RANGE
+    if scale == 0.0:
+        return 0
+    # tests on C / max|C| so that the minors cannot overflow
+    inv = 1.0 / scale
+    if (abs(C[0, 1] - C[1, 0]) * inv > _SYM_TOL or abs(C[0, 2] - C[2, 0]) * inv > _SYM_TOL
+            or abs(C[1, 2] - C[2, 1]) * inv > _SYM_TOL):
         return DEFECT_ASYMMETRIC
-    d0, d1, d2 = C[0, 0], C[1, 1], C[2, 2]
-    o01, o02, o12 = C[0, 1], C[0, 2], C[1, 2]
-    t1 = -_PSD_TOL * scale
-    t2 = -_PSD_TOL * scale * scale
-    t3 = -_PSD_TOL * scale * scale * scale
+    d0, d1, d2 = C[0, 0] * inv, C[1, 1] * inv, C[2, 2] * inv
+    o01, o02, o12 = C[0, 1] * inv, C[0, 2] * inv, C[1, 2] * inv
+    t = -_PSD_TOL
     det = d0 * (d1 * d2 - o12 * o12) - o01 * (o01 * d2 - o12 * o02) + o02 * (o01 * o12 - d1 * o02)
-    if (d0 < t1 or d1 < t1 or d2 < t1 or d0 * d1 - o01 * o01 < t2 or d0 * d2 - o02 * o02 < t2
-            or d1 * d2 - o12 * o12 < t2 or det < t3):
+    if (d0 < t or d1 < t or d2 < t or d0 * d1 - o01 * o01 < t or d0 * d2 - o02 * o02 < t
+            or d1 * d2 - o12 * o12 < t or det < t):
         return DEFECT_NOT_PSD
     return 0
 
@@ -779,6 +787,11 @@ def _check_inputs(src, dst, Vs, Vd, info):
             if not np.isfinite(dst[i, k]):
                 info[I_CODE] = DST_NONFINITE
                 info[I_INDEX] = i
+                return True
+            if abs(src[i, k]) > RANGE_MAX or abs(dst[i, k]) > RANGE_MAX:
+                info[I_CODE] = SRC_RANGE if abs(src[i, k]) > RANGE_MAX else DST_RANGE
+                info[I_INDEX] = i
+                info[I_RATIO] = max(abs(src[i, k]), abs(dst[i, k]))
                 return True
     for i in range(Vs.shape[0]):
         d = _defect(Vs[i])

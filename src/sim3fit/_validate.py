@@ -74,35 +74,52 @@ def as_points(x, name, min_points=3) -> np.ndarray:
     if bad.any():
         i = int(np.argwhere(bad)[0, 0])
         raise ValueError(f"{name} contains NaN or Inf (first at point {i})")
+    big = max(float(a.max()), -float(a.min()))
+    if big > RANGE_MAX:
+        raise ValueError(range_message(name, big))
     return a
 
 
-NONFINITE, ASYMMETRIC, NOT_PSD = 1, 2, 3
+NONFINITE, ASYMMETRIC, NOT_PSD, OUT_OF_RANGE = 1, 2, 3, 4
+# Magnitudes whose squares and inverses stay normal float64 numbers (coordinates up to RANGE_MAX,
+# covariance matrices either zero or with largest entry in [RANGE_MIN, RANGE_MAX]).
+RANGE_MIN = 1e-150
+RANGE_MAX = 1e150
 DEFECT_MESSAGES = {NONFINITE: "contains NaN or Inf", ASYMMETRIC: "is not symmetric",
-                   NOT_PSD: "is not positive semi-definite"}
+                   NOT_PSD: "is not positive semi-definite",
+                   OUT_OF_RANGE: (f"has entries outside [{RANGE_MIN:g}, {RANGE_MAX:g}] in size, where float64 "
+                                  "products and inverses over- or underflow; rescale the covariances "
+                                  "(only their relative size matters for the estimate)")}
+
+
+def range_message(name, magnitude):
+    return (f"{name} has coordinates of magnitude {magnitude:.3g} > {RANGE_MAX:g}, beyond what float64 "
+            "can square safely; rescale the data (the estimate is equivariant under scaling)")
 
 
 def covariance_defects(a):
-    """Per matrix of a (M, 3, 3): 0 if symmetric PSD (to a relative tolerance), else NONFINITE,
-    ASYMMETRIC or NOT_PSD."""
+    """Per matrix of a (M, 3, 3): 0 if symmetric PSD (to a relative tolerance) and of a usable
+    size, else NONFINITE, OUT_OF_RANGE, ASYMMETRIC or NOT_PSD.
+
+    The tests run on each matrix divided by its largest entry, so that its minors cannot overflow."""
     codes = np.zeros(a.shape[0], dtype=np.int8)
     finite = np.isfinite(a).all(axis=(1, 2))
     a = np.where(finite[:, None, None], a, 0.0)
+    raw_scale = np.abs(a).max(axis=(1, 2))
+    out_of_range = (raw_scale != 0) & ((raw_scale < RANGE_MIN) | (raw_scale > RANGE_MAX))
+    a = a / np.where(raw_scale > 0, raw_scale, 1.0)[:, None, None]
     d0, d1, d2 = a[:, 0, 0], a[:, 1, 1], a[:, 2, 2]
-    scale = np.maximum(np.abs(a).max(axis=(1, 2)), np.finfo(float).tiny)
     asym = np.maximum.reduce([np.abs(a[:, 0, 1] - a[:, 1, 0]), np.abs(a[:, 0, 2] - a[:, 2, 0]),
                               np.abs(a[:, 1, 2] - a[:, 2, 1])])
-    # PSD <=> every principal minor >= 0 (checked to a relative tolerance).
+    # PSD <=> every principal minor >= 0 (to a tolerance relative to the unit largest entry).
     o01, o02, o12 = a[:, 0, 1], a[:, 0, 2], a[:, 1, 2]
     det = d0 * (d1 * d2 - o12**2) - o01 * (o01 * d2 - o12 * o02) + o02 * (o01 * o12 - d1 * o02)
     neg = np.zeros(a.shape[0], dtype=bool)
-    for m in (d0, d1, d2):
-        neg |= m < -_PSD_TOL * scale
-    for m in (d0 * d1 - o01**2, d0 * d2 - o02**2, d1 * d2 - o12**2):
-        neg |= m < -_PSD_TOL * scale**2
-    neg |= det < -_PSD_TOL * scale**3
+    for m in (d0, d1, d2, d0 * d1 - o01**2, d0 * d2 - o02**2, d1 * d2 - o12**2, det):
+        neg |= m < -_PSD_TOL
     codes[neg] = NOT_PSD
-    codes[asym > _SYM_TOL * scale] = ASYMMETRIC
+    codes[asym > _SYM_TOL] = ASYMMETRIC
+    codes[out_of_range] = OUT_OF_RANGE
     codes[~finite] = NONFINITE
     return codes
 
@@ -124,6 +141,8 @@ def as_covariances(c, name, n) -> np.ndarray:
         i = int(np.argmax(codes > 0))
         if codes[i] == NONFINITE:
             raise _point_error(f"{name} contains NaN or Inf (first at point {i})", i)
+        if codes[i] == OUT_OF_RANGE:
+            raise _point_error(f"{name}[{i}] {DEFECT_MESSAGES[OUT_OF_RANGE]}", i)
         if codes[i] == ASYMMETRIC:
             asym = np.abs(a[i] - a[i].T).max()
             raise _point_error(f"{name}[{i}] is not symmetric (|C - Cᵀ| = {asym:.3g})", i)

@@ -149,6 +149,7 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
         return _loop(src, dst, Vs, Vd, method, fix_scale, max_iter, gtol, dof, npar)
 
     info, R, t, s, cost, cov_ap, _ = K.fit_ml_batch(src, dst, Vs, Vd, npar, int(max_iter), float(gtol))
+    cost = np.where(np.isfinite(cost), cost, np.inf)  # NaN-free placeholders (status says why)
     status = info[:, K.I_STATUS].astype(np.int64)
     plain = (info[:, K.I_CODE] == K.OK) & (status == K.CONVERGED) & (info[:, K.I_SINGULAR_H] == 0)
     converged = plain.copy()

@@ -17,7 +17,7 @@ from ._closed_form import (isotropic_covariance, isotropic_fit, ml_rotation_cova
                            reflection_fits_better, skew, svd_rotation)
 from ._fns import fns_rotation
 from ._validate import (DEFECT_MESSAGES, NEAR_COLLINEAR_RATIO, GeometryError, GeometryWarning,
-                        _as_float_array, as_covariances, as_points, check_geometry,
+                        _as_float_array, as_covariances, as_points, check_geometry, range_message,
                         whitened_collinearity)
 from .results import RotationFit, SimilarityFit
 from .transform import Similarity
@@ -308,6 +308,8 @@ def pipeline_problem(info, Vs, Vd, names=("src", "dst")):
         return None
     if code in (K.SRC_NONFINITE, K.DST_NONFINITE):
         return f"{names[code - 1]} contains NaN or Inf (first at point {i})"
+    if code in (K.SRC_RANGE, K.DST_RANGE):
+        return range_message(names[0] if code == K.SRC_RANGE else names[1], info[K.I_RATIO])
     if code in (K.SRC_COV_DEFECT, K.DST_COV_DEFECT):
         name, V = ("src_cov", Vs) if code == K.SRC_COV_DEFECT else ("dst_cov", Vd)
         kind = int(info[K.I_DEFECT])
@@ -374,6 +376,9 @@ def _fit_ml_compiled(src, dst, src_cov, dst_cov, fix_scale, max_iter, gtol):
     converged, message = pipeline_status(info, max_iter)
     cov_ap = np.ascontiguousarray(cov[:npar, :npar])
     dof = 3 * n - npar
+    if not np.isfinite(J):  # reported by status and message, never as a bare NaN
+        J = np.inf
+        cov_ap[:] = np.inf
     return SimilarityFit._trusted(
         R=R, t=t, s=float(s), cost=float(J), dof=dof,
         covariance=cov_ap.copy() if not np.isfinite(cov_ap).all() else (2.0 * J / dof) * cov_ap,
@@ -414,9 +419,10 @@ def fit_rotation(src, dst, src_cov=None, dst_cov=None, *, solver="lm", max_iter=
     from the SVD rotation of the uncentred points; it decreases J at every step and converges
     on every problem tested. solver "fns": FNS on the quaternion (the authors' previous work;
     derivation in docs/method2.md), which needs no initial value. Where both converge they agree
-    to rounding; FNS can fail to converge when the noise is large compared with the point spread
-    and the covariances are very anisotropic (condition ≳ 1e4): it then returns converged=False
-    and its lowest-J iterate, which may be above the LM's minimum. Returns a RotationFit; its covariance is
+    to rounding. FNS can fail to converge on few points with very anisotropic covariances —
+    about a third of the problems at condition 1e8 with 1 % noise, and at condition 1e4 with
+    noise near 30 % of the spread: it then returns converged=False and its lowest-J iterate,
+    which may be above the LM's minimum. Returns a RotationFit; its covariance is
     over ω (radians), H⁻¹ of the Gauss–Newton Hessian at the estimate (scaled by ε̂² = 2J/dof).
     """
     if solver not in ("lm", "fns"):
