@@ -231,25 +231,7 @@ def test_isotropic_method_is_the_papers_method_1():
 def test_isotropic_covariance_against_numerical_jacobian():
     p = random_problem(13, n=9, noise=0.05, condition=10.0, offset=50.0)
     f = sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov, method="isotropic")
-
-    def params(src, dst):
-        g = sim3fit.fit_similarity(src, dst, method="isotropic")
-        w = Rotation.from_matrix(g.R @ f.R.T).as_rotvec()
-        return np.concatenate([w, g.t, [g.s]])
-
-    h = 1e-6
-    cov = np.zeros((7, 7))
-    for which, V in ((0, p.src_cov), (1, p.dst_cov)):
-        for a in range(len(p.src)):
-            Ja = np.zeros((7, 3))
-            for k in range(3):
-                pts = [p.src.copy(), p.dst.copy()]
-                pts[which][a, k] += h
-                plus = params(*pts)
-                pts[which][a, k] -= 2 * h
-                minus = params(*pts)
-                Ja[:, k] = (plus - minus) / (2 * h)
-            cov += Ja @ V[a] @ Ja.T
+    cov = _estimator_jacobian_covariance(p, "isotropic", f.R, h=1e-6)
     np.testing.assert_allclose(f.covariance_apriori, cov, rtol=1e-5, atol=1e-8 * np.abs(cov).max())
 
 

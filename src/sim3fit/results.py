@@ -28,8 +28,26 @@ def _jsonable(v):
     return v
 
 
+class _FitStatistics:
+    """ε̂, standard errors and the χ² test, from cost, dof and covariance (shared by the results)."""
+
+    @property
+    def noise_level(self) -> float:
+        return float(np.sqrt(2.0 * self.cost / self.dof)) if self.dof > 0 else float("nan")
+
+    @property
+    def std_errors(self) -> np.ndarray:
+        return _frozen(np.sqrt(np.clip(np.diag(self.covariance), 0.0, None)))
+
+    @property
+    def p_value(self) -> float:
+        from scipy.stats import chi2
+
+        return float(chi2.sf(2.0 * self.cost, self.dof))
+
+
 @dataclass(frozen=True, eq=False)
-class SimilarityFit:
+class SimilarityFit(_FitStatistics):
     """The estimate of dst ≈ s·R·src + t and what is known about its uncertainty.
 
     Attributes
@@ -90,20 +108,6 @@ class SimilarityFit:
         return Similarity(self.R, self.t, self.s)
 
     @property
-    def noise_level(self) -> float:
-        return float(np.sqrt(2.0 * self.cost / self.dof)) if self.dof > 0 else float("nan")
-
-    @property
-    def std_errors(self) -> np.ndarray:
-        return _frozen(np.sqrt(np.clip(np.diag(self.covariance), 0.0, None)))
-
-    @property
-    def p_value(self) -> float:
-        from scipy.stats import chi2
-
-        return float(chi2.sf(2.0 * self.cost, self.dof))
-
-    @property
     def parameter_names(self) -> tuple[str, ...]:
         return PARAMETER_NAMES[:6] if self.fix_scale else PARAMETER_NAMES
 
@@ -133,7 +137,7 @@ class SimilarityFit:
 
 
 @dataclass(frozen=True, eq=False)
-class RotationFit:
+class RotationFit(_FitStatistics):
     """The estimate of dst ≈ R·src (rotation only) and its uncertainty.
 
     covariance / covariance_apriori are 3×3 over ω (radians), a left perturbation of R;
@@ -155,20 +159,6 @@ class RotationFit:
     def __post_init__(self):
         for name in ("R", "covariance", "covariance_apriori"):
             object.__setattr__(self, name, _frozen(getattr(self, name)))
-
-    @property
-    def noise_level(self) -> float:
-        return float(np.sqrt(2.0 * self.cost / self.dof)) if self.dof > 0 else float("nan")
-
-    @property
-    def std_errors(self) -> np.ndarray:
-        return _frozen(np.sqrt(np.clip(np.diag(self.covariance), 0.0, None)))
-
-    @property
-    def p_value(self) -> float:
-        from scipy.stats import chi2
-
-        return float(chi2.sf(2.0 * self.cost, self.dof))
 
     @property
     def axis_angle(self):
