@@ -24,7 +24,7 @@ from functools import cached_property
 
 import numpy as np
 
-from sim3fit.stereo import Camera, triangulate
+from sim3fit.stereo import Camera, fundamental_matrix, triangulate
 from sim3fit.transform import Similarity, rotation_from_rotvec
 
 __all__ = [
@@ -190,6 +190,12 @@ class StereoScene:
         return (0, n - 1, n * (n - 1), n * n - 1)
 
     @cached_property
+    def fundamental(self) -> np.ndarray:
+        """F of the two cameras (Hartley–Zisserman convention x2ᵀ F x1 = 0), computed once."""
+        c1, c2 = self.cameras
+        return fundamental_matrix(c1.P, c2.P)
+
+    @cached_property
     def cameras(self) -> tuple:
         """The two cameras (Camera, Camera), symmetric about the z axis, looking at the origin."""
         half = np.radians(self.vergence_deg) / 2.0
@@ -284,6 +290,7 @@ def simulate_trial(scene: StereoScene, sigma: float, rng: np.random.Generator):
     x = true_image_points(scene)
     x = x + rng.normal(0.0, sigma, size=x.shape)
     c1, c2 = scene.cameras
-    src, src_cov0 = triangulate(c1.P, c2.P, x[0, 0], x[0, 1], f0=scene.f0)
-    dst, dst_cov0 = triangulate(c1.P, c2.P, x[1, 0], x[1, 1], f0=scene.f0)
+    F = scene.fundamental
+    src, src_cov0 = triangulate(c1.P, c2.P, x[0, 0], x[0, 1], f0=scene.f0, F=F)
+    dst, dst_cov0 = triangulate(c1.P, c2.P, x[1, 0], x[1, 1], f0=scene.f0, F=F)
     return src, dst, src_cov0, dst_cov0

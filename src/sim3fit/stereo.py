@@ -282,7 +282,7 @@ def _paper_F(F_hz: np.ndarray, f0: float) -> np.ndarray:
 # ---------------------------------------------------------------------------------------------
 # Optimal correction (appendix, eqs. (35)–(40))
 # ---------------------------------------------------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _optimal_correction_kernel(Fp, x1, x2, f0, max_iter, tol, eps_floor):
     """Optimal correction of each point pair; loops over points inside numba.
 
@@ -520,7 +520,7 @@ def _intersect_rays(P1, P2, x1, x2):
     return X
 
 
-def triangulate(P1, P2, x1, x2, *, corrected=False, f0=None):
+def triangulate(P1, P2, x1, x2, *, corrected=False, f0=None, F=None):
     """Optimal two-view triangulation and the normalised covariance of the 3-D points.
 
     Parameters
@@ -534,6 +534,9 @@ def triangulate(P1, P2, x1, x2, *, corrected=False, f0=None):
         equation); otherwise :func:`optimal_correction` is applied first.
     f0 : float, optional
         Passed to :func:`optimal_correction`.
+    F : (3, 3) array_like, optional
+        ``fundamental_matrix(P1, P2)`` when the caller has it already (repeated triangulations
+        with the same cameras); computed otherwise.
 
     Returns
     -------
@@ -570,7 +573,12 @@ def triangulate(P1, P2, x1, x2, *, corrected=False, f0=None):
     if x1.shape[0] == 0:
         return np.zeros((0, 3)), np.zeros((0, 3, 3))
     if not corrected:
-        F = fundamental_matrix(P1, P2)
+        if F is None:
+            F = fundamental_matrix(P1, P2)
+        else:
+            F = np.asarray(F, dtype=float)
+            if F.shape != (3, 3) or not np.all(np.isfinite(F)):
+                raise ValueError(f"F must be a finite 3x3 matrix, got shape {F.shape}")
         x1, x2 = optimal_correction(F, x1, x2, f0=f0)
     X = _intersect_rays(P1, P2, x1, x2)
     J = np.concatenate([_projection_jacobian(P1, X), _projection_jacobian(P2, X)], axis=1)
