@@ -50,7 +50,7 @@ def main():
         "max_ratio_to_kcr_method3_sigma_le_1": float(np.max(result.method_ratios("ml")[result.sigmas <= 1.0])),
     }
     (out / "fig2_timing.json").write_text(json.dumps(record, indent=2) + "\n")
-    md = (f"| run | wall time | workers | load avg |\n|---|---|---|---|\n"
+    md = ("| run | wall time | workers | load avg |\n|---|---|---|---|\n"
           + "".join(f"| {i + 1} | {t:.1f} s | {result.workers} ({result.backend}) | {l:.2f} |\n"
                     for i, (t, l) in enumerate(zip(times, loads)))
           + f"\nMedian {record['median_seconds']:.1f} s for {record['what']} "

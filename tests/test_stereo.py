@@ -8,7 +8,6 @@ Independent references used here:
 * Monte-Carlo and central-difference checks of the predicted covariance.
 """
 
-import warnings
 
 import numpy as np
 import pytest

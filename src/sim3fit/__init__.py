@@ -34,4 +34,5 @@ __all__ = [
     "PARAMETER_NAMES",
     "rotation_angle",
     "rotation_from_rotvec",
+    "problems",
 ]
