@@ -359,6 +359,26 @@ def test_compiled_pipeline_equals_stepwise_reference(case):
     assert a.warnings == b.warnings
 
 
+@pytest.mark.parametrize("case", ["per-point", "shared", "rigid", "ecef", "src-exact"])
+def test_compiled_method_1_equals_stepwise_reference(case):
+    """sim3fit._kernels.fit_isotropic against the numpy path (closed form, J, first-order covariance)."""
+    from sim3fit.fit import _fit_stepwise
+
+    p = random_problem(43, n=30, noise=0.05, condition=100.0, offset=4e6 if case == "ecef" else 0.0,
+                       extent=300.0 if case == "ecef" else 1.0, exact_src=case == "src-exact")
+    Vs, Vd = (p.src_cov[0], p.dst_cov[0]) if case == "shared" else (p.src_cov, p.dst_cov)
+    fix_scale = case == "rigid"
+    a = sim3fit.fit_similarity(p.src, p.dst, Vs, Vd, method="isotropic", fix_scale=fix_scale)
+    b = _fit_stepwise(p.src, p.dst, Vs, Vd, "isotropic", fix_scale, None, 100, 0.0)
+    assert rotation_angle(a.R @ b.R.T) < 1e-13
+    assert a.s == pytest.approx(b.s, rel=1e-14)
+    np.testing.assert_allclose(a.t, b.t, rtol=0, atol=1e-12 * max(1.0, np.abs(p.dst).max()))
+    assert a.cost == pytest.approx(b.cost, rel=1e-11)
+    np.testing.assert_allclose(a.covariance_apriori, b.covariance_apriori, rtol=1e-9,
+                               atol=1e-12 * np.abs(b.covariance_apriori).max())
+    assert a.warnings == b.warnings and a.message == b.message and a.converged
+
+
 def test_eigh3_against_lapack():
     from sim3fit._kernels import eigh3
 

@@ -579,8 +579,8 @@ def test_exact_data_at_ecef_offsets_converge():
 
 @pytest.mark.xfail(strict=True, reason="Method 2 (FNS) does not converge on ~1/3 of noisy problems whose "
                    "covariances have condition 1e8 (|Δq| oscillates at 1.4 for 100 iterations) and returns "
-                   "an iterate with a higher J than the LM's rotation-only optimum; fit_rotation now "
-                   "documents this for 'noise large compared with the point spread', but it happens at 1%")
+                   "an iterate with a higher J than the LM's rotation-only optimum: a limitation of the "
+                   "FNS iteration (docs/method2.md), documented in fit_rotation; use the LM there")
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_fns_converges_on_strongly_anisotropic_noise(seed):
     p = random_problem(seed, n=4 + seed % 9, noise=NOISE, condition=1e8)

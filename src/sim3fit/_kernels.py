@@ -827,24 +827,12 @@ def _geometry_code(a, c, axes_s, b, cp, axes_d, info):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def fit_ml(src, dst, Vs, Vd, nfree, max_iter, gtol):
-    """Method 3 for one problem. Returns (info, R, t, s, cost, cov_apriori, gradient_user).
-
-    info[I_CODE] is a problem code (see the top of the module) with info[I_INDEX] the offending
-    point and info[I_DEFECT] the covariance defect kind; otherwise info holds the iteration count,
-    the LM status, the number of singular points, the warning flags (reflection, near-collinear
-    with its whitened ratio) and whether H was singular. nfree: 7 similarity, 6 rigid."""
-    info = np.zeros(NINFO)
-    R = np.eye(3)
-    t = np.zeros(3)
-    cov = np.full((7, 7), np.inf)
-    grad = np.zeros(7)
+def _prepare(src, dst, Vs, Vd, info, c, cp, ab, R1):
+    """What Methods 1 and 3 share: the checks, the frame (centroids c, c' and RMS sizes a, b in ab),
+    Method 1's SVD rotation R1 (§6, det +1) and the warning flags. False when info holds a problem."""
     n = src.shape[0]
-    # --- checks -------------------------------------------------------------------------
     if _check_inputs(src, dst, Vs, Vd, info):
-        return info, R, t, 1.0, np.inf, cov, grad
-    c = np.empty(3)
-    cp = np.empty(3)
+        return False
     axes_s = np.empty(3)
     axes_d = np.empty(3)
     a, S_src = _spreads(src, c, axes_s)
@@ -852,8 +840,10 @@ def fit_ml(src, dst, Vs, Vd, nfree, max_iter, gtol):
     code = _geometry_code(a, c, axes_s, b, cp, axes_d, info)
     if code != OK:
         info[I_CODE] = code
-        return info, R, t, 1.0, np.inf, cov, grad
-    # --- Method 1 start (§6) in the frame u = (r - c)/a, u' = (r' - c')/b ------------------
+        return False
+    ab[0] = a
+    ab[1] = b
+    # Method 1's rotation from the frame u = (r - c)/a, u' = (r' - c')/b
     inv_a = 1.0 / a
     inv_b = 1.0 / b
     Kc = np.zeros((3, 3))
@@ -872,9 +862,7 @@ def fit_ml(src, dst, Vs, Vd, nfree, max_iter, gtol):
         ref = (Sv[0] + Sv[1] + Sv[2]) / n
         if 1.0 - ref * ref < 0.5 * (1.0 - rot * rot):
             info[I_REFLECT] = 1.0
-    R1 = U @ Vt
-    s1 = 1.0 if nfree == 6 else b / a
-    sigma1 = s1 * a / b
+    R1[:, :] = U @ Vt
     # near-collinear on the data whitened by the mean covariance (cf. _validate.whitened_collinearity)
     Vm = np.zeros((3, 3))
     Vdm = np.zeros((3, 3))
@@ -900,8 +888,36 @@ def fit_ml(src, dst, Vs, Vd, nfree, max_iter, gtol):
                 T[j, k] = E[j, k] / np.sqrt(w[k])
         Sw = T.T @ S_src @ T
     ew, _ = eigh3(Sw)
-    ratio = np.sqrt(max(ew[1], 0.0) / ew[2]) if ew[2] > 0 else 0.0
-    info[I_COLLIN] = ratio
+    info[I_COLLIN] = np.sqrt(max(ew[1], 0.0) / ew[2]) if ew[2] > 0 else 0.0
+    return True
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def fit_ml(src, dst, Vs, Vd, nfree, max_iter, gtol):
+    """Method 3 for one problem. Returns (info, R, t, s, cost, cov_apriori, gradient_user).
+
+    info[I_CODE] is a problem code (see the top of the module) with info[I_INDEX] the offending
+    point and info[I_DEFECT] the covariance defect kind; otherwise info holds the iteration count,
+    the LM status, the number of singular points, the warning flags (reflection, near-collinear
+    with its whitened ratio) and whether H was singular. nfree: 7 similarity, 6 rigid."""
+    info = np.zeros(NINFO)
+    R = np.eye(3)
+    t = np.zeros(3)
+    cov = np.full((7, 7), np.inf)
+    grad = np.zeros(7)
+    n = src.shape[0]
+    c = np.empty(3)
+    cp = np.empty(3)
+    ab = np.empty(2)
+    R1 = np.eye(3)
+    if not _prepare(src, dst, Vs, Vd, info, c, cp, ab, R1):
+        return info, R, t, 1.0, np.inf, cov, grad
+    a = ab[0]
+    b = ab[1]
+    inv_a = 1.0 / a
+    inv_b = 1.0 / b
+    s1 = 1.0 if nfree == 6 else b / a
+    sigma1 = s1 * a / b
     # --- LM -------------------------------------------------------------------------------
     tau0 = np.zeros(3)
     shared = Vs.shape[0] == 1 and Vd.shape[0] == 1 and n > 12
@@ -986,6 +1002,143 @@ def fit_ml(src, dst, Vs, Vd, nfree, max_iter, gtol):
             acc3 += Jm[3 + k, i] * grad[3 + k]
         grad[i] = g[i] - acc3
     return info, R, t, s, acc[_J], cov, grad
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _skew_into(w, out):
+    """out = [w]× (the diagonal stays as it is: zero)."""
+    out[0, 1] = -w[2]; out[0, 2] = w[1]
+    out[1, 0] = w[2]; out[1, 2] = -w[0]
+    out[2, 0] = -w[1]; out[2, 1] = w[0]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _matmul3(A, B, out):
+    for r in range(3):
+        for k in range(3):
+            out[r, k] = A[r, 0] * B[0, k] + A[r, 1] * B[1, k] + A[r, 2] * B[2, k]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def fit_isotropic(src, dst, Vs, Vd, nfree):
+    """Method 1 (§6) for one problem in one call: checks, closed form, J (9) at the estimate and the
+    first-order covariance — the compiled twin of _closed_form.isotropic_covariance (same formulas:
+    ∂ω/∂r_α = -G⁻¹[ũ'_α]×R, ∂ω/∂r'_α = G⁻¹[Rũ_α]×, G = tr B·I - B, B = K Rᵀ; ∂s/∂r_α = -s ũ_α/S,
+    ∂s/∂r'_α = ũ'_α/(sS); δt = δr'_c - δs·Rr_c + s[Rr_c]×δω). Returns (info, R, t, s, cost, cov)."""
+    info = np.zeros(NINFO)
+    n = src.shape[0]
+    c = np.empty(3)
+    cp = np.empty(3)
+    ab = np.empty(2)
+    R = np.eye(3)
+    t = np.zeros(3)
+    cov = np.full((7, 7), np.inf)
+    if not _prepare(src, dst, Vs, Vd, info, c, cp, ab, R):
+        return info, R, t, 1.0, np.inf, cov
+    a = ab[0]
+    b = ab[1]
+    s = 1.0 if nfree == 6 else b / a
+    Rc = R @ c
+    for j in range(3):
+        t[j] = cp[j] - s * Rc[j]
+    # J at the estimate, in the frame (τ = 0 there since t = r'_c - sRr_c)
+    acc = np.empty(NACC)
+    evaluate(src, dst, Vs, Vd, c, 1.0 / a, cp, 1.0 / b, R, np.zeros(3), s * a / b, acc)
+    if acc[_NBAD] > 0:
+        info[I_CODE] = SINGULAR_START
+        info[I_NBAD] = acc[_NBAD]
+        return info, R, t, 1.0, np.inf, cov
+    # B = K Rᵀ with K = Σ ũ'ũᵀ (user units, centred), G = tr B·I - B
+    K3 = np.zeros((3, 3))
+    S = 0.0
+    for i in range(n):
+        for j in range(3):
+            uj = src[i, j] - c[j]
+            S += uj * uj
+            for k in range(3):
+                K3[k, j] += (dst[i, k] - cp[k]) * uj
+    B = K3 @ R.T
+    B = 0.5 * (B + B.T)
+    G = -B
+    tr = B[0, 0] + B[1, 1] + B[2, 2]
+    for j in range(3):
+        G[j, j] += tr
+    Gi = np.linalg.inv(G)
+    sr = 1.0 if nfree == 6 else s
+    C = np.zeros((7, 7))
+    Js = np.zeros((7, 3))
+    Jd = np.zeros((7, 3))
+    X = np.empty(3)
+    cx = np.array([[0.0, -Rc[2], Rc[1]], [Rc[2], 0.0, -Rc[0]], [-Rc[1], Rc[0], 0.0]])
+    eye_n = np.eye(3) / n
+    # per-point buffers (no allocation inside the loop)
+    u = np.empty(3)
+    v = np.empty(3)
+    Ru = np.empty(3)
+    vx = np.zeros((3, 3))
+    rx = np.zeros((3, 3))
+    M1 = np.empty((3, 3))
+    Ws = np.empty((3, 3))
+    Wd = np.empty((3, 3))
+    Ts = np.empty((3, 3))
+    Td = np.empty((3, 3))
+    for i in range(n):
+        for k in range(3):
+            u[k] = src[i, k] - c[k]
+            v[k] = dst[i, k] - cp[k]
+        for k in range(3):
+            Ru[k] = R[k, 0] * u[0] + R[k, 1] * u[1] + R[k, 2] * u[2]
+        _skew_into(v, vx)
+        _skew_into(Ru, rx)
+        # ∂ω: -G⁻¹ [v]× R and G⁻¹ [Ru]×
+        _matmul3(vx, R, M1)
+        _matmul3(Gi, M1, Ws)
+        _matmul3(Gi, rx, Wd)
+        for r in range(3):
+            for k in range(3):
+                Ws[r, k] = -Ws[r, k]
+        _matmul3(cx, Ws, Ts)
+        _matmul3(cx, Wd, Td)
+        for r in range(3):
+            for k in range(3):
+                Ts[r, k] = (-sr / n) * R[r, k] + sr * Ts[r, k]
+                Td[r, k] = eye_n[r, k] + sr * Td[r, k]
+        for r in range(3):
+            for k in range(3):
+                Js[r, k] = Ws[r, k]
+                Jd[r, k] = Wd[r, k]
+        if nfree == 7:
+            for k in range(3):
+                ds_s = -s * u[k] / S
+                ds_d = v[k] / (s * S)
+                Js[6, k] = ds_s
+                Jd[6, k] = ds_d
+                for r in range(3):
+                    Ts[r, k] -= Rc[r] * ds_s
+                    Td[r, k] -= Rc[r] * ds_d
+        for r in range(3):
+            for k in range(3):
+                Js[3 + r, k] = Ts[r, k]
+                Jd[3 + r, k] = Td[r, k]
+        for which in range(2):
+            J3 = Js if which == 0 else Jd
+            V = (Vs[0] if Vs.shape[0] == 1 else Vs[i]) if which == 0 else (Vd[0] if Vd.shape[0] == 1 else Vd[i])
+            for r in range(nfree):
+                for k in range(3):
+                    acc2 = 0.0
+                    for l in range(3):
+                        acc2 += J3[r, l] * V[l, k]
+                    X[k] = acc2
+                for q in range(r, nfree):
+                    acc3 = 0.0
+                    for k in range(3):
+                        acc3 += X[k] * J3[q, k]
+                    C[r, q] += acc3
+    for r in range(nfree):
+        for q in range(r, nfree):
+            cov[r, q] = C[r, q]
+            cov[q, r] = C[r, q]
+    return info, R, t, s, acc[_J], cov
 
 
 @njit(cache=True, parallel=True, error_model="numpy")

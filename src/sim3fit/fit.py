@@ -211,6 +211,8 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
     _check_options(method, max_iter)
     if method == "ml" and init is None:
         return _fit_ml_compiled(src, dst, src_cov, dst_cov, fix_scale, max_iter, gtol)
+    if method == "isotropic":
+        return _fit_isotropic_compiled(src, dst, src_cov, dst_cov, fix_scale)
     return _fit_stepwise(src, dst, src_cov, dst_cov, method, fix_scale, init, max_iter, gtol)
 
 
@@ -352,24 +354,53 @@ def pipeline_status(info, max_iter):
     return status == K.CONVERGED, message
 
 
-def _fit_ml_compiled(src, dst, src_cov, dst_cov, fix_scale, max_iter, gtol):
+def _compiled_inputs(src, dst, src_cov, dst_cov):
     src = _light_points(src, "src")
     dst = _light_points(dst, "dst")
     if src.shape != dst.shape:
         raise ValueError(f"src and dst must have the same shape, got {src.shape} and {dst.shape}")
     n = src.shape[0]
-    Vs = _light_covariances(src_cov, "src_cov", n)
-    Vd = _light_covariances(dst_cov, "dst_cov", n)
+    return src, dst, _light_covariances(src_cov, "src_cov", n), _light_covariances(dst_cov, "dst_cov", n)
+
+
+def _raise_problem(info, Vs, Vd):
+    """Raise the ValueError (GeometryError for geometry) of a problem code, if there is one."""
+    problem = pipeline_problem(info, Vs, Vd)
+    if problem is None:
+        return
+    code = int(info[K.I_CODE])
+    if code in (K.SRC_COINCIDENT, K.DST_COINCIDENT, K.SRC_COLLINEAR, K.DST_COLLINEAR):
+        raise GeometryError(problem)
+    err = ValueError(problem)
+    err.index = int(info[K.I_INDEX])
+    raise err
+
+
+def _fit_isotropic_compiled(src, dst, src_cov, dst_cov, fix_scale):
+    """Method 1 through the compiled kernel (K.fit_isotropic); the stepwise numpy path is its reference."""
+    src, dst, Vs, Vd = _compiled_inputs(src, dst, src_cov, dst_cov)
+    n = src.shape[0]
+    npar = 6 if fix_scale else 7
+    info, R, t, s, J, cov = K.fit_isotropic(src, dst, Vs, Vd, npar)
+    _raise_problem(info, Vs, Vd)
+    geometry_warnings = pipeline_warnings(info)
+    for w in geometry_warnings:
+        _warnings.warn(w, GeometryWarning, stacklevel=3)
+    cov_ap = np.ascontiguousarray(cov[:npar, :npar])
+    dof = 3 * n - npar
+    return SimilarityFit._trusted(
+        R=R, t=t, s=float(s), cost=float(J), dof=dof, covariance=(2.0 * J / dof) * cov_ap,
+        covariance_apriori=cov_ap, iterations=0, converged=True, message="closed form (Method 1)",
+        method="isotropic", n_points=n, fix_scale=fix_scale, gradient=None,
+        warnings=geometry_warnings)
+
+
+def _fit_ml_compiled(src, dst, src_cov, dst_cov, fix_scale, max_iter, gtol):
+    src, dst, Vs, Vd = _compiled_inputs(src, dst, src_cov, dst_cov)
+    n = src.shape[0]
     npar = 6 if fix_scale else 7
     info, R, t, s, J, cov, grad = K.fit_ml(src, dst, Vs, Vd, npar, int(max_iter), float(gtol))
-    problem = pipeline_problem(info, Vs, Vd)
-    if problem is not None:
-        code = int(info[K.I_CODE])
-        if code in (K.SRC_COINCIDENT, K.DST_COINCIDENT, K.SRC_COLLINEAR, K.DST_COLLINEAR):
-            raise GeometryError(problem)
-        err = ValueError(problem)
-        err.index = int(info[K.I_INDEX])
-        raise err
+    _raise_problem(info, Vs, Vd)
     geometry_warnings = pipeline_warnings(info)
     for w in geometry_warnings:
         _warnings.warn(w, GeometryWarning, stacklevel=3)
