@@ -92,6 +92,22 @@ DEFECT_MESSAGES = {NONFINITE: "contains NaN or Inf", ASYMMETRIC: "is not symmetr
                                   "(only their relative size matters for the estimate)")}
 
 
+def coincident_message(name, centred=True):
+    where = "coincide" if centred else "are all at the origin"
+    return f"{name}: all points {where}; the transformation is undetermined"
+
+
+def collinear_message(name, ratio, centred=True):
+    line = "a line" if centred else "a line through the origin"
+    return (f"{name}: the points lie on {line} (spread across it / along it = {ratio:.2e}); the "
+            "rotation about that line is undetermined")
+
+
+def not_psd_message(name, i, C):
+    ev = np.linalg.eigvalsh(0.5 * (C + C.T))
+    return f"{name}[{i}] is not positive semi-definite (eigenvalues {np.array2string(ev, precision=4)})"
+
+
 def range_message(name, magnitude):
     return (f"{name} has coordinates of magnitude {magnitude:.3g} > {RANGE_MAX:g}, beyond what float64 "
             "can square safely; rescale the data (the estimate is equivariant under scaling)")
@@ -146,10 +162,7 @@ def as_covariances(c, name, n) -> np.ndarray:
         if codes[i] == ASYMMETRIC:
             asym = np.abs(a[i] - a[i].T).max()
             raise _point_error(f"{name}[{i}] is not symmetric (|C - Cᵀ| = {asym:.3g})", i)
-        ev = np.linalg.eigvalsh(a[i])
-        raise _point_error(
-            f"{name}[{i}] is not positive semi-definite (eigenvalues {np.array2string(ev, precision=4)})", i
-        )
+        raise _point_error(not_psd_message(name, i, a[i]), i)
     return a
 
 
@@ -184,12 +197,7 @@ def check_geometry(points, name, centred=True):
         magnitude = 0.0
     # Coincident up to the rounding of the coordinates themselves.
     if rms == 0.0 or rms <= 1e-12 * magnitude:
-        where = "coincide" if centred else "are all at the origin"
-        raise GeometryError(f"{name}: all points {where}; the transformation is undetermined")
+        raise GeometryError(coincident_message(name, centred))
     if axes[1] <= _COLLINEAR_TOL * axes[0]:
-        line = "a line" if centred else "a line through the origin"
-        raise GeometryError(
-            f"{name}: the points lie on {line} (spread across it / along it = "
-            f"{axes[1] / axes[0]:.2e}); the rotation about that line is undetermined"
-        )
+        raise GeometryError(collinear_message(name, axes[1] / axes[0], centred))
     return c, rms, axes

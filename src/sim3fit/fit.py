@@ -17,7 +17,8 @@ from ._closed_form import (isotropic_covariance, isotropic_fit, ml_rotation_cova
                            reflection_fits_better, skew, svd_rotation)
 from ._fns import fns_rotation
 from ._validate import (DEFECT_MESSAGES, NEAR_COLLINEAR_RATIO, GeometryError, GeometryWarning,
-                        _as_float_array, as_covariances, as_points, check_geometry, range_message,
+                        _as_float_array, as_covariances, as_points, check_geometry,
+                        coincident_message, collinear_message, not_psd_message, range_message,
                         whitened_collinearity)
 from .results import RotationFit, SimilarityFit
 from .transform import Similarity
@@ -78,10 +79,9 @@ class _Problem:
         return K.unpack(K.evaluate_at(*self.args(), np.array(R, dtype=float), np.array(tau, dtype=float),
                                       float(sigma)))
 
-    def singular_point(self, nbad):
-        return (f"src_cov/dst_cov: s²·R·V0[r]·Rᵀ + V0[r'] is singular for {nbad} point(s) at the "
-                "initial estimate (both covariances vanish in a common direction); give at least "
-                "one of them a positive variance there")
+    @staticmethod
+    def singular_point(nbad):
+        return _singular_start_message(nbad)
 
 
 _REFLECTION_WARNING = (
@@ -145,6 +145,12 @@ def inverse_hessians(H):
     inv = 0.5 * (inv + np.swapaxes(inv, -1, -2))
     inv[~ok] = np.inf
     return inv, ~ok
+
+
+def _singular_start_message(nbad):
+    return (f"src_cov/dst_cov: s²·R·V0[r]·Rᵀ + V0[r'] is singular for {nbad} point(s) at the "
+            "initial estimate (both covariances vanish in a common direction); give at least "
+            "one of them a positive variance there")
 
 
 def _inverse_hessian(H):
@@ -316,21 +322,16 @@ def pipeline_problem(info, Vs, Vd, names=("src", "dst")):
         name, V = ("src_cov", Vs) if code == K.SRC_COV_DEFECT else ("dst_cov", Vd)
         kind = int(info[K.I_DEFECT])
         if kind == K.DEFECT_NOT_PSD and np.all(np.isfinite(V[i])):
-            ev = np.linalg.eigvalsh(0.5 * (V[i] + V[i].T))
-            return f"{name}[{i}] is not positive semi-definite (eigenvalues {np.array2string(ev, precision=4)})"
+            return not_psd_message(name, i, V[i])
         if kind == K.DEFECT_NONFINITE:
             return f"{name} contains NaN or Inf (first at point {i})"
         return f"{name}[{i}] {DEFECT_MESSAGES[kind]}"
     if code in (K.SRC_COINCIDENT, K.DST_COINCIDENT):
-        return f"{names[0] if code == K.SRC_COINCIDENT else names[1]}: all points coincide; the transformation is undetermined"
+        return coincident_message(names[0] if code == K.SRC_COINCIDENT else names[1])
     if code in (K.SRC_COLLINEAR, K.DST_COLLINEAR):
-        return (f"{names[0] if code == K.SRC_COLLINEAR else names[1]}: the points lie on a line "
-                f"(spread across it / along it = {info[K.I_RATIO]:.2e}); the rotation about that "
-                "line is undetermined")
+        return collinear_message(names[0] if code == K.SRC_COLLINEAR else names[1], info[K.I_RATIO])
     if code == K.SINGULAR_START:
-        return (f"src_cov/dst_cov: s²·R·V0[r]·Rᵀ + V0[r'] is singular for {int(info[K.I_NBAD])} "
-                "point(s) at the initial estimate (both covariances vanish in a common direction); "
-                "give at least one of them a positive variance there")
+        return _singular_start_message(int(info[K.I_NBAD]))
     return f"unknown problem code {code}"
 
 
