@@ -793,17 +793,16 @@ def _check_inputs(src, dst, Vs, Vd, info):
                 info[I_INDEX] = i
                 info[I_RATIO] = max(abs(src[i, k]), abs(dst[i, k]))
                 return True
-    for i in range(Vs.shape[0]):
-        d = _defect(Vs[i])
+    return _first_defect(Vs, SRC_COV_DEFECT, info) or _first_defect(Vd, DST_COV_DEFECT, info)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _first_defect(V, code, info):
+    """True (info filled with `code`, the index and the kind) at the first defective matrix of V."""
+    for i in range(V.shape[0]):
+        d = _defect(V[i])
         if d != 0:
-            info[I_CODE] = SRC_COV_DEFECT
-            info[I_INDEX] = i
-            info[I_DEFECT] = d
-            return True
-    for i in range(Vd.shape[0]):
-        d = _defect(Vd[i])
-        if d != 0:
-            info[I_CODE] = DST_COV_DEFECT
+            info[I_CODE] = code
             info[I_INDEX] = i
             info[I_DEFECT] = d
             return True
