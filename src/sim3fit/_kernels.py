@@ -50,7 +50,12 @@ _SECANT = True
 _EXACT_AFTER = 12
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+# Reassociation lets LLVM vectorise the sums over points (SIMD across points); no other
+# fast-math flag is set, so NaN and infinity keep their meaning (the checks depend on it).
+_FASTMATH = {"reassoc", "contract"}
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FASTMATH)
 def accumulate_range(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, start, stop, out):
     """One fused pass over points [start, stop): J (9), its exact gradient and the Gauss–Newton H.
 
@@ -61,155 +66,204 @@ def accumulate_range(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, 
       ∂J/∂σ += -(q·y) - σ yᵀ P y      (20) plus the term from ∂W/∂σ that (20) omits (NOTES, erratum 1)
       H     += Aᵀ W A,  A = ∂e/∂(ω, τ, σ) = [σ[q]×, -I, -q]   (22), (23), (27), (28), (29) without
                the spurious factor s in (29) (NOTES, erratum 2)
+    Written out block by block, AᵀWA is: ττ: W; τσ: Wq; σσ: qᵀWq; ωτ: σ[q]×W; ωσ: σ q×(Wq);
+    ωω: -σ²[q]×W[q]×. Only sums of per-point terms are accumulated, σ and σ² are applied once.
+
+    The loop body has no branches and no temporaries, so that it vectorises across points: W is
+    the cofactor inverse of M = σ²P + V' scaled to unit trace (no overflow or underflow for any
+    covariance size the checks admit), and a point whose M is singular (a Cholesky pivot of the
+    scaled M at or below _PIVOT_TOL) gets W = 0 and is counted in nbad.
     """
-    for k in range(out.shape[0]):
-        out[k] = 0.0
     r00 = R[0, 0]; r01 = R[0, 1]; r02 = R[0, 2]
     r10 = R[1, 0]; r11 = R[1, 1]; r12 = R[1, 2]
     r20 = R[2, 0]; r21 = R[2, 1]; r22 = R[2, 2]
     ia2 = inv_a * inv_a
     ib2 = inv_b * inv_b
     s2 = sigma * sigma
-    shared_s = Vs.shape[0] == 1
-    shared_d = Vd.shape[0] == 1
-    A = np.zeros((3, 7))
-    WA = np.empty((3, 7))
-    A[0, 3] = -1.0
-    A[1, 4] = -1.0
-    A[2, 5] = -1.0
-    J = 0.0
-    jscale = 0.0
-    nbad = 0.0
-    g = np.zeros(7)
-    H = np.zeros((7, 7))
+    ss = 0 if Vs.shape[0] == 1 else 1
+    sd = 0 if Vd.shape[0] == 1 else 1
+    cs0 = csrc[0]; cs1 = csrc[1]; cs2 = csrc[2]
+    cd0 = cdst[0]; cd1 = cdst[1]; cd2 = cdst[2]
+    t0 = tau[0]; t1 = tau[1]; t2 = tau[2]
+    tol = _PIVOT_TOL
+    J = 0.0; jscale = 0.0; nbad = 0.0
+    g0 = 0.0; g1 = 0.0; g2 = 0.0; g3 = 0.0; g4 = 0.0; g5 = 0.0; g6 = 0.0
+    W00 = 0.0; W01 = 0.0; W02 = 0.0; W11 = 0.0; W12 = 0.0; W22 = 0.0
+    P0 = 0.0; P1 = 0.0; P2 = 0.0; Q = 0.0
+    X00 = 0.0; X01 = 0.0; X02 = 0.0; X10 = 0.0; X11 = 0.0; X12 = 0.0; X20 = 0.0; X21 = 0.0; X22 = 0.0
+    C0 = 0.0; C1 = 0.0; C2 = 0.0
+    Y00 = 0.0; Y01 = 0.0; Y02 = 0.0; Y11 = 0.0; Y12 = 0.0; Y22 = 0.0
     for i in range(start, stop):
-        ux = (src[i, 0] - csrc[0]) * inv_a
-        uy = (src[i, 1] - csrc[1]) * inv_a
-        uz = (src[i, 2] - csrc[2]) * inv_a
-        vx = (dst[i, 0] - cdst[0]) * inv_b
-        vy = (dst[i, 1] - cdst[1]) * inv_b
-        vz = (dst[i, 2] - cdst[2]) * inv_b
+        ux = (src[i, 0] - cs0) * inv_a
+        uy = (src[i, 1] - cs1) * inv_a
+        uz = (src[i, 2] - cs2) * inv_a
+        vx = (dst[i, 0] - cd0) * inv_b
+        vy = (dst[i, 1] - cd1) * inv_b
+        vz = (dst[i, 2] - cd2) * inv_b
         qx = r00 * ux + r01 * uy + r02 * uz
         qy = r10 * ux + r11 * uy + r12 * uz
         qz = r20 * ux + r21 * uy + r22 * uz
-        ex = vx - sigma * qx - tau[0]
-        ey = vy - sigma * qy - tau[1]
-        ez = vz - sigma * qz - tau[2]
-
-        j = 0 if shared_s else i
+        ex = vx - sigma * qx - t0
+        ey = vy - sigma * qy - t1
+        ez = vz - sigma * qz - t2
+        j = i * ss
         c00 = Vs[j, 0, 0] * ia2; c01 = Vs[j, 0, 1] * ia2; c02 = Vs[j, 0, 2] * ia2
         c11 = Vs[j, 1, 1] * ia2; c12 = Vs[j, 1, 2] * ia2; c22 = Vs[j, 2, 2] * ia2
-        # T = R V, then P = T Rᵀ (symmetric: six entries)
-        t00 = r00 * c00 + r01 * c01 + r02 * c02
-        t01 = r00 * c01 + r01 * c11 + r02 * c12
-        t02 = r00 * c02 + r01 * c12 + r02 * c22
-        t10 = r10 * c00 + r11 * c01 + r12 * c02
-        t11 = r10 * c01 + r11 * c11 + r12 * c12
-        t12 = r10 * c02 + r11 * c12 + r12 * c22
-        t20 = r20 * c00 + r21 * c01 + r22 * c02
-        t21 = r20 * c01 + r21 * c11 + r22 * c12
-        t22 = r20 * c02 + r21 * c12 + r22 * c22
-        p00 = t00 * r00 + t01 * r01 + t02 * r02
-        p01 = t00 * r10 + t01 * r11 + t02 * r12
-        p02 = t00 * r20 + t01 * r21 + t02 * r22
-        p11 = t10 * r10 + t11 * r11 + t12 * r12
-        p12 = t10 * r20 + t11 * r21 + t12 * r22
-        p22 = t20 * r20 + t21 * r21 + t22 * r22
-
-        k = 0 if shared_d else i
+        a00 = r00 * c00 + r01 * c01 + r02 * c02
+        a01 = r00 * c01 + r01 * c11 + r02 * c12
+        a02 = r00 * c02 + r01 * c12 + r02 * c22
+        a10 = r10 * c00 + r11 * c01 + r12 * c02
+        a11 = r10 * c01 + r11 * c11 + r12 * c12
+        a12 = r10 * c02 + r11 * c12 + r12 * c22
+        a20 = r20 * c00 + r21 * c01 + r22 * c02
+        a21 = r20 * c01 + r21 * c11 + r22 * c12
+        a22 = r20 * c02 + r21 * c12 + r22 * c22
+        p00 = a00 * r00 + a01 * r01 + a02 * r02
+        p01 = a00 * r10 + a01 * r11 + a02 * r12
+        p02 = a00 * r20 + a01 * r21 + a02 * r22
+        p11 = a10 * r10 + a11 * r11 + a12 * r12
+        p12 = a10 * r20 + a11 * r21 + a12 * r22
+        p22 = a20 * r20 + a21 * r21 + a22 * r22
+        k = i * sd
         m00 = s2 * p00 + Vd[k, 0, 0] * ib2
         m01 = s2 * p01 + Vd[k, 0, 1] * ib2
         m02 = s2 * p02 + Vd[k, 0, 2] * ib2
         m11 = s2 * p11 + Vd[k, 1, 1] * ib2
         m12 = s2 * p12 + Vd[k, 1, 2] * ib2
         m22 = s2 * p22 + Vd[k, 2, 2] * ib2
-
-        # W = M⁻¹ (8) through the Cholesky factor M = L Lᵀ; a non-positive pivot means M is singular.
-        ptol = _PIVOT_TOL * (m00 + m11 + m22)
-        if not (m00 > ptol):
-            nbad += 1.0
-            continue
-        l00 = np.sqrt(m00)
-        l10 = m01 / l00
-        l20 = m02 / l00
-        d1 = m11 - l10 * l10
-        if not (d1 > ptol):
-            nbad += 1.0
-            continue
-        l11 = np.sqrt(d1)
-        l21 = (m12 - l20 * l10) / l11
-        d2 = m22 - l20 * l20 - l21 * l21
-        if not (d2 > ptol):
-            nbad += 1.0
-            continue
-        l22 = np.sqrt(d2)
-        i00 = 1.0 / l00
-        i11 = 1.0 / l11
-        i22 = 1.0 / l22
-        i10 = -l10 * i00 * i11
-        i21 = -l21 * i11 * i22
-        i20 = -(l20 * i00 + l21 * i10) * i22
-        w00 = i00 * i00 + i10 * i10 + i20 * i20
-        w01 = i10 * i11 + i20 * i21
-        w02 = i20 * i22
-        w11 = i11 * i11 + i21 * i21
-        w12 = i21 * i22
-        w22 = i22 * i22
-
+        # scale to unit trace, inverse by cofactors
+        f = 1.0 / (m00 + m11 + m22)
+        n00 = m00 * f; n01 = m01 * f; n02 = m02 * f; n11 = m11 * f; n12 = m12 * f; n22 = m22 * f
+        k00 = n11 * n22 - n12 * n12
+        k01 = n02 * n12 - n01 * n22
+        k02 = n01 * n12 - n02 * n11
+        k11 = n00 * n22 - n02 * n02
+        k12 = n01 * n02 - n00 * n12
+        k22 = n00 * n11 - n01 * n01
+        det = n00 * k00 + n01 * k01 + n02 * k02
+        ok = (n00 > tol) & (k22 > tol * n00) & (det > tol * k22)
+        h = f / det
+        if not ok:
+            h = 0.0
+        nbad += 0.0 if ok else 1.0
+        w00 = k00 * h; w01 = k01 * h; w02 = k02 * h; w11 = k11 * h; w12 = k12 * h; w22 = k22 * h
         yx = w00 * ex + w01 * ey + w02 * ez
         yy = w01 * ex + w11 * ey + w12 * ez
         yz = w02 * ex + w12 * ey + w22 * ez
-        J += 0.5 * (ex * yx + ey * yy + ez * yz)
-        # J's size if the residuals were as large as the (centred) data: the scale of J's rounding.
-        # The rounding of the centring itself is the same at every evaluation, so it is not noise.
-        jscale += (vx * vx + vy * vy + vz * vz + s2 * (qx * qx + qy * qy + qz * qz)) * (w00 + w11 + w22) / 6.0
-
+        J += ex * yx + ey * yy + ez * yz
+        jscale += (vx * vx + vy * vy + vz * vz + s2 * (qx * qx + qy * qy + qz * qz)) * (w00 + w11 + w22)
         pyx = p00 * yx + p01 * yy + p02 * yz
         pyy = p01 * yx + p11 * yy + p12 * yz
         pyz = p02 * yx + p12 * yy + p22 * yz
         zx = qx + sigma * pyx
         zy = qy + sigma * pyy
         zz = qz + sigma * pyz
-        g[0] += sigma * (yy * zz - yz * zy)
-        g[1] += sigma * (yz * zx - yx * zz)
-        g[2] += sigma * (yx * zy - yy * zx)
-        g[3] -= yx
-        g[4] -= yy
-        g[5] -= yz
-        g[6] -= qx * yx + qy * yy + qz * yz + sigma * (yx * pyx + yy * pyy + yz * pyz)
-
-        # A = [σ[q]×, -I, -q]; the -I block is constant and set once above.
-        A[0, 1] = -sigma * qz; A[0, 2] = sigma * qy
-        A[1, 0] = sigma * qz; A[1, 2] = -sigma * qx
-        A[2, 0] = -sigma * qy; A[2, 1] = sigma * qx
-        A[0, 6] = -qx; A[1, 6] = -qy; A[2, 6] = -qz
-        for c in range(7):
-            a0 = A[0, c]; a1 = A[1, c]; a2 = A[2, c]
-            WA[0, c] = w00 * a0 + w01 * a1 + w02 * a2
-            WA[1, c] = w01 * a0 + w11 * a1 + w12 * a2
-            WA[2, c] = w02 * a0 + w12 * a1 + w22 * a2
-        for r in range(7):
-            for c in range(r, 7):
-                H[r, c] += A[0, r] * WA[0, c] + A[1, r] * WA[1, c] + A[2, r] * WA[2, c]
-
-    out[_J] = J
-    out[_JSCALE] = jscale
+        g0 += yy * zz - yz * zy
+        g1 += yz * zx - yx * zz
+        g2 += yx * zy - yy * zx
+        g3 -= yx
+        g4 -= yy
+        g5 -= yz
+        g6 -= qx * yx + qy * yy + qz * yz + sigma * (yx * pyx + yy * pyy + yz * pyz)
+        W00 += w00; W01 += w01; W02 += w02; W11 += w11; W12 += w12; W22 += w22
+        wq0 = w00 * qx + w01 * qy + w02 * qz
+        wq1 = w01 * qx + w11 * qy + w12 * qz
+        wq2 = w02 * qx + w12 * qy + w22 * qz
+        P0 += wq0; P1 += wq1; P2 += wq2
+        Q += qx * wq0 + qy * wq1 + qz * wq2
+        # X = [q]x W
+        x00 = qy * w02 - qz * w01; x01 = qy * w12 - qz * w11; x02 = qy * w22 - qz * w12
+        x10 = qz * w00 - qx * w02; x11 = qz * w01 - qx * w12; x12 = qz * w02 - qx * w22
+        x20 = qx * w01 - qy * w00; x21 = qx * w11 - qy * w01; x22 = qx * w12 - qy * w02
+        X00 += x00; X01 += x01; X02 += x02; X10 += x10; X11 += x11; X12 += x12; X20 += x20; X21 += x21; X22 += x22
+        C0 += qy * wq2 - qz * wq1; C1 += qz * wq0 - qx * wq2; C2 += qx * wq1 - qy * wq0
+        # Y = X [q]x (H_ww = -sigma^2 Y)
+        Y00 += x01 * qz - x02 * qy
+        Y01 += -x00 * qz + x02 * qx
+        Y02 += x00 * qy - x01 * qx
+        Y11 += -x10 * qz + x12 * qx
+        Y12 += x10 * qy - x11 * qx
+        Y22 += x20 * qy - x21 * qx
+    out[_J] = 0.5 * J
+    out[_JSCALE] = jscale / 6.0
     out[_NBAD] = nbad
+    g = out[_G:_G + 7]
+    g[0] = sigma * g0; g[1] = sigma * g1; g[2] = sigma * g2
+    g[3] = g3; g[4] = g4; g[5] = g5; g[6] = g6
+    H = out[_H:_H + 49].reshape(7, 7)
+    s2 = sigma * sigma
+    H[0, 0] = -s2 * Y00; H[0, 1] = -s2 * Y01; H[0, 2] = -s2 * Y02
+    H[1, 1] = -s2 * Y11; H[1, 2] = -s2 * Y12; H[2, 2] = -s2 * Y22
+    H[0, 3] = sigma * X00; H[0, 4] = sigma * X01; H[0, 5] = sigma * X02
+    H[1, 3] = sigma * X10; H[1, 4] = sigma * X11; H[1, 5] = sigma * X12
+    H[2, 3] = sigma * X20; H[2, 4] = sigma * X21; H[2, 5] = sigma * X22
+    H[0, 6] = sigma * C0; H[1, 6] = sigma * C1; H[2, 6] = sigma * C2
+    H[3, 3] = W00; H[3, 4] = W01; H[3, 5] = W02; H[4, 4] = W11; H[4, 5] = W12; H[5, 5] = W22
+    H[3, 6] = P0; H[4, 6] = P1; H[5, 6] = P2; H[6, 6] = Q
     for r in range(7):
-        out[_G + r] = g[r]
-        for c in range(r, 7):
-            out[_H + 7 * r + c] = H[r, c]
-            out[_H + 7 * c + r] = H[r, c]
+        for c in range(r):
+            H[r, c] = H[c, r]
+
+
+# ==================================================================================================
+# Reverse communication. Every pass over the points is done by a *driver*, never by the pipeline
+# itself: the pipelines below (_lm_steps, _ml_steps, _iso_steps) are generators that yield a
+# request kind (REQ_*) with its parameters in the buffers rv, rR whenever they need a pass, and
+# read the per-chunk results from `parts` when they resume. The serial drivers run the chunks in
+# a loop, the threaded drivers in a prange. This is how the threads over points are made safe
+# from numba's cache: a cached function that calls a parallel=True one crashes when reloaded
+# (numba issue #8578, seen here in CI), so the prange must sit in the body of a top-level kernel,
+# while the logic of the fit exists once, serial.
+#
+# The points are cut into fixed chunks of CHUNK and the chunk results are summed in chunk order,
+# so a fit gives bit-identical results on any number of threads.
+#
+# The generators themselves are not cached (their callers are, with the generator code inside):
+# numba does not register a generator loaded from its cache, and compiling a new caller of it
+# then fails with a KeyError in get_generator_impl (numba 0.68).
+# ==================================================================================================
+
+CHUNK = 4096
+
+REQ_EVAL = 1      # J, gradient, H at (rR[0], rv[RV_TAU], σ) in the frame of rv: accumulate_range
+REQ_CHECK = 2     # input checks and sums of points and covariances: _check_chunk
+REQ_SCATTER = 3   # scatter of src and dst about the centroids and their cross moment: _scatter_chunk
+REQ_ALONG = 4     # spreads along the principal axes rR[1] (src) and rR[2] (dst): _along_chunk
+REQ_COV1 = 5      # Method 1's first-order covariance: _cov1_chunk
+
+# rows of the request buffer rv (8, 3)
+RV_C, RV_CP, RV_TAU, RV_SCAL, RV_ISO, RV_RC = 0, 1, 2, 3, 4, 5
+NRV = 8
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def n_chunks(n):
+    return max(1, (n + CHUNK - 1) // CHUNK)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _sum_rows(parts, nch, width, out):
+    """out[:width] = Σ_k parts[k, :width], in chunk order."""
+    for j in range(width):
+        out[j] = 0.0
+    for k in range(nch):
+        for j in range(width):
+            out[j] += parts[k, j]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def evaluate(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, out):
-    """J, gradient and H at (R, τ, σ), over all points.
-
-    Serial on purpose: a cached function that calls a parallel=True one crashes when loaded from
-    numba's cache (numba issue #8578, seen here in CI), so parallelism lives only in top-level
-    kernels over independent problems (lm_fit_batch, fit_ml_batch)."""
-    accumulate_range(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, 0, src.shape[0], out)
+    """J, gradient and H at (R, τ, σ), over all points, chunk by chunk exactly as the drivers
+    sum them (so the same state gives the same bits here and in a fit)."""
+    n = src.shape[0]
+    part = np.empty(NACC)
+    for j in range(NACC):
+        out[j] = 0.0
+    for k in range(n_chunks(n)):
+        accumulate_range(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma,
+                         k * CHUNK, min(n, (k + 1) * CHUNK), part)
+        for j in range(NACC):
+            out[j] += part[j]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -295,38 +349,6 @@ def _move(R, tau, sigma, delta, Rt, taut):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _fd_hessian(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, nfree, Hs):
-    """The exact Hessian, by central differences of the exact gradient through the update (32).
-
-    Used once the Gauss–Newton model converges slowly: it neglects the curvature that comes from
-    W depending on R and s, which matters when the residuals are large (a misfitting model).
-    The step is small because W can vary quickly: with covariances of condition κ a rotation by h
-    changes W by ~h·sqrt(κ), so h = 1e-7 keeps the truncation error small up to κ ~ 1e8 while the
-    rounding error, ~eps/h relative, stays near 1e-9."""
-    h = 1e-7
-    delta = np.zeros(7)
-    Rt = np.empty((3, 3))
-    taut = np.empty(3)
-    gp = np.empty(NACC)
-    gm = np.empty(NACC)
-    for i in range(nfree):
-        delta[:] = 0.0
-        delta[i] = h
-        sp = _move(R, tau, sigma, delta, Rt, taut)
-        evaluate(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, Rt, taut, sp, gp)
-        delta[i] = -h
-        sm = _move(R, tau, sigma, delta, Rt, taut)
-        evaluate(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, Rt, taut, sm, gm)
-        for j in range(nfree):
-            Hs[j, i] = (gp[_G + j] - gm[_G + j]) / (2.0 * h)
-    for i in range(nfree):
-        for j in range(i):
-            v = 0.5 * (Hs[i, j] + Hs[j, i])
-            Hs[i, j] = v
-            Hs[j, i] = v
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
 def _secant_update(S, acc, trial, delta, n):
     """Structured secant update of the correction S to the Gauss–Newton model (after Dennis, Gay &
     Welsch's NL2SOL): make (H_GN(new) + S) δ = y hold for the accepted step δ, y the change of the
@@ -378,9 +400,80 @@ def _secant_update(S, acc, trial, delta, n):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
-           max_iter, gtol):
-    """Levenberg–Marquardt of §5 on (ω, τ, σ)[:nfree], started at (R0, τ0, σ0).
+def _ask_eval(direct, P, Q, V1, V2, frame, R, tau, sigma, rv, rR, out):
+    """J, gradient and H at (R, τ, σ) of the points (P, Q, V1, V2) in `frame` (rows c, c',
+    (1/a, 1/b, -)), or a request for them. `direct`: computed here, serially, into out, and False
+    is returned. Otherwise the request for one REQ_EVAL pass is written into rv, rR and True is
+    returned: the caller yields REQ_EVAL and then sums the parts into out (same sums either way)."""
+    if direct:
+        evaluate(P, Q, V1, V2, frame[0], frame[2, 0], frame[1], frame[2, 1], R, tau, sigma, out)
+        return False
+    for k in range(3):
+        rv[RV_C, k] = frame[0, k]
+        rv[RV_CP, k] = frame[1, k]
+        rv[RV_TAU, k] = tau[k]
+        for j in range(3):
+            rR[0, k, j] = R[k, j]
+    rv[RV_SCAL, 0] = frame[2, 0]
+    rv[RV_SCAL, 1] = frame[2, 1]
+    rv[RV_SCAL, 2] = sigma
+    return True
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _ask_pass(kind, direct, src, dst, Vs, Vd, rv, rR, parts, nch):
+    """The pass `kind` over all chunks, done here serially when `direct` (False returned), or
+    left to the caller to yield (True returned)."""
+    if not direct:
+        return True
+    n = src.shape[0]
+    for k in range(nch):
+        _service(kind, src, dst, Vs, Vd, rv, rR, k * CHUNK, min(n, (k + 1) * CHUNK), parts[k])
+    return False
+
+
+@njit(nogil=True, error_model="numpy")  # a generator: see "Reverse communication"
+def _fd_hessian_steps(direct, P, Q, V1, V2, frame, R, tau, sigma, nfree, rv, rR, parts, nch, Hs):
+    """The exact Hessian, by central differences of the exact gradient through the update (32).
+
+    Used once the Gauss–Newton model converges slowly: it neglects the curvature that comes from
+    W depending on R and s, which matters when the residuals are large (a misfitting model).
+    The step is small because W can vary quickly: with covariances of condition κ a rotation by h
+    changes W by ~h·sqrt(κ), so h = 1e-7 keeps the truncation error small up to κ ~ 1e8 while the
+    rounding error, ~eps/h relative, stays near 1e-9."""
+    h = 1e-7
+    delta = np.zeros(7)
+    Rt = np.empty((3, 3))
+    taut = np.empty(3)
+    gp = np.empty(NACC)
+    gm = np.empty(NACC)
+    for i in range(nfree):
+        delta[:] = 0.0
+        delta[i] = h
+        sp = _move(R, tau, sigma, delta, Rt, taut)
+        if _ask_eval(direct, P, Q, V1, V2, frame, Rt, taut, sp, rv, rR, gp):
+            yield REQ_EVAL
+            _sum_rows(parts, nch, NACC, gp)
+        delta[i] = -h
+        sm = _move(R, tau, sigma, delta, Rt, taut)
+        if _ask_eval(direct, P, Q, V1, V2, frame, Rt, taut, sm, rv, rR, gm):
+            yield REQ_EVAL
+            _sum_rows(parts, nch, NACC, gm)
+        for j in range(nfree):
+            Hs[j, i] = (gp[_G + j] - gm[_G + j]) / (2.0 * h)
+    for i in range(nfree):
+        for j in range(i):
+            v = 0.5 * (Hs[i, j] + Hs[j, i])
+            Hs[i, j] = v
+            Hs[j, i] = v
+
+
+@njit(nogil=True, error_model="numpy")  # a generator: see "Reverse communication"
+def _lm_steps(direct, P, Q, V1, V2, frame, R0, tau0, sigma0, nfree, max_iter, gtol,
+              rv, rR, parts, nch, R, tau, state, acc):
+    """Levenberg–Marquardt of §5 on (ω, τ, σ)[:nfree], started at (R0, τ0, σ0); a generator of
+    evaluation requests (see _ask_eval). Leaves the final (R, τ) in R, tau, (σ, iterations,
+    status) in state and the accumulator row at the final state in acc (never re-evaluated).
 
     Steps (31)–(33): solve (H + C·D[H]) δ = -∇J with C starting at 1e-4, divided by 10 after an
     accepted step and multiplied by 10 after a rejected one; R <- exp([δω]×)R, τ += δτ, σ += δσ.
@@ -389,15 +482,11 @@ def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
     The paper's absolute test |J̃ - J| < 1e-10 is replaced by a relative one that also bounds the
     gradient: stop when the Newton decrement gᵀH⁻¹g, twice the decrease of J that a Newton step
     predicts, is below gtol·J (with J at the rounding floor counting as zero); when J can no
-    longer be lowered measurably, a few undamped steps polish the gradient. The final state's J,
-    gradient and Gauss–Newton H are returned, so the caller never re-evaluates.
-
-    Returns (R, τ, σ, acc, iterations, status), acc the accumulator row at the returned state.
+    longer be lowered measurably, a few undamped steps polish the gradient.
     """
-    acc = np.empty(NACC)
     trial = np.empty(NACC)
-    R = R0.copy()
-    tau = tau0.copy()
+    R[:, :] = R0
+    tau[:] = tau0
     sigma = sigma0
     Rt = np.empty((3, 3))
     taut = np.empty(3)
@@ -406,12 +495,17 @@ def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
     Hs = np.zeros((7, 7))
     Hd = np.empty((7, 7))
     rhs = np.empty(7)
-
-    evaluate(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, acc)
+    state[0] = sigma
+    state[1] = 0
+    if _ask_eval(direct, P, Q, V1, V2, frame, R, tau, sigma, rv, rR, acc):
+        yield REQ_EVAL
+        _sum_rows(parts, nch, NACC, acc)
     if acc[_NBAD] > 0:
-        return R, tau, sigma, acc, 0, SINGULAR_WEIGHT
+        state[2] = SINGULAR_WEIGHT
+        return
     if not np.isfinite(acc[_J]):
-        return R, tau, sigma, acc, 0, NONFINITE
+        state[2] = NONFINITE
+        return
 
     C = 1e-4
     status = MAX_ITER
@@ -425,7 +519,9 @@ def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
         if it >= _EXACT_AFTER:
             exact = True
         if exact:
-            _fd_hessian(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, nfree, Hs)
+            for kind in _fd_hessian_steps(direct, P, Q, V1, V2, frame, R, tau, sigma, nfree,
+                                          rv, rR, parts, nch, Hs):
+                yield kind
         else:
             Hs[:, :] = acc[_H:_H + 49].reshape(7, 7) + S
         dec = _decrement(Hs, g, nfree, work)
@@ -466,7 +562,9 @@ def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
             if not (sigt > 0.0):
                 C *= 10.0
                 continue
-            evaluate(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, Rt, taut, sigt, trial)
+            if _ask_eval(direct, P, Q, V1, V2, frame, Rt, taut, sigt, rv, rR, trial):
+                yield REQ_EVAL
+                _sum_rows(parts, nch, NACC, trial)
             Jt = trial[_J]
             # Step (6): accept J̃ < J, or J̃ ≈ J to within the rounding of J itself.
             if trial[_NBAD] == 0 and np.isfinite(Jt) and Jt <= J + _jtol(J, acc[_JSCALE]):
@@ -488,7 +586,9 @@ def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
         # polish with undamped Newton steps while they keep shrinking the decrement.
         g = acc[_G:_G + 7]
         if exact:
-            _fd_hessian(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, nfree, Hs)
+            for kind in _fd_hessian_steps(direct, P, Q, V1, V2, frame, R, tau, sigma, nfree,
+                                          rv, rR, parts, nch, Hs):
+                yield kind
         else:
             Hs[:, :] = acc[_H:_H + 49].reshape(7, 7) + S
         dec = _decrement(Hs, g, nfree, work)
@@ -507,11 +607,15 @@ def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
             sigt = _move(R, tau, sigma, delta, Rt, taut)
             if not (sigt > 0.0):
                 break
-            evaluate(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, Rt, taut, sigt, trial)
+            if _ask_eval(direct, P, Q, V1, V2, frame, Rt, taut, sigt, rv, rR, trial):
+                yield REQ_EVAL
+                _sum_rows(parts, nch, NACC, trial)
             if trial[_NBAD] > 0 or not (trial[_J] <= J + 2.0 * _jtol(J, acc[_JSCALE])):
                 break
             if exact:
-                _fd_hessian(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, Rt, taut, sigt, nfree, Hd)
+                for kind in _fd_hessian_steps(direct, P, Q, V1, V2, frame, Rt, taut, sigt, nfree,
+                                              rv, rR, parts, nch, Hd):
+                    yield kind
             else:
                 Hd[:, :] = trial[_H:_H + 49].reshape(7, 7) + S
             dec_t = _decrement(Hd, trial[_G:_G + 7], nfree, work)
@@ -534,7 +638,37 @@ def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree,
         else:
             status = STALLED
         break
-    return R, tau, sigma, acc, it, status
+    state[0] = sigma
+    state[1] = it
+    state[2] = status
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree, max_iter, gtol):
+    """The LM of _lm_steps on the data in the frame (c, 1/a, c', 1/b), serially.
+
+    Returns (R, τ, σ, acc, iterations, status), acc the accumulator row at the returned state."""
+    n = src.shape[0]
+    nch = n_chunks(n)
+    parts = np.empty((nch, NACC))
+    rv = np.zeros((NRV, 3))
+    rR = np.zeros((3, 3, 3))
+    frame = np.zeros((3, 3))
+    frame[0] = csrc
+    frame[1] = cdst
+    frame[2, 0] = inv_a
+    frame[2, 1] = inv_b
+    R = np.empty((3, 3))
+    tau = np.empty(3)
+    state = np.zeros(3)
+    acc = np.empty(NACC)
+    # `direct` must be typed bool as in _ml_steps, not as the literal True, or numba compiles a
+    # second copy of _lm_steps; being direct, the generator never yields
+    direct = n >= 0
+    for _ in _lm_steps(direct, src, dst, Vs, Vd, frame, R0, tau0, sigma0, nfree, max_iter, gtol,
+                       rv, rR, parts, nch, R, tau, state, acc):
+        pass
+    return R, tau, state[0], acc, int(state[1]), int(state[2])
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -552,18 +686,22 @@ def unpack(acc):
 
 
 # ==================================================================================================
-# End-to-end Method 3: checks, frame, Method-1 start, LM, covariance — one call per fit.
+# End-to-end Methods 3 and 1: checks, frame, Method-1 start, LM, covariance — one call per fit
+# (fit_ml, fit_isotropic; fit_ml_threads, fit_isotropic_threads spread the passes over threads).
 #
 # Returns codes and numbers that sim3fit.fit turns into messages and results.
-# Everything that fit.py's step-by-step numpy path does for method "ml" is done here in compiled
-# code, so a fit of 10 points costs about as much as a numpy Umeyama, and the batch runs one of
-# these per thread. The numpy path remains the reference (tests compare the two).
+# Everything that fit.py's step-by-step numpy path does for methods "ml" and "isotropic" is done
+# here in compiled code, and the batch runs one fit_ml per thread. The numpy path remains the
+# reference (tests compare the two).
+#
+# Passes over the data before the LM: REQ_CHECK (checks, centroids, mean covariances; it reads
+# every input once), REQ_SCATTER and REQ_ALONG (points only).
 #
 # Shared covariances. When every point has the same V0[r] and the same V0[r'], W is the same for
 # all points and J, its gradient and H depend on the data only through the centroids and the 6×6
 # second moment M of the stacked centred points (u, u'). Twelve pseudo-points ±sqrt(6/N)·z_k
 # (M = Σ z_k z_kᵀ) with covariances scaled by 12/N reproduce every sum exactly, so the LM runs on
-# 12 points whatever N is: the cost of the fit is one pass over the data, like Umeyama's.
+# 12 points whatever N is: the fit costs the three passes above, like an Umeyama.
 # ==================================================================================================
 
 
@@ -679,42 +817,6 @@ def _det3(A):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _spreads(P, c, axes):
-    """Centroid c, RMS distance from it (returned) and principal RMS spreads (descending) of P.
-
-    The spreads are measured along the eigenvectors of the scatter in a second pass, so a spread
-    far below sqrt(eps) of the largest is still resolved (as by a QR of the centred points)."""
-    n = P.shape[0]
-    for k in range(3):
-        acc = 0.0
-        for i in range(n):
-            acc += P[i, k]
-        c[k] = acc / n
-    S = np.zeros((3, 3))
-    for i in range(n):
-        d0 = P[i, 0] - c[0]
-        d1 = P[i, 1] - c[1]
-        d2 = P[i, 2] - c[2]
-        S[0, 0] += d0 * d0; S[0, 1] += d0 * d1; S[0, 2] += d0 * d2
-        S[1, 1] += d1 * d1; S[1, 2] += d1 * d2; S[2, 2] += d2 * d2
-    S[1, 0] = S[0, 1]; S[2, 0] = S[0, 2]; S[2, 1] = S[1, 2]
-    total = S[0, 0] + S[1, 1] + S[2, 2]
-    w, E = eigh3(S)
-    along = np.zeros(3)
-    for i in range(n):
-        d0 = P[i, 0] - c[0]
-        d1 = P[i, 1] - c[1]
-        d2 = P[i, 2] - c[2]
-        for k in range(3):
-            p = d0 * E[0, k] + d1 * E[1, k] + d2 * E[2, k]
-            along[k] += p * p
-    # eigh is ascending: axes descending
-    for k in range(3):
-        axes[k] = np.sqrt(along[2 - k] / n)
-    return np.sqrt(total / n), S
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
 def _frame_jacobian(R, s, c, a, b, npar, Jm):
     """∂(ω, t, s)/∂(ω, τ, σ), as sim3fit.fit.frame_jacobians."""
     for i in range(7):
@@ -775,38 +877,156 @@ def _inverse_jacobi(H, n, out):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _check_inputs(src, dst, Vs, Vd, info):
-    """Finite points, finite symmetric PSD covariances; True (with info filled) on a problem."""
-    n = src.shape[0]
-    for i in range(n):
-        for k in range(3):
-            if not np.isfinite(src[i, k]):
-                info[I_CODE] = SRC_NONFINITE
-                info[I_INDEX] = i
-                return True
-            if not np.isfinite(dst[i, k]):
-                info[I_CODE] = DST_NONFINITE
-                info[I_INDEX] = i
-                return True
-            if abs(src[i, k]) > RANGE_MAX or abs(dst[i, k]) > RANGE_MAX:
-                info[I_CODE] = SRC_RANGE if abs(src[i, k]) > RANGE_MAX else DST_RANGE
-                info[I_INDEX] = i
-                info[I_RATIO] = max(abs(src[i, k]), abs(dst[i, k]))
-                return True
-    return _first_defect(Vs, SRC_COV_DEFECT, info) or _first_defect(Vd, DST_COV_DEFECT, info)
+def _cov_ok(V, i):
+    """_defect(V[i]) == 0, computed without branches (the same tests, in the same arithmetic) so
+    that the check of a chunk vectorises; _defect names the defect of the matrices this rejects."""
+    c00 = V[i, 0, 0]; c01 = V[i, 0, 1]; c02 = V[i, 0, 2]
+    c10 = V[i, 1, 0]; c11 = V[i, 1, 1]; c12 = V[i, 1, 2]
+    c20 = V[i, 2, 0]; c21 = V[i, 2, 1]; c22 = V[i, 2, 2]
+    inf = np.inf
+    finite = ((abs(c00) < inf) & (abs(c01) < inf) & (abs(c02) < inf) & (abs(c10) < inf)
+              & (abs(c11) < inf) & (abs(c12) < inf) & (abs(c20) < inf) & (abs(c21) < inf)
+              & (abs(c22) < inf))
+    scale = max(max(max(abs(c00), abs(c01)), max(abs(c02), abs(c10))),
+                max(max(abs(c11), abs(c12)), max(max(abs(c20), abs(c21)), abs(c22))))
+    in_range = (scale == 0.0) | ((RANGE_MIN <= scale) & (scale <= RANGE_MAX))
+    inv = 1.0 / max(scale, RANGE_MIN)
+    symmetric = ((abs(c01 - c10) * inv <= _SYM_TOL) & (abs(c02 - c20) * inv <= _SYM_TOL)
+                 & (abs(c12 - c21) * inv <= _SYM_TOL))
+    d0 = c00 * inv
+    d1 = c11 * inv
+    d2 = c22 * inv
+    o01 = c01 * inv
+    o02 = c02 * inv
+    o12 = c12 * inv
+    t = -_PSD_TOL
+    det = d0 * (d1 * d2 - o12 * o12) - o01 * (o01 * d2 - o12 * o02) + o02 * (o01 * o12 - d1 * o02)
+    psd = ((d0 >= t) & (d1 >= t) & (d2 >= t) & (d0 * d1 - o01 * o01 >= t)
+           & (d0 * d2 - o02 * o02 >= t) & (d1 * d2 - o12 * o12 >= t) & (det >= t))
+    return finite & in_range & symmetric & psd
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _first_defect(V, code, info):
-    """True (info filled with `code`, the index and the kind) at the first defective matrix of V."""
-    for i in range(V.shape[0]):
-        d = _defect(V[i])
-        if d != 0:
-            info[I_CODE] = code
-            info[I_INDEX] = i
-            info[I_DEFECT] = d
-            return True
-    return False
+def _cov_sums(V, start, stop, out):
+    """out[:9] = Σ V[start:stop] (for the mean covariance)."""
+    for k in range(9):
+        out[k] = 0.0
+    for i in range(start, stop):
+        for r in range(3):
+            for c in range(3):
+                out[3 * r + c] += V[i, r, c]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _first_bad_cov(V, start, stop):
+    """Index of the first defective covariance in [start, stop), or -1."""
+    bad = False
+    for i in range(start, stop):
+        bad |= not _cov_ok(V, i)
+    if bad:
+        for i in range(start, stop):
+            if _defect(V[i]) != 0:
+                return i
+    return -1
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _check_chunk(src, dst, Vs, Vd, start, stop, out):
+    """REQ_CHECK on [start, stop): the first bad point (non-finite or beyond RANGE_MAX), the first
+    defective per-point covariance of each set (-1 for none) and the sums of points and covariances.
+    Row: [bad point, bad Vs, bad Vd, Σsrc (3), Σdst (3), ΣVs (9), ΣVd (9)]."""
+    bad = False
+    s0 = 0.0; s1 = 0.0; s2 = 0.0; d0 = 0.0; d1 = 0.0; d2 = 0.0
+    for i in range(start, stop):
+        x0 = src[i, 0]; x1 = src[i, 1]; x2 = src[i, 2]
+        y0 = dst[i, 0]; y1 = dst[i, 1]; y2 = dst[i, 2]
+        bad |= not ((abs(x0) <= RANGE_MAX) & (abs(x1) <= RANGE_MAX) & (abs(x2) <= RANGE_MAX)
+                    & (abs(y0) <= RANGE_MAX) & (abs(y1) <= RANGE_MAX) & (abs(y2) <= RANGE_MAX))
+        s0 += x0; s1 += x1; s2 += x2
+        d0 += y0; d1 += y1; d2 += y2
+    out[0] = -1.0
+    if bad:
+        for i in range(start, stop):
+            ok = True
+            for k in range(3):
+                ok &= abs(src[i, k]) <= RANGE_MAX and abs(dst[i, k]) <= RANGE_MAX
+            if not ok:
+                out[0] = i
+                break
+    out[3] = s0; out[4] = s1; out[5] = s2
+    out[6] = d0; out[7] = d1; out[8] = d2
+    out[1] = -1.0
+    out[2] = -1.0
+    for k in range(18):
+        out[9 + k] = 0.0
+    if Vs.shape[0] > 1:
+        out[1] = _first_bad_cov(Vs, start, stop)
+        _cov_sums(Vs, start, stop, out[9:18])
+    if Vd.shape[0] > 1:
+        out[2] = _first_bad_cov(Vd, start, stop)
+        _cov_sums(Vd, start, stop, out[18:27])
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _point_problem(src, dst, i, info):
+    """info for the bad point i (as the public layer's checks order them: src before dst,
+    non-finite before out of range)."""
+    info[I_INDEX] = i
+    for k in range(3):
+        if not np.isfinite(src[i, k]):
+            info[I_CODE] = SRC_NONFINITE
+            return
+        if not np.isfinite(dst[i, k]):
+            info[I_CODE] = DST_NONFINITE
+            return
+        if abs(src[i, k]) > RANGE_MAX or abs(dst[i, k]) > RANGE_MAX:
+            info[I_CODE] = SRC_RANGE if abs(src[i, k]) > RANGE_MAX else DST_RANGE
+            info[I_RATIO] = max(abs(src[i, k]), abs(dst[i, k]))
+            return
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _scatter_chunk(src, dst, c, cp, start, stop, out):
+    """REQ_SCATTER on [start, stop): Σ (r - c)(r - c)ᵀ (6: 00 01 02 11 12 22), the same of dst,
+    and K = Σ (r' - c')(r - c)ᵀ (9, row-major)."""
+    a00 = 0.0; a01 = 0.0; a02 = 0.0; a11 = 0.0; a12 = 0.0; a22 = 0.0
+    b00 = 0.0; b01 = 0.0; b02 = 0.0; b11 = 0.0; b12 = 0.0; b22 = 0.0
+    k00 = 0.0; k01 = 0.0; k02 = 0.0; k10 = 0.0; k11 = 0.0; k12 = 0.0; k20 = 0.0; k21 = 0.0; k22 = 0.0
+    for i in range(start, stop):
+        u0 = src[i, 0] - c[0]; u1 = src[i, 1] - c[1]; u2 = src[i, 2] - c[2]
+        v0 = dst[i, 0] - cp[0]; v1 = dst[i, 1] - cp[1]; v2 = dst[i, 2] - cp[2]
+        a00 += u0 * u0; a01 += u0 * u1; a02 += u0 * u2; a11 += u1 * u1; a12 += u1 * u2; a22 += u2 * u2
+        b00 += v0 * v0; b01 += v0 * v1; b02 += v0 * v2; b11 += v1 * v1; b12 += v1 * v2; b22 += v2 * v2
+        k00 += v0 * u0; k01 += v0 * u1; k02 += v0 * u2
+        k10 += v1 * u0; k11 += v1 * u1; k12 += v1 * u2
+        k20 += v2 * u0; k21 += v2 * u1; k22 += v2 * u2
+    out[0] = a00; out[1] = a01; out[2] = a02; out[3] = a11; out[4] = a12; out[5] = a22
+    out[6] = b00; out[7] = b01; out[8] = b02; out[9] = b11; out[10] = b12; out[11] = b22
+    out[12] = k00; out[13] = k01; out[14] = k02; out[15] = k10; out[16] = k11; out[17] = k12
+    out[18] = k20; out[19] = k21; out[20] = k22
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _along_chunk(src, dst, c, cp, Es, Ed, start, stop, out):
+    """REQ_ALONG on [start, stop): Σ ((r - c)·Es[:, k])² (3) and the same for dst with Ed (3)."""
+    for k in range(6):
+        out[k] = 0.0
+    for i in range(start, stop):
+        u0 = src[i, 0] - c[0]; u1 = src[i, 1] - c[1]; u2 = src[i, 2] - c[2]
+        v0 = dst[i, 0] - cp[0]; v1 = dst[i, 1] - cp[1]; v2 = dst[i, 2] - cp[2]
+        for k in range(3):
+            p = u0 * Es[0, k] + u1 * Es[1, k] + u2 * Es[2, k]
+            q = v0 * Ed[0, k] + v1 * Ed[1, k] + v2 * Ed[2, k]
+            out[k] += p * p
+            out[3 + k] += q * q
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _sym3(v, k0, out):
+    """out = the symmetric 3×3 from the six entries v[k0:k0+6] (00 01 02 11 12 22)."""
+    out[0, 0] = v[k0]; out[0, 1] = v[k0 + 1]; out[0, 2] = v[k0 + 2]
+    out[1, 1] = v[k0 + 3]; out[1, 2] = v[k0 + 4]; out[2, 2] = v[k0 + 5]
+    out[1, 0] = out[0, 1]; out[2, 0] = out[0, 2]; out[2, 1] = out[1, 2]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -825,33 +1045,82 @@ def _geometry_code(a, c, axes_s, b, cp, axes_d, info):
     return OK
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
-def _prepare(src, dst, Vs, Vd, info, c, cp, ab, R1):
-    """What Methods 1 and 3 share: the checks, the frame (centroids c, c' and RMS sizes a, b in ab),
-    Method 1's SVD rotation R1 (§6, det +1) and the warning flags. False when info holds a problem."""
+@njit(nogil=True, error_model="numpy")  # a generator: see "Reverse communication"
+def _prepare_steps(direct, src, dst, Vs, Vd, rv, rR, parts, nch, info, c, cp, ab, R1, Ssrc, Sdst,
+                   Kc):
+    """What Methods 1 and 3 share, as a generator of passes (REQ_CHECK, REQ_SCATTER, REQ_ALONG):
+    the checks, the frame (centroids c, c' and RMS sizes a, b in ab), Method 1's SVD rotation R1
+    (§6, det +1), the warning flags, and for later use the scatters Ssrc = Σ(r - c)(r - c)ᵀ,
+    Sdst (the same of dst) and K = Σ(r' - c')(r - c)ᵀ in the user's units. Leaves info[I_CODE] != OK on a problem."""
     n = src.shape[0]
-    if _check_inputs(src, dst, Vs, Vd, info):
-        return False
+    row = np.empty(NACC)
+    # --- checks (points first, then src_cov, then dst_cov, each in index order) ---------------
+    if _ask_pass(REQ_CHECK, direct, src, dst, Vs, Vd, rv, rR, parts, nch):
+        yield REQ_CHECK
+    for which in range(3):
+        for k in range(nch):
+            if parts[k, which] >= 0:
+                i = int(parts[k, which])
+                if which == 0:
+                    _point_problem(src, dst, i, info)
+                else:
+                    info[I_CODE] = SRC_COV_DEFECT if which == 1 else DST_COV_DEFECT
+                    info[I_INDEX] = i
+                    info[I_DEFECT] = _defect(Vs[i] if which == 1 else Vd[i])
+                return
+        if which == 0 and Vs.shape[0] == 1 and _defect(Vs[0]) != 0:
+            info[I_CODE] = SRC_COV_DEFECT
+            info[I_DEFECT] = _defect(Vs[0])
+            return
+        if which == 1 and Vd.shape[0] == 1 and _defect(Vd[0]) != 0:
+            info[I_CODE] = DST_COV_DEFECT
+            info[I_DEFECT] = _defect(Vd[0])
+            return
+    _sum_rows(parts, nch, 27, row)
+    Vm = np.empty((3, 3))
+    Vdm = np.empty((3, 3))
+    for r in range(3):
+        c[r] = row[3 + r] / n
+        cp[r] = row[6 + r] / n
+        for q in range(3):
+            Vm[r, q] = row[9 + 3 * r + q] / n if Vs.shape[0] > 1 else Vs[0, r, q]
+            Vdm[r, q] = row[18 + 3 * r + q] / n if Vd.shape[0] > 1 else Vd[0, r, q]
+    # --- frame: RMS sizes and principal spreads --------------------------------------------------
+    for k in range(3):
+        rv[RV_C, k] = c[k]
+        rv[RV_CP, k] = cp[k]
+    if _ask_pass(REQ_SCATTER, direct, src, dst, Vs, Vd, rv, rR, parts, nch):
+        yield REQ_SCATTER
+    _sum_rows(parts, nch, 21, row)
+    _sym3(row, 0, Ssrc)
+    _sym3(row, 6, Sdst)
+    for r in range(3):
+        for q in range(3):
+            Kc[r, q] = row[12 + 3 * r + q]
+    a = np.sqrt((Ssrc[0, 0] + Ssrc[1, 1] + Ssrc[2, 2]) / n)
+    b = np.sqrt((Sdst[0, 0] + Sdst[1, 1] + Sdst[2, 2]) / n)
+    # spreads measured along the eigenvectors of the scatter in a pass of their own, so that a
+    # spread far below sqrt(eps) of the largest is still resolved (as by a QR of the centred points)
+    _, Es = eigh3(Ssrc)
+    _, Ed = eigh3(Sdst)
+    rR[1] = Es
+    rR[2] = Ed
+    if _ask_pass(REQ_ALONG, direct, src, dst, Vs, Vd, rv, rR, parts, nch):
+        yield REQ_ALONG
+    _sum_rows(parts, nch, 6, row)
     axes_s = np.empty(3)
     axes_d = np.empty(3)
-    a, S_src = _spreads(src, c, axes_s)
-    b, _ = _spreads(dst, cp, axes_d)
+    for k in range(3):  # eigh3 is ascending: axes descending
+        axes_s[k] = np.sqrt(row[2 - k] / n)
+        axes_d[k] = np.sqrt(row[5 - k] / n)
     code = _geometry_code(a, c, axes_s, b, cp, axes_d, info)
     if code != OK:
         info[I_CODE] = code
-        return False
+        return
     ab[0] = a
     ab[1] = b
-    # Method 1's rotation from the frame u = (r - c)/a, u' = (r' - c')/b
-    inv_a = 1.0 / a
-    inv_b = 1.0 / b
-    Kc = np.zeros((3, 3))
-    for i in range(n):
-        for j in range(3):
-            vj = (dst[i, j] - cp[j]) * inv_b
-            for k in range(3):
-                Kc[j, k] += vj * (src[i, k] - c[k]) * inv_a
-    U, Sv, Vt = np.linalg.svd(Kc)
+    # --- Method 1's rotation from the frame u = (r - c)/a, u' = (r' - c')/b ----------------------
+    U, Sv, Vt = np.linalg.svd(Kc / (a * b))
     det = _det3(U) * _det3(Vt)
     if det < 0:
         for j in range(3):
@@ -863,74 +1132,177 @@ def _prepare(src, dst, Vs, Vd, info, c, cp, ab, R1):
             info[I_REFLECT] = 1.0
     R1[:, :] = U @ Vt
     # near-collinear on the data whitened by the mean covariance (cf. _validate.whitened_collinearity)
-    Vm = np.zeros((3, 3))
-    Vdm = np.zeros((3, 3))
-    for i in range(Vs.shape[0]):
-        for j in range(3):
-            for k in range(3):
-                Vm[j, k] += Vs[i, j, k]
-    for i in range(Vd.shape[0]):
-        for j in range(3):
-            for k in range(3):
-                Vdm[j, k] += Vd[i, j, k]
-    Vm /= Vs.shape[0]
-    Vdm /= Vd.shape[0]
     ss = b / a
     Vm += R1.T @ Vdm @ R1 / (ss * ss)
     Vm = 0.5 * (Vm + Vm.T)
     w, E = eigh3(Vm)
-    Sw = S_src
+    Sw = Ssrc.copy()
     if w[0] > 1e-12 * w[2]:
         T = np.empty((3, 3))
         for j in range(3):
             for k in range(3):
                 T[j, k] = E[j, k] / np.sqrt(w[k])
-        Sw = T.T @ S_src @ T
+        Sw = T.T @ Ssrc @ T
     ew, _ = eigh3(Sw)
     info[I_COLLIN] = np.sqrt(max(ew[1], 0.0) / ew[2]) if ew[2] > 0 else 0.0
-    return True
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def fit_ml(src, dst, Vs, Vd, nfree, max_iter, gtol):
-    """Method 3 for one problem. Returns (info, R, t, s, cost, cov_apriori, gradient_user).
+def _skew_into(w, out):
+    """out = [w]× (the diagonal stays as it is: zero)."""
+    out[0, 1] = -w[2]; out[0, 2] = w[1]
+    out[1, 0] = w[2]; out[1, 2] = -w[0]
+    out[2, 0] = -w[1]; out[2, 1] = w[0]
 
-    info[I_CODE] is a problem code (see the top of the module) with info[I_INDEX] the offending
-    point and info[I_DEFECT] the covariance defect kind; otherwise info holds the iteration count,
-    the LM status, the number of singular points, the warning flags (reflection, near-collinear
-    with its whitened ratio) and whether H was singular. nfree: 7 similarity, 6 rigid."""
-    info = np.zeros(NINFO)
-    R = np.eye(3)
-    t = np.zeros(3)
-    cov = np.full((7, 7), np.inf)
-    grad = np.zeros(7)
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _matmul3(A, B, out):
+    for r in range(3):
+        for k in range(3):
+            out[r, k] = A[r, 0] * B[0, k] + A[r, 1] * B[1, k] + A[r, 2] * B[2, k]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _cov1_chunk(src, dst, Vs, Vd, c, cp, R, Gi, Rc, s, S, nfree, start, stop, out):
+    """REQ_COV1 on [start, stop): Σ_α J_α V0[r_α] J_αᵀ + J'_α V0[r'_α] J'_αᵀ, upper triangle into
+    out[7r + q], for the first-order covariance of Method 1 (see fit_isotropic for the formulas)."""
+    n = src.shape[0]
+    sr = 1.0 if nfree == 6 else s
+    for k in range(49):
+        out[k] = 0.0
+    Js = np.zeros((7, 3))
+    Jd = np.zeros((7, 3))
+    X = np.empty(3)
+    cx = np.zeros((3, 3))
+    _skew_into(Rc, cx)
+    u = np.empty(3)
+    v = np.empty(3)
+    Ru = np.empty(3)
+    vx = np.zeros((3, 3))
+    rx = np.zeros((3, 3))
+    M1 = np.empty((3, 3))
+    Ws = np.empty((3, 3))
+    Wd = np.empty((3, 3))
+    Ts = np.empty((3, 3))
+    Td = np.empty((3, 3))
+    for i in range(start, stop):
+        for k in range(3):
+            u[k] = src[i, k] - c[k]
+            v[k] = dst[i, k] - cp[k]
+        for k in range(3):
+            Ru[k] = R[k, 0] * u[0] + R[k, 1] * u[1] + R[k, 2] * u[2]
+        _skew_into(v, vx)
+        _skew_into(Ru, rx)
+        # ∂ω: -G⁻¹ [v]× R and G⁻¹ [Ru]×
+        _matmul3(vx, R, M1)
+        _matmul3(Gi, M1, Ws)
+        _matmul3(Gi, rx, Wd)
+        for r in range(3):
+            for k in range(3):
+                Ws[r, k] = -Ws[r, k]
+        _matmul3(cx, Ws, Ts)
+        _matmul3(cx, Wd, Td)
+        for r in range(3):
+            for k in range(3):
+                Ts[r, k] = (-sr / n) * R[r, k] + sr * Ts[r, k]
+                Td[r, k] = (1.0 / n if r == k else 0.0) + sr * Td[r, k]
+        for r in range(3):
+            for k in range(3):
+                Js[r, k] = Ws[r, k]
+                Jd[r, k] = Wd[r, k]
+        if nfree == 7:
+            for k in range(3):
+                ds_s = -s * u[k] / S
+                ds_d = v[k] / (s * S)
+                Js[6, k] = ds_s
+                Jd[6, k] = ds_d
+                for r in range(3):
+                    Ts[r, k] -= Rc[r] * ds_s
+                    Td[r, k] -= Rc[r] * ds_d
+        for r in range(3):
+            for k in range(3):
+                Js[3 + r, k] = Ts[r, k]
+                Jd[3 + r, k] = Td[r, k]
+        for which in range(2):
+            J3 = Js if which == 0 else Jd
+            V = (Vs[0] if Vs.shape[0] == 1 else Vs[i]) if which == 0 else (Vd[0] if Vd.shape[0] == 1 else Vd[i])
+            for r in range(nfree):
+                for k in range(3):
+                    acc = 0.0
+                    for l in range(3):
+                        acc += J3[r, l] * V[l, k]
+                    X[k] = acc
+                for q in range(r, nfree):
+                    acc = 0.0
+                    for k in range(3):
+                        acc += X[k] * J3[q, k]
+                    out[7 * r + q] += acc
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _service(kind, src, dst, Vs, Vd, rv, rR, start, stop, out):
+    """The pass over points [start, stop) that a pipeline requested (REQ_*), into one row of parts."""
+    if kind == REQ_EVAL:
+        accumulate_range(src, dst, Vs, Vd, rv[RV_C], rv[RV_SCAL, 0], rv[RV_CP], rv[RV_SCAL, 1],
+                         rR[0], rv[RV_TAU], rv[RV_SCAL, 2], start, stop, out)
+    elif kind == REQ_CHECK:
+        _check_chunk(src, dst, Vs, Vd, start, stop, out)
+    elif kind == REQ_SCATTER:
+        _scatter_chunk(src, dst, rv[RV_C], rv[RV_CP], start, stop, out)
+    elif kind == REQ_ALONG:
+        _along_chunk(src, dst, rv[RV_C], rv[RV_CP], rR[1], rR[2], start, stop, out)
+    elif kind == REQ_COV1:
+        _cov1_chunk(src, dst, Vs, Vd, rv[RV_C], rv[RV_CP], rR[0], rR[1], rv[RV_RC],
+                    rv[RV_ISO, 0], rv[RV_ISO, 1], int(rv[RV_ISO, 2]), start, stop, out)
+
+
+@njit(nogil=True, error_model="numpy")  # a generator: see "Reverse communication"
+def _ml_steps(direct, src, dst, Vs, Vd, nfree, max_iter, gtol, rv, rR, parts, nch, info, R, t,
+              res, cov, grad):
+    """Method 3 for one problem as a generator of passes (the drivers are fit_ml and fit_ml_threads).
+
+    Fills info (see fit_ml), R, t, res = (s, J) and cov (a-priori, (ω, t, s) order), grad (the
+    gradient of J over (ω, t, s) in the user's units)."""
     n = src.shape[0]
     c = np.empty(3)
     cp = np.empty(3)
     ab = np.empty(2)
     R1 = np.eye(3)
-    if not _prepare(src, dst, Vs, Vd, info, c, cp, ab, R1):
-        return info, R, t, 1.0, np.inf, cov, grad
+    Ssrc = np.empty((3, 3))
+    Sdst = np.empty((3, 3))
+    Kc = np.empty((3, 3))
+    for kind in _prepare_steps(direct, src, dst, Vs, Vd, rv, rR, parts, nch, info, c, cp, ab, R1,
+                               Ssrc, Sdst, Kc):
+        yield kind
+    if info[I_CODE] != OK:
+        return
     a = ab[0]
     b = ab[1]
     inv_a = 1.0 / a
     inv_b = 1.0 / b
     s1 = 1.0 if nfree == 6 else b / a
     sigma1 = s1 * a / b
+    frame = np.zeros((3, 3))
+    frame[0] = c
+    frame[1] = cp
+    frame[2, 0] = inv_a
+    frame[2, 1] = inv_b
     # --- LM -------------------------------------------------------------------------------
     tau0 = np.zeros(3)
     shared = Vs.shape[0] == 1 and Vd.shape[0] == 1 and n > 12
+    P = src
+    Q = dst
+    V1 = Vs
+    V2 = Vd
     if shared:
         # twelve pseudo-points with the data's centroid (zero) and second moment in the frame
-        M = np.zeros((6, 6))
-        z = np.empty(6)
-        for i in range(n):
+        M = np.empty((6, 6))
+        for j in range(3):
             for k in range(3):
-                z[k] = (src[i, k] - c[k]) * inv_a
-                z[3 + k] = (dst[i, k] - cp[k]) * inv_b
-            for j in range(6):
-                for k in range(6):
-                    M[j, k] += z[j] * z[k]
+                M[j, k] = Ssrc[j, k] * inv_a * inv_a
+                M[3 + j, k] = Kc[j, k] * inv_a * inv_b
+                M[k, 3 + j] = M[3 + j, k]
+                M[3 + j, 3 + k] = Sdst[j, k] * inv_b * inv_b
         lam, Z = np.linalg.eigh(M)
         ps = np.empty((12, 3))
         pd = np.empty((12, 3))
@@ -946,26 +1318,38 @@ def fit_ml(src, dst, Vs, Vd, nfree, max_iter, gtol):
         Vd_p = np.empty((1, 3, 3))
         Vs_p[0] = Vs[0] * (w12 * inv_a * inv_a)
         Vd_p[0] = Vd[0] * (w12 * inv_b * inv_b)
-        zero = np.zeros(3)
-        Rf, tau, sigma, acc, it, st = lm_fit(ps, pd, Vs_p, Vd_p, zero, 1.0, zero, 1.0, R1, tau0,
-                                              sigma1, nfree, max_iter, gtol)
-    else:
-        Rf, tau, sigma, acc, it, st = lm_fit(src, dst, Vs, Vd, c, inv_a, cp, inv_b, R1, tau0,
-                                              sigma1, nfree, max_iter, gtol)
-    info[I_ITER] = it
+        P = ps
+        Q = pd
+        V1 = Vs_p
+        V2 = Vd_p
+        frame = np.zeros((3, 3))  # the pseudo-points are in the normalised frame
+        frame[2, 0] = 1.0
+        frame[2, 1] = 1.0
+    Rf = np.empty((3, 3))
+    tau = np.empty(3)
+    state = np.zeros(3)
+    acc = np.empty(NACC)
+    for kind in _lm_steps(direct or shared, P, Q, V1, V2, frame, R1, tau0, sigma1, nfree, max_iter,
+                          gtol, rv, rR, parts, nch, Rf, tau, state, acc):
+        yield kind
+    sigma = state[0]
+    st = int(state[2])
+    info[I_ITER] = state[1]
     info[I_STATUS] = st
     info[I_NBAD] = acc[_NBAD]
-    if st == SINGULAR_WEIGHT and it == 0:
+    if st == SINGULAR_WEIGHT and state[1] == 0:
         info[I_CODE] = SINGULAR_START
-        return info, R, t, 1.0, np.inf, cov, grad
+        return
     # --- back to the user's frame ------------------------------------------------------------
     # re-orthonormalise R (products of rotations drift by rounding): one Newton–Schulz step of
     # the polar decomposition, R <- R (3I - RᵀR)/2, squares the (tiny) deviation
-    R = 0.5 * Rf @ (3.0 * np.eye(3) - Rf.T @ Rf)
+    R[:, :] = 0.5 * Rf @ (3.0 * np.eye(3) - Rf.T @ Rf)
     s = 1.0 if nfree == 6 else sigma * b / a
     Rc = R @ c
     for j in range(3):
         t[j] = b * tau[j] - s * Rc[j] + cp[j]
+    res[0] = s
+    res[1] = acc[_J]
     Jm = np.zeros((7, 7))
     _frame_jacobian(R, s, c, a, b, nfree, Jm)
     H = acc[_H:_H + 49].reshape(7, 7)
@@ -1000,40 +1384,27 @@ def fit_ml(src, dst, Vs, Vd, nfree, max_iter, gtol):
         for k in range(3):
             acc3 += Jm[3 + k, i] * grad[3 + k]
         grad[i] = g[i] - acc3
-    return info, R, t, s, acc[_J], cov, grad
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
-def _skew_into(w, out):
-    """out = [w]× (the diagonal stays as it is: zero)."""
-    out[0, 1] = -w[2]; out[0, 2] = w[1]
-    out[1, 0] = w[2]; out[1, 2] = -w[0]
-    out[2, 0] = -w[1]; out[2, 1] = w[0]
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def _matmul3(A, B, out):
-    for r in range(3):
-        for k in range(3):
-            out[r, k] = A[r, 0] * B[0, k] + A[r, 1] * B[1, k] + A[r, 2] * B[2, k]
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def fit_isotropic(src, dst, Vs, Vd, nfree):
-    """Method 1 (§6) for one problem in one call: checks, closed form, J (9) at the estimate and the
-    first-order covariance — the compiled twin of _closed_form.isotropic_covariance (same formulas:
+@njit(nogil=True, error_model="numpy")  # a generator: see "Reverse communication"
+def _iso_steps(direct, src, dst, Vs, Vd, nfree, rv, rR, parts, nch, info, R, t, res, cov):
+    """Method 1 (§6) for one problem as a generator of passes (drivers: fit_isotropic and
+    fit_isotropic_threads): checks, closed form, J (9) at the estimate and the first-order
+    covariance — the compiled twin of _closed_form.isotropic_covariance (same formulas:
     ∂ω/∂r_α = -G⁻¹[ũ'_α]×R, ∂ω/∂r'_α = G⁻¹[Rũ_α]×, G = tr B·I - B, B = K Rᵀ; ∂s/∂r_α = -s ũ_α/S,
-    ∂s/∂r'_α = ũ'_α/(sS); δt = δr'_c - δs·Rr_c + s[Rr_c]×δω). Returns (info, R, t, s, cost, cov)."""
-    info = np.zeros(NINFO)
+    ∂s/∂r'_α = ũ'_α/(sS); δt = δr'_c - δs·Rr_c + s[Rr_c]×δω). Fills info, R, t, res = (s, J), cov."""
     n = src.shape[0]
     c = np.empty(3)
     cp = np.empty(3)
     ab = np.empty(2)
-    R = np.eye(3)
-    t = np.zeros(3)
-    cov = np.full((7, 7), np.inf)
-    if not _prepare(src, dst, Vs, Vd, info, c, cp, ab, R):
-        return info, R, t, 1.0, np.inf, cov
+    Ssrc = np.empty((3, 3))
+    Sdst = np.empty((3, 3))
+    K3 = np.empty((3, 3))
+    for kind in _prepare_steps(direct, src, dst, Vs, Vd, rv, rR, parts, nch, info, c, cp, ab, R,
+                               Ssrc, Sdst, K3):
+        yield kind
+    if info[I_CODE] != OK:
+        return
     a = ab[0]
     b = ab[1]
     s = 1.0 if nfree == 6 else b / a
@@ -1041,103 +1412,114 @@ def fit_isotropic(src, dst, Vs, Vd, nfree):
     for j in range(3):
         t[j] = cp[j] - s * Rc[j]
     # J at the estimate, in the frame (τ = 0 there since t = r'_c - sRr_c)
+    frame = np.zeros((3, 3))
+    frame[0] = c
+    frame[1] = cp
+    frame[2, 0] = 1.0 / a
+    frame[2, 1] = 1.0 / b
     acc = np.empty(NACC)
-    evaluate(src, dst, Vs, Vd, c, 1.0 / a, cp, 1.0 / b, R, np.zeros(3), s * a / b, acc)
+    if _ask_eval(direct, src, dst, Vs, Vd, frame, R, np.zeros(3), s * a / b, rv, rR, acc):
+        yield REQ_EVAL
+        _sum_rows(parts, nch, NACC, acc)
     if acc[_NBAD] > 0:
         info[I_CODE] = SINGULAR_START
         info[I_NBAD] = acc[_NBAD]
-        return info, R, t, 1.0, np.inf, cov
+        return
+    res[0] = s
+    res[1] = acc[_J]
     # B = K Rᵀ with K = Σ ũ'ũᵀ (user units, centred), G = tr B·I - B
-    K3 = np.zeros((3, 3))
-    S = 0.0
-    for i in range(n):
-        for j in range(3):
-            uj = src[i, j] - c[j]
-            S += uj * uj
-            for k in range(3):
-                K3[k, j] += (dst[i, k] - cp[k]) * uj
+    S = Ssrc[0, 0] + Ssrc[1, 1] + Ssrc[2, 2]
     B = K3 @ R.T
     B = 0.5 * (B + B.T)
     G = -B
     tr = B[0, 0] + B[1, 1] + B[2, 2]
     for j in range(3):
         G[j, j] += tr
-    Gi = np.linalg.inv(G)
-    sr = 1.0 if nfree == 6 else s
-    C = np.zeros((7, 7))
-    Js = np.zeros((7, 3))
-    Jd = np.zeros((7, 3))
-    X = np.empty(3)
-    cx = np.array([[0.0, -Rc[2], Rc[1]], [Rc[2], 0.0, -Rc[0]], [-Rc[1], Rc[0], 0.0]])
-    eye_n = np.eye(3) / n
-    # per-point buffers (no allocation inside the loop)
-    u = np.empty(3)
-    v = np.empty(3)
-    Ru = np.empty(3)
-    vx = np.zeros((3, 3))
-    rx = np.zeros((3, 3))
-    M1 = np.empty((3, 3))
-    Ws = np.empty((3, 3))
-    Wd = np.empty((3, 3))
-    Ts = np.empty((3, 3))
-    Td = np.empty((3, 3))
-    for i in range(n):
-        for k in range(3):
-            u[k] = src[i, k] - c[k]
-            v[k] = dst[i, k] - cp[k]
-        for k in range(3):
-            Ru[k] = R[k, 0] * u[0] + R[k, 1] * u[1] + R[k, 2] * u[2]
-        _skew_into(v, vx)
-        _skew_into(Ru, rx)
-        # ∂ω: -G⁻¹ [v]× R and G⁻¹ [Ru]×
-        _matmul3(vx, R, M1)
-        _matmul3(Gi, M1, Ws)
-        _matmul3(Gi, rx, Wd)
-        for r in range(3):
-            for k in range(3):
-                Ws[r, k] = -Ws[r, k]
-        _matmul3(cx, Ws, Ts)
-        _matmul3(cx, Wd, Td)
-        for r in range(3):
-            for k in range(3):
-                Ts[r, k] = (-sr / n) * R[r, k] + sr * Ts[r, k]
-                Td[r, k] = eye_n[r, k] + sr * Td[r, k]
-        for r in range(3):
-            for k in range(3):
-                Js[r, k] = Ws[r, k]
-                Jd[r, k] = Wd[r, k]
-        if nfree == 7:
-            for k in range(3):
-                ds_s = -s * u[k] / S
-                ds_d = v[k] / (s * S)
-                Js[6, k] = ds_s
-                Jd[6, k] = ds_d
-                for r in range(3):
-                    Ts[r, k] -= Rc[r] * ds_s
-                    Td[r, k] -= Rc[r] * ds_d
-        for r in range(3):
-            for k in range(3):
-                Js[3 + r, k] = Ts[r, k]
-                Jd[3 + r, k] = Td[r, k]
-        for which in range(2):
-            J3 = Js if which == 0 else Jd
-            V = (Vs[0] if Vs.shape[0] == 1 else Vs[i]) if which == 0 else (Vd[0] if Vd.shape[0] == 1 else Vd[i])
-            for r in range(nfree):
-                for k in range(3):
-                    acc2 = 0.0
-                    for l in range(3):
-                        acc2 += J3[r, l] * V[l, k]
-                    X[k] = acc2
-                for q in range(r, nfree):
-                    acc3 = 0.0
-                    for k in range(3):
-                        acc3 += X[k] * J3[q, k]
-                    C[r, q] += acc3
+    rR[0] = R
+    rR[1] = np.linalg.inv(G)
+    for k in range(3):
+        rv[RV_C, k] = c[k]
+        rv[RV_CP, k] = cp[k]
+        rv[RV_RC, k] = Rc[k]
+    rv[RV_ISO, 0] = s
+    rv[RV_ISO, 1] = S
+    rv[RV_ISO, 2] = nfree
+    if _ask_pass(REQ_COV1, direct, src, dst, Vs, Vd, rv, rR, parts, nch):
+        yield REQ_COV1
+    row = np.empty(NACC)
+    _sum_rows(parts, nch, 49, row)
     for r in range(nfree):
         for q in range(r, nfree):
-            cov[r, q] = C[r, q]
-            cov[q, r] = C[r, q]
-    return info, R, t, s, acc[_J], cov
+            cov[r, q] = row[7 * r + q]
+            cov[q, r] = row[7 * r + q]
+
+
+# --- drivers -------------------------------------------------------------------------------------
+# The serial drivers run the pipelines `direct` (they do every pass themselves and never yield);
+# the threaded drivers serve the passes they yield with a prange over the chunks. The prange must
+# sit in the body of the top-level function (see "Reverse communication" above). Results do not
+# depend on the driver. `direct` is computed, not written as a literal, so that numba types it as
+# bool in both and compiles each pipeline once.
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _outputs(n):
+    info = np.zeros(NINFO)
+    R = np.eye(3)
+    t = np.zeros(3)
+    res = np.array([1.0, np.inf])
+    cov = np.full((7, 7), np.inf)
+    grad = np.zeros(7)
+    nch = n_chunks(n)
+    return info, R, t, res, cov, grad, nch, np.empty((nch, NACC)), np.zeros((NRV, 3)), np.zeros((3, 3, 3))
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def fit_ml(src, dst, Vs, Vd, nfree, max_iter, gtol):
+    """Method 3 for one problem, serially. Returns (info, R, t, s, cost, cov_apriori, gradient_user).
+
+    info[I_CODE] is a problem code (see the top of the module) with info[I_INDEX] the offending
+    point and info[I_DEFECT] the covariance defect kind; otherwise info holds the iteration count,
+    the LM status, the number of singular points, the warning flags (reflection, near-collinear
+    with its whitened ratio) and whether H was singular. nfree: 7 similarity, 6 rigid."""
+    n = src.shape[0]
+    info, R, t, res, cov, grad, nch, parts, rv, rR = _outputs(n)
+    for _ in _ml_steps(n >= 0, src, dst, Vs, Vd, nfree, max_iter, gtol, rv, rR, parts, nch, info,
+                       R, t, res, cov, grad):
+        pass
+    return info, R, t, res[0], res[1], cov, grad
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def fit_ml_threads(src, dst, Vs, Vd, nfree, max_iter, gtol):
+    """fit_ml with every pass over the points spread over numba's threads (same results)."""
+    n = src.shape[0]
+    info, R, t, res, cov, grad, nch, parts, rv, rR = _outputs(n)
+    for kind in _ml_steps(n < 0, src, dst, Vs, Vd, nfree, max_iter, gtol, rv, rR, parts, nch, info,
+                          R, t, res, cov, grad):
+        for k in prange(nch):
+            _service(kind, src, dst, Vs, Vd, rv, rR, k * CHUNK, min(n, (k + 1) * CHUNK), parts[k])
+    return info, R, t, res[0], res[1], cov, grad
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def fit_isotropic(src, dst, Vs, Vd, nfree):
+    """Method 1 for one problem, serially. Returns (info, R, t, s, cost, cov_apriori)."""
+    n = src.shape[0]
+    info, R, t, res, cov, _, nch, parts, rv, rR = _outputs(n)
+    for _ in _iso_steps(n >= 0, src, dst, Vs, Vd, nfree, rv, rR, parts, nch, info, R, t, res, cov):
+        pass
+    return info, R, t, res[0], res[1], cov
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def fit_isotropic_threads(src, dst, Vs, Vd, nfree):
+    """fit_isotropic with every pass over the points spread over numba's threads (same results)."""
+    n = src.shape[0]
+    info, R, t, res, cov, _, nch, parts, rv, rR = _outputs(n)
+    for kind in _iso_steps(n < 0, src, dst, Vs, Vd, nfree, rv, rR, parts, nch, info, R, t, res, cov):
+        for k in prange(nch):
+            _service(kind, src, dst, Vs, Vd, rv, rR, k * CHUNK, min(n, (k + 1) * CHUNK), parts[k])
+    return info, R, t, res[0], res[1], cov
 
 
 @njit(cache=True, parallel=True, error_model="numpy")

@@ -8,10 +8,13 @@ radians, the user's units, and 1.
 
 from __future__ import annotations
 
+import threading
+import warnings as _warnings
+
+import numba
 import numpy as np
 
 from . import _kernels as K
-import warnings as _warnings
 
 from ._closed_form import (isotropic_covariance, isotropic_fit, ml_rotation_covariance,
                            reflection_fits_better, skew, svd_rotation)
@@ -165,7 +168,23 @@ def orthonormalise(R):
     return U @ Vt
 
 
+# Single fits of at least this many points spread their passes over numba's threads (the
+# serial and threaded kernels give bit-identical results; below this the threads cost more
+# than they save, see benchmarks/). One threaded kernel runs at a time: numba's workqueue
+# threading layer aborts the process on concurrent parallel launches, so a fit called while
+# another holds the lock (from a user's thread pool, say) runs serially instead.
+THREADS_MIN_POINTS = 20_000
+_PARALLEL_LOCK = threading.Lock()
 
+
+def _run_kernel(serial, threaded, n, *args):
+    """serial(*args), or threaded(*args) for large n when more than one numba thread is set."""
+    if n >= THREADS_MIN_POINTS and numba.get_num_threads() > 1 and _PARALLEL_LOCK.acquire(blocking=False):
+        try:
+            return threaded(*args)
+        finally:
+            _PARALLEL_LOCK.release()
+    return serial(*args)
 
 
 def _check_options(method, max_iter):
@@ -382,7 +401,8 @@ def _fit_isotropic_compiled(src, dst, src_cov, dst_cov, fix_scale):
     src, dst, Vs, Vd = _compiled_inputs(src, dst, src_cov, dst_cov)
     n = src.shape[0]
     npar = 6 if fix_scale else 7
-    info, R, t, s, J, cov = K.fit_isotropic(src, dst, Vs, Vd, npar)
+    info, R, t, s, J, cov = _run_kernel(K.fit_isotropic, K.fit_isotropic_threads, n,
+                                        src, dst, Vs, Vd, npar)
     _raise_problem(info, Vs, Vd)
     geometry_warnings = pipeline_warnings(info)
     for w in geometry_warnings:
@@ -400,7 +420,8 @@ def _fit_ml_compiled(src, dst, src_cov, dst_cov, fix_scale, max_iter, gtol):
     src, dst, Vs, Vd = _compiled_inputs(src, dst, src_cov, dst_cov)
     n = src.shape[0]
     npar = 6 if fix_scale else 7
-    info, R, t, s, J, cov, grad = K.fit_ml(src, dst, Vs, Vd, npar, int(max_iter), float(gtol))
+    info, R, t, s, J, cov, grad = _run_kernel(K.fit_ml, K.fit_ml_threads, n, src, dst, Vs, Vd, npar,
+                                              int(max_iter), float(gtol))
     _raise_problem(info, Vs, Vd)
     geometry_warnings = pipeline_warnings(info)
     for w in geometry_warnings:
