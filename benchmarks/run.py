@@ -327,7 +327,7 @@ def thread_info():
     info = {"numba_num_threads": numba.get_num_threads(),
             "numba_config_threads": numba.config.NUMBA_NUM_THREADS,
             # single fits split their passes over threads above this many points (None: serial)
-            "single_fit_parallel_from": getattr(F, "_PARALLEL_MIN_POINTS", None)}
+            "single_fit_parallel_from": getattr(F, "THREADS_MIN_POINTS", None)}
     try:
         info["numba_threading_layer"] = numba.threading_layer()
     except ValueError:
@@ -398,6 +398,8 @@ def clock(name, fn):
     t = time.perf_counter(); fn(); out[name] = time.perf_counter() - t
 clock("ml_first", lambda: sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov))
 clock("ml_second", lambda: sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov))
+big = problems.random_problem(1, sim3fit.fit.THREADS_MIN_POINTS, noise=0.01, condition=100.0)
+clock("ml_threads_first", lambda: sim3fit.fit_similarity(big.src, big.dst, big.src_cov, big.dst_cov))
 clock("ml_shared_first", lambda: sim3fit.fit_similarity(p.src, p.dst, p.src_cov[0], p.dst_cov[0]))
 clock("isotropic_first", lambda: sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov, method="isotropic"))
 clock("isotropic_second", lambda: sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov, method="isotropic"))
@@ -406,7 +408,7 @@ clock("batch_second", lambda: sim3fit.fit_similarity_batch(bs, bd, bvs, bvd))
 try:
     from sim3fit import _kernels as K
     stats = {}
-    for name in ("fit_ml", "fit_ml_batch", "evaluate_at"):
+    for name in ("fit_ml", "fit_ml_threads", "fit_ml_batch", "evaluate_at"):
         st = getattr(K, name).stats
         stats[name] = {"hits": sum(st.cache_hits.values()), "misses": sum(st.cache_misses.values())}
     out["cache_stats"] = stats
@@ -670,21 +672,11 @@ def batch(B, ns, cfg, seed):
     return out
 
 
-PROFILE_ROWS = ("numba threads", "fit_similarity", "fit_similarity, numba.set_num_threads(1)", "K.fit_ml",
-                "python wrapper (fit_similarity - K.fit_ml)", "checks (_check_inputs)",
-                "frame (_spreads x2)", "one J/g/H pass (evaluate_at)", "one J/g/H pass, 1 thread",
-                "iterations", "implied J/g/H passes", "numpy Umeyama", "read all inputs once (numpy sums)",
-                "ml shared: fit_similarity")
-
-
-def _kernel(fn, nchunks=1):
-    """fn of sim3fit._kernels as a plain callable, with the trailing `nchunks` argument bound
-    if fn still takes one (the kernels' signatures change as the library evolves)."""
-    import inspect
-
-    if "nchunks" in inspect.signature(getattr(fn, "py_func", fn)).parameters:
-        return lambda *args: fn(*args, nchunks)
-    return fn
+PROFILE_ROWS = ("numba threads", "fit_similarity", "fit_similarity, numba.set_num_threads(1)",
+                "K.fit_ml (serial)", "K.fit_ml_threads", "python wrapper (fit_similarity - kernel used)",
+                "checks (REQ_CHECK pass, serial)", "frame (REQ_SCATTER + REQ_ALONG passes, serial)",
+                "one J/g/H pass (evaluate_at, serial)", "iterations", "implied J/g/H passes (serial)",
+                "numpy Umeyama", "read all inputs once (numpy sums)", "ml shared: fit_similarity")
 
 
 def profile(ns, seed, rounds=9, min_time=0.05):
@@ -701,7 +693,7 @@ def profile(ns, seed, rounds=9, min_time=0.05):
     for n in ns:
         p, shared = make_problems(n, seed)
         src, dst, Vs, Vd = p.src, p.dst, p.src_cov, p.dst_cov
-        nch = threads if n >= 20000 else 1
+        threaded = n >= sim3fit.fit.THREADS_MIN_POINTS and threads > 1
 
         def one_thread():
             numba.set_num_threads(1)
@@ -713,23 +705,29 @@ def profile(ns, seed, rounds=9, min_time=0.05):
         cs, cd = src.mean(0), dst.mean(0)
         R = np.array(p.truth.R, dtype=float)  # writable: read-only arrays compile other overloads
         zero = np.zeros(3)
-        info = np.zeros(K.NINFO)
-        c3, ax = np.empty(3), np.empty(3)
         row = {"numba threads": threads}
         calls = {"fit_similarity": lambda: sim3fit.fit_similarity(src, dst, Vs, Vd),
                  "fit_similarity, numba.set_num_threads(1)": one_thread}
         try:
-            fit_ml = _kernel(K.fit_ml, nch)
-            ev = _kernel(K.evaluate_at, nch)
-            ev1 = _kernel(K.evaluate_at, 1)
+            nch = K.n_chunks(n)
+            parts = np.empty((nch, K.NACC))
+            rv = np.zeros((K.NRV, 3))
+            rv[K.RV_C], rv[K.RV_CP] = cs, cd
+            rR = np.zeros((3, 3, 3))
+            rR[1] = rR[2] = np.eye(3)
+
+            def passes(*kinds):
+                for kind in kinds:
+                    K._ask_pass(kind, True, src, dst, Vs, Vd, rv, rR, parts, nch)
+
             stages = {
-                "K.fit_ml": lambda: fit_ml(src, dst, Vs, Vd, 7, 100, 0.0),
-                "checks (_check_inputs)": lambda: K._check_inputs(src, dst, Vs, Vd, info),
-                "frame (_spreads x2)": lambda: (K._spreads(src, c3, ax), K._spreads(dst, c3, ax)),
-                "one J/g/H pass (evaluate_at)": lambda: ev(src, dst, Vs, Vd, cs, 1.0, cd, 1.0, R, zero, 1.0),
+                "K.fit_ml (serial)": lambda: K.fit_ml(src, dst, Vs, Vd, 7, 100, 0.0),
+                "K.fit_ml_threads": lambda: K.fit_ml_threads(src, dst, Vs, Vd, 7, 100, 0.0),
+                "checks (REQ_CHECK pass, serial)": lambda: passes(K.REQ_CHECK),
+                "frame (REQ_SCATTER + REQ_ALONG passes, serial)": lambda: passes(K.REQ_SCATTER, K.REQ_ALONG),
+                "one J/g/H pass (evaluate_at, serial)":
+                    lambda: K.evaluate_at(src, dst, Vs, Vd, cs, 1.0, cd, 1.0, R, zero, 1.0),
             }
-            if nch > 1 and ev1 is not ev:
-                stages["one J/g/H pass, 1 thread"] = lambda: ev1(src, dst, Vs, Vd, cs, 1.0, cd, 1.0, R, zero, 1.0)
             for name, fn in stages.items():  # warm up; drop what no longer runs
                 try:
                     fn()
@@ -747,10 +745,12 @@ def profile(ns, seed, rounds=9, min_time=0.05):
         # min over rounds: contention only ever adds time, and this table is about intrinsic costs
         row.update({k: v["min"] for k, v in timing.items()})
         try:
-            row["iterations"] = int(calls["K.fit_ml"]()[0][K.I_ITER])
-            rest = row["K.fit_ml"] - row["checks (_check_inputs)"] - row["frame (_spreads x2)"]
-            row["implied J/g/H passes"] = rest / row["one J/g/H pass (evaluate_at)"]
-            row["python wrapper (fit_similarity - K.fit_ml)"] = row["fit_similarity"] - row["K.fit_ml"]
+            row["iterations"] = int(calls["K.fit_ml (serial)"]()[0][K.I_ITER])
+            rest = (row["K.fit_ml (serial)"] - row["checks (REQ_CHECK pass, serial)"]
+                    - row["frame (REQ_SCATTER + REQ_ALONG passes, serial)"])
+            row["implied J/g/H passes (serial)"] = rest / row["one J/g/H pass (evaluate_at, serial)"]
+            used = row["K.fit_ml_threads"] if threaded else row["K.fit_ml (serial)"]
+            row["python wrapper (fit_similarity - kernel used)"] = row["fit_similarity"] - used
         except Exception as exc:
             row.setdefault("errors", []).append(repr(exc))
         out[n] = row
@@ -966,11 +966,12 @@ def report(res):
     L.append("| fresh process | " + " | ".join(lab[c] for c in cols) + " |")
     L.append("|---|" + "---:|" * len(cols))
     for key, label in (("import", "import sim3fit"), ("ml_first", "first ml fit (N = 100)"),
-                       ("ml_second", "second ml fit"), ("ml_shared_first", "first ml fit, shared cov"),
+                       ("ml_second", "second ml fit"),
+                       ("ml_threads_first", "first threaded ml fit (N = 20 000)"), ("ml_shared_first", "first ml fit, shared cov"),
                        ("isotropic_first", "first isotropic fit"), ("isotropic_second", "second isotropic fit"),
                        ("batch_first", "first batch (8 x N = 10)"), ("batch_second", "second batch")):
-        L.append(f"| {label} | " + " | ".join(fmt_t(fc[c][key]) for c in cols) + " |")
-    L.append("| numba cache hits / misses (fit_ml, fit_ml_batch, evaluate_at) | " + " | ".join(
+        L.append(f"| {label} | " + " | ".join(fmt_t(fc[c][key]) if key in fc[c] else "—" for c in cols) + " |")
+    L.append("| numba cache hits / misses (" + ", ".join(next(iter(fc.values()))["cache_stats"]) + ") | " + " | ".join(
         ", ".join(f"{v['hits']}/{v['misses']}" for v in fc[c]["cache_stats"].values())
         if isinstance(fc[c]["cache_stats"], dict) else str(fc[c]["cache_stats"]) for c in cols) + " |")
     if "cold" not in fc:
@@ -999,8 +1000,10 @@ def report(res):
         L.append("")
         L.append("Stages of the compiled pipeline timed one by one, interleaved in 9 rounds, the best "
                  "round of each (contention only adds time; this table is about intrinsic costs), "
-                 "per-point covariances. \"implied passes\" = (K.fit_ml - checks - frame) / one pass "
-                 "(at N = 10 call overheads blur it); the wrapper is a difference of two timings.")
+                 "per-point covariances. \"implied passes\" = (serial K.fit_ml - checks - frame) / one "
+                 "serial J/g/H pass (at N = 10 call overheads blur it); the wrapper is fit_similarity "
+                 "minus the kernel it calls (serial below sim3fit.fit.THREADS_MIN_POINTS, threaded from "
+                 "there), a difference of two timings.")
         L.append("")
         prof = {k: v for k, v in res["profile"].items() if isinstance(k, int)}
         keys = list(PROFILE_ROWS) + [k for row in prof.values() for k in row if k not in PROFILE_ROWS]

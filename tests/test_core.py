@@ -402,3 +402,44 @@ def test_status_codes_are_distinct_and_all_have_messages():
     p = random_problem(2, n=12, noise=0.05, condition=100.0)
     f = sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov, max_iter=1)
     assert not f.converged and f.message.startswith("maximum number of iterations (1)")
+
+
+def _svd_cases(rng):
+    for i in range(3000):
+        A = rng.standard_normal((3, 3))
+        kind = i % 5
+        U, s, Vt = np.linalg.svd(A)
+        if kind == 1:      # exactly rank 2 (coplanar points)
+            A[:, 2] = 0.3 * A[:, 0] - A[:, 1]
+        elif kind == 2:    # nearly rank 2
+            s[2] = s[0] * 10.0 ** rng.uniform(-16, -4)
+            A = (U * s) @ Vt
+        elif kind == 3:    # extreme magnitudes
+            A = A * 10.0 ** rng.uniform(-150, 150)
+        elif kind == 4:    # reflections
+            A = A @ np.diag([1.0, 1.0, -1.0])
+        yield kind, A
+
+
+def test_svd3_against_lapack():
+    """The kernels' 3×3 Jacobi SVD: orthogonal factors, reconstruction and singular values to a few
+    eps, and the same Method-1 rotation U·diag(1, 1, det)·Vᵀ as numpy's LAPACK SVD."""
+    rng = np.random.default_rng(21)
+
+    def rotation(U, Vt):
+        d = np.sign(np.linalg.det(U) * np.linalg.det(Vt))
+        return U @ np.diag([1.0, 1.0, d]) @ Vt
+
+    for kind, A in _svd_cases(rng):
+        U, s, Vt = K.svd3(A)
+        U2, s2, Vt2 = np.linalg.svd(A)
+        assert np.all(np.diff(s) <= 0)
+        np.testing.assert_allclose(s, s2, rtol=0, atol=4e-15 * s2[0])
+        np.testing.assert_allclose(U @ U.T, np.eye(3), atol=4e-15)
+        np.testing.assert_allclose(Vt @ Vt.T, np.eye(3), atol=4e-15)
+        np.testing.assert_allclose((U * s) @ Vt, A, rtol=0, atol=4e-15 * s2[0])
+        np.testing.assert_allclose(rotation(U, Vt), rotation(U2, Vt2), atol=1e-12)
+    for A in (np.zeros((3, 3)), np.outer([1.0, 2.0, 3.0], [0.0, 1.0, 1.0]), np.eye(3), np.diag([3.0, 2.0, 2.0])):
+        U, s, Vt = K.svd3(A)     # rank < 2 and repeated values: still a valid factorisation
+        np.testing.assert_allclose(U @ U.T, np.eye(3), atol=1e-15)
+        np.testing.assert_allclose((U * s) @ Vt, A, atol=1e-15)

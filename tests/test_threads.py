@@ -177,3 +177,19 @@ def test_threaded_kernels_load_from_cache_in_a_fresh_process():
         runs.append(json.loads(done.stdout.strip().splitlines()[-1]))
     assert runs[0]["s"] == runs[1]["s"] and runs[1]["converged"]
     assert all(h >= 1 for h in runs[1]["hits"].values()), runs[1]["hits"]
+
+
+def test_concurrent_large_fits_from_python_threads():
+    """Two threads fitting at once: one may take numba's threads, the other runs serially (a
+    concurrent parallel launch would abort the process under numba's workqueue layer); both
+    give the serial kernel's result."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    n = fit_module.THREADS_MIN_POINTS + 50
+    problems = [random_problem(20 + i, n=n, noise=0.02) for i in range(4)]
+    with ThreadPoolExecutor(max_workers=2) as ex:
+        fits = list(ex.map(lambda p: sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov), problems))
+    for p, f in zip(problems, fits):
+        ref = K.fit_ml(p.src, p.dst, p.src_cov, p.dst_cov, 7, 100, 0.0)
+        np.testing.assert_array_equal(f.R, ref[1])
+        assert f.cost == ref[4] and f.converged

@@ -804,9 +804,134 @@ def eigh3(S):
                     ekq = E[k, q]
                     E[k, p] = cs * ekp - sn * ekq
                     E[k, q] = sn * ekp + cs * ekq
-    w = np.array([A[0, 0], A[1, 1], A[2, 2]])
-    order = np.argsort(w)
-    return w[order], E[:, order]
+    # ascending, ties in index order (as a stable argsort)
+    o0, o1, o2 = 0, 1, 2
+    if A[o1, o1] < A[o0, o0]:
+        o0, o1 = o1, o0
+    if A[o2, o2] < A[o1, o1]:
+        o1, o2 = o2, o1
+        if A[o1, o1] < A[o0, o0]:
+            o0, o1 = o1, o0
+    w = np.array([A[o0, o0], A[o1, o1], A[o2, o2]])
+    Eo = np.empty((3, 3))
+    for k in range(3):
+        Eo[k, 0] = E[k, o0]
+        Eo[k, 1] = E[k, o1]
+        Eo[k, 2] = E[k, o2]
+    return w, Eo
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _mm(A, B, ta=False, tb=False):
+    """A·B for 3×3 A, B (Aᵀ with ta, Bᵀ with tb), as a new array. numba's @ would call BLAS, which
+    costs more than the arithmetic at this size and wakes OpenBLAS's threads."""
+    out = np.empty((3, 3))
+    for r in range(3):
+        for c in range(3):
+            acc = 0.0
+            for k in range(3):
+                acc += (A[k, r] if ta else A[r, k]) * (B[c, k] if tb else B[k, c])
+            out[r, c] = acc
+    return out
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _mv(A, x):
+    """A·x for a 3×3 A, as a new array."""
+    out = np.empty(3)
+    for r in range(3):
+        out[r] = A[r, 0] * x[0] + A[r, 1] * x[1] + A[r, 2] * x[2]
+    return out
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def svd3(A):
+    """A = U·diag(σ)·Vᵀ for a 3×3 A: returns (U, σ descending, Vᵀ), U and V orthogonal.
+
+    One-sided Jacobi (Hestenes): rotations V make the columns of B = A·V orthogonal, then σ_k =
+    ‖B[:, k]‖ and U[:, k] = B[:, k]/σ_k. Accurate to a few eps, small singular values included, and
+    a tenth of the cost of a LAPACK call at this size. The last column of U is taken as ±U₀ × U₁
+    (the sign of B[:, 2]), so U is orthogonal to rounding even when σ₂ is zero; a rank below 2
+    gets an arbitrary orthonormal completion (Method 1's rotation is not determined then)."""
+    B = A.copy()
+    V = np.eye(3)
+    eps = 2.220446049250313e-16
+    for _ in range(60):
+        rotated = False
+        for p, q in ((0, 1), (0, 2), (1, 2)):
+            alpha = B[0, p] * B[0, p] + B[1, p] * B[1, p] + B[2, p] * B[2, p]
+            beta = B[0, q] * B[0, q] + B[1, q] * B[1, q] + B[2, q] * B[2, q]
+            gamma = B[0, p] * B[0, q] + B[1, p] * B[1, q] + B[2, p] * B[2, q]
+            if gamma == 0.0 or abs(gamma) <= eps * np.sqrt(alpha) * np.sqrt(beta):
+                continue
+            rotated = True
+            zeta = (beta - alpha) / (2.0 * gamma)
+            t = (1.0 if zeta >= 0.0 else -1.0) / (abs(zeta) + np.sqrt(1.0 + zeta * zeta))
+            cs = 1.0 / np.sqrt(1.0 + t * t)
+            sn = cs * t
+            for k in range(3):
+                bp = B[k, p]
+                bq = B[k, q]
+                B[k, p] = cs * bp - sn * bq
+                B[k, q] = sn * bp + cs * bq
+                vp = V[k, p]
+                vq = V[k, q]
+                V[k, p] = cs * vp - sn * vq
+                V[k, q] = sn * vp + cs * vq
+        if not rotated:
+            break
+    nrm = np.empty(3)
+    for k in range(3):
+        nrm[k] = np.sqrt(B[0, k] * B[0, k] + B[1, k] * B[1, k] + B[2, k] * B[2, k])
+    # descending, ties in index order
+    o0, o1, o2 = 0, 1, 2
+    if nrm[o1] > nrm[o0]:
+        o0, o1 = o1, o0
+    if nrm[o2] > nrm[o1]:
+        o1, o2 = o2, o1
+        if nrm[o1] > nrm[o0]:
+            o0, o1 = o1, o0
+    order = (o0, o1, o2)
+    sv = np.empty(3)
+    U = np.zeros((3, 3))
+    Vt = np.empty((3, 3))
+    for j in range(3):
+        o = order[j]
+        sv[j] = nrm[o]
+        for k in range(3):
+            Vt[j, k] = V[k, o]
+    # U₀, U₁ from B (completed where the columns vanish), U₂ = ±U₀ × U₁
+    if sv[0] > 0.0:
+        for k in range(3):
+            U[k, 0] = B[k, o0] / sv[0]
+    else:
+        U[0, 0] = 1.0
+    if sv[1] > 1e-300 * max(sv[0], 1e-300) and sv[1] > 0.0:
+        for k in range(3):
+            U[k, 1] = B[k, o1] / sv[1]
+    else:
+        # a unit vector orthogonal to U₀: cross it with the axis it is least aligned with
+        m = 0
+        for k in range(1, 3):
+            if abs(U[k, 0]) < abs(U[m, 0]):
+                m = k
+        e = np.zeros(3)
+        e[m] = 1.0
+        x0 = U[1, 0] * e[2] - U[2, 0] * e[1]
+        x1 = U[2, 0] * e[0] - U[0, 0] * e[2]
+        x2 = U[0, 0] * e[1] - U[1, 0] * e[0]
+        xn = np.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+        U[0, 1] = x0 / xn
+        U[1, 1] = x1 / xn
+        U[2, 1] = x2 / xn
+    c0 = U[1, 0] * U[2, 1] - U[2, 0] * U[1, 1]
+    c1 = U[2, 0] * U[0, 1] - U[0, 0] * U[2, 1]
+    c2 = U[0, 0] * U[1, 1] - U[1, 0] * U[0, 1]
+    sign = 1.0 if c0 * B[0, o2] + c1 * B[1, o2] + c2 * B[2, o2] >= 0.0 else -1.0
+    U[0, 2] = sign * c0
+    U[1, 2] = sign * c1
+    U[2, 2] = sign * c2
+    return U, sv, Vt
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -824,7 +949,7 @@ def _frame_jacobian(R, s, c, a, b, npar, Jm):
             Jm[i, j] = 0.0
     for i in range(3):
         Jm[i, i] = 1.0
-    Rc = R @ c
+    Rc = _mv(R, c)
     if npar >= 6:
         Jm[3, 1] = -s * Rc[2]; Jm[3, 2] = s * Rc[1]
         Jm[4, 0] = s * Rc[2]; Jm[4, 2] = -s * Rc[0]
@@ -1120,7 +1245,7 @@ def _prepare_steps(direct, src, dst, Vs, Vd, rv, rR, parts, nch, info, c, cp, ab
     ab[0] = a
     ab[1] = b
     # --- Method 1's rotation from the frame u = (r - c)/a, u' = (r' - c')/b ----------------------
-    U, Sv, Vt = np.linalg.svd(Kc / (a * b))
+    U, Sv, Vt = svd3(Kc / (a * b))
     det = _det3(U) * _det3(Vt)
     if det < 0:
         for j in range(3):
@@ -1130,10 +1255,10 @@ def _prepare_steps(direct, src, dst, Vs, Vd, rv, rR, parts, nch, info, c, cp, ab
         ref = (Sv[0] + Sv[1] + Sv[2]) / n
         if 1.0 - ref * ref < 0.5 * (1.0 - rot * rot):
             info[I_REFLECT] = 1.0
-    R1[:, :] = U @ Vt
+    R1[:, :] = _mm(U, Vt)
     # near-collinear on the data whitened by the mean covariance (cf. _validate.whitened_collinearity)
     ss = b / a
-    Vm += R1.T @ Vdm @ R1 / (ss * ss)
+    Vm += _mm(_mm(R1, Vdm, ta=True), R1) / (ss * ss)
     Vm = 0.5 * (Vm + Vm.T)
     w, E = eigh3(Vm)
     Sw = Ssrc.copy()
@@ -1142,7 +1267,7 @@ def _prepare_steps(direct, src, dst, Vs, Vd, rv, rR, parts, nch, info, c, cp, ab
         for j in range(3):
             for k in range(3):
                 T[j, k] = E[j, k] / np.sqrt(w[k])
-        Sw = T.T @ Ssrc @ T
+        Sw = _mm(_mm(T, Ssrc, ta=True), T)
     ew, _ = eigh3(Sw)
     info[I_COLLIN] = np.sqrt(max(ew[1], 0.0) / ew[2]) if ew[2] > 0 else 0.0
 
@@ -1343,9 +1468,9 @@ def _ml_steps(direct, src, dst, Vs, Vd, nfree, max_iter, gtol, rv, rR, parts, nc
     # --- back to the user's frame ------------------------------------------------------------
     # re-orthonormalise R (products of rotations drift by rounding): one Newton–Schulz step of
     # the polar decomposition, R <- R (3I - RᵀR)/2, squares the (tiny) deviation
-    R[:, :] = 0.5 * Rf @ (3.0 * np.eye(3) - Rf.T @ Rf)
+    R[:, :] = 0.5 * _mm(Rf, 3.0 * np.eye(3) - _mm(Rf, Rf, ta=True))
     s = 1.0 if nfree == 6 else sigma * b / a
-    Rc = R @ c
+    Rc = _mv(R, c)
     for j in range(3):
         t[j] = b * tau[j] - s * Rc[j] + cp[j]
     res[0] = s
@@ -1355,12 +1480,18 @@ def _ml_steps(direct, src, dst, Vs, Vd, nfree, max_iter, gtol, rv, rR, parts, nc
     H = acc[_H:_H + 49].reshape(7, 7)
     Hinv = np.zeros((7, 7))
     if _inverse_jacobi(H, nfree, Hinv):
+        T = np.zeros((7, 7))  # Jm·H⁻¹, then cov = T·Jmᵀ
+        for i in range(nfree):
+            for l in range(nfree):
+                acc2 = 0.0
+                for k in range(nfree):
+                    acc2 += Jm[i, k] * Hinv[k, l]
+                T[i, l] = acc2
         for i in range(nfree):
             for j in range(nfree):
                 acc2 = 0.0
-                for k in range(nfree):
-                    for l in range(nfree):
-                        acc2 += Jm[i, k] * Hinv[k, l] * Jm[j, l]
+                for l in range(nfree):
+                    acc2 += T[i, l] * Jm[j, l]
                 cov[i, j] = acc2
         for i in range(nfree):
             for j in range(i):
@@ -1408,7 +1539,7 @@ def _iso_steps(direct, src, dst, Vs, Vd, nfree, rv, rR, parts, nch, info, R, t, 
     a = ab[0]
     b = ab[1]
     s = 1.0 if nfree == 6 else b / a
-    Rc = R @ c
+    Rc = _mv(R, c)
     for j in range(3):
         t[j] = cp[j] - s * Rc[j]
     # J at the estimate, in the frame (τ = 0 there since t = r'_c - sRr_c)
@@ -1429,7 +1560,7 @@ def _iso_steps(direct, src, dst, Vs, Vd, nfree, rv, rR, parts, nch, info, R, t, 
     res[1] = acc[_J]
     # B = K Rᵀ with K = Σ ũ'ũᵀ (user units, centred), G = tr B·I - B
     S = Ssrc[0, 0] + Ssrc[1, 1] + Ssrc[2, 2]
-    B = K3 @ R.T
+    B = _mm(K3, R, tb=True)
     B = 0.5 * (B + B.T)
     G = -B
     tr = B[0, 0] + B[1, 1] + B[2, 2]

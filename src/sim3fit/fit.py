@@ -8,6 +8,7 @@ radians, the user's units, and 1.
 
 from __future__ import annotations
 
+import math
 import threading
 import warnings as _warnings
 
@@ -232,6 +233,14 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
     ValueError
         Bad shapes, fewer than 3 points, NaN/Inf, covariances not symmetric positive
         semi-definite, s²RVRᵀ + V' singular, coincident or collinear points.
+
+    Notes
+    -----
+    Threads: "ml" and "isotropic" fits of at least ``THREADS_MIN_POINTS`` (20 000) points spread
+    their passes over the data across numba's threads (``numba.set_num_threads``,
+    ``NUMBA_NUM_THREADS``). The points are summed in fixed chunks, so the result is bit for bit
+    the same on any number of threads. A fit started while another thread of the process is in
+    such a fit runs on one thread.
     """
     _check_options(method, max_iter)
     if method == "ml" and init is None:
@@ -356,6 +365,8 @@ def pipeline_problem(info, Vs, Vd, names=("src", "dst")):
 
 def pipeline_warnings(info):
     """GeometryWarning texts from the flags of sim3fit._kernels."""
+    if not info[K.I_REFLECT] and info[K.I_COLLIN] >= NEAR_COLLINEAR_RATIO:
+        return ()
     out = []
     if info[K.I_REFLECT]:
         out.append(_REFLECTION_WARNING)
@@ -368,6 +379,8 @@ def pipeline_warnings(info):
 def pipeline_status(info, max_iter):
     """(converged, message) from the LM status of sim3fit._kernels."""
     status = int(info[K.I_STATUS])
+    if status == K.CONVERGED and not info[K.I_SINGULAR_H]:
+        return True, _STATUS_MESSAGES[K.CONVERGED]
     if info[K.I_SINGULAR_H] and status == K.CONVERGED:
         return False, _STATUS_MESSAGES[K.SINGULAR_HESSIAN]
     message = _STATUS_MESSAGES[status].format(max_iter=max_iter, nbad=int(info[K.I_NBAD]))
@@ -385,6 +398,8 @@ def _compiled_inputs(src, dst, src_cov, dst_cov):
 
 def _raise_problem(info, Vs, Vd):
     """Raise the ValueError (GeometryError for geometry) of a problem code, if there is one."""
+    if info[K.I_CODE] == K.OK:
+        return
     problem = pipeline_problem(info, Vs, Vd)
     if problem is None:
         return
@@ -427,17 +442,22 @@ def _fit_ml_compiled(src, dst, src_cov, dst_cov, fix_scale, max_iter, gtol):
     for w in geometry_warnings:
         _warnings.warn(w, GeometryWarning, stacklevel=3)
     converged, message = pipeline_status(info, max_iter)
-    cov_ap = np.ascontiguousarray(cov[:npar, :npar])
+    cov_ap = cov if npar == 7 else np.ascontiguousarray(cov[:npar, :npar])
     dof = 3 * n - npar
-    if not np.isfinite(J):  # reported by status and message, never as a bare NaN
+    if not math.isfinite(J):  # reported by status and message, never as a bare NaN
         J = np.inf
         cov_ap[:] = np.inf
     return SimilarityFit._trusted(
         R=R, t=t, s=float(s), cost=float(J), dof=dof,
-        covariance=cov_ap.copy() if not np.isfinite(cov_ap).all() else (2.0 * J / dof) * cov_ap,
+        covariance=(2.0 * J / dof) * cov_ap if _all_finite(cov_ap) else cov_ap.copy(),
         covariance_apriori=cov_ap, iterations=int(info[K.I_ITER]), converged=converged,
         message=message, method="ml", n_points=n, fix_scale=fix_scale,
-        gradient=np.ascontiguousarray(grad[:npar]), warnings=geometry_warnings)
+        gradient=grad if npar == 7 else grad[:npar].copy(), warnings=geometry_warnings)
+
+
+def _all_finite(a):
+    """np.isfinite(a).all(), with a cheap test first (a finite sum has only finite terms)."""
+    return math.isfinite(float(a.sum())) or bool(np.isfinite(a).all())
 
 
 def _per_point(V, n):

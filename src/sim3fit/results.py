@@ -97,10 +97,10 @@ class SimilarityFit(_FitStatistics):
         """Build from arrays the caller owns and will not touch again (the compiled pipeline's
         fresh outputs): marks them read-only instead of copying them."""
         obj = cls.__new__(cls)
-        for name, value in fields.items():
-            if isinstance(value, np.ndarray):
-                value.setflags(write=False)
-            object.__setattr__(obj, name, value)
+        for value in fields.values():
+            if type(value) is np.ndarray:
+                value.flags.writeable = False
+        obj.__dict__.update(fields)  # what the frozen dataclass's __init__ would store
         return obj
 
     @property
