@@ -765,6 +765,20 @@ def _defect(C):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def _argsort3(a0, a1, a2):
+    """The indices that sort (a0, a1, a2) ascending, ties in index order (a stable argsort)."""
+    v = (a0, a1, a2)
+    o0, o1, o2 = 0, 1, 2
+    if v[o1] < v[o0]:
+        o0, o1 = o1, o0
+    if v[o2] < v[o1]:
+        o1, o2 = o2, o1
+        if v[o1] < v[o0]:
+            o0, o1 = o1, o0
+    return o0, o1, o2
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def eigh3(S):
     """Eigen-decomposition of a symmetric 3×3 matrix by cyclic Jacobi rotations.
 
@@ -804,14 +818,7 @@ def eigh3(S):
                     ekq = E[k, q]
                     E[k, p] = cs * ekp - sn * ekq
                     E[k, q] = sn * ekp + cs * ekq
-    # ascending, ties in index order (as a stable argsort)
-    o0, o1, o2 = 0, 1, 2
-    if A[o1, o1] < A[o0, o0]:
-        o0, o1 = o1, o0
-    if A[o2, o2] < A[o1, o1]:
-        o1, o2 = o2, o1
-        if A[o1, o1] < A[o0, o0]:
-            o0, o1 = o1, o0
+    o0, o1, o2 = _argsort3(A[0, 0], A[1, 1], A[2, 2])
     w = np.array([A[o0, o0], A[o1, o1], A[o2, o2]])
     Eo = np.empty((3, 3))
     for k in range(3):
@@ -883,14 +890,7 @@ def svd3(A):
     nrm = np.empty(3)
     for k in range(3):
         nrm[k] = np.sqrt(B[0, k] * B[0, k] + B[1, k] * B[1, k] + B[2, k] * B[2, k])
-    # descending, ties in index order
-    o0, o1, o2 = 0, 1, 2
-    if nrm[o1] > nrm[o0]:
-        o0, o1 = o1, o0
-    if nrm[o2] > nrm[o1]:
-        o1, o2 = o2, o1
-        if nrm[o1] > nrm[o0]:
-            o0, o1 = o1, o0
+    o0, o1, o2 = _argsort3(-nrm[0], -nrm[1], -nrm[2])  # descending
     order = (o0, o1, o2)
     sv = np.empty(3)
     U = np.zeros((3, 3))
