@@ -1,6 +1,6 @@
 """Benchmarks of the issue "Speed: the optimal fit at the cost of the closed form".
 
-    python benchmarks/run.py --out benchmarks/results            # full suite (~5 min, 2 cores)
+    python benchmarks/run.py --out benchmarks/results            # full suite (~7 min, 2 cores)
     python benchmarks/run.py --out /tmp/bench --quick            # smoke run (~1 min)
 
 Everything compared is measured side by side in one process: the repetitions of the methods are
@@ -505,7 +505,7 @@ def first_call(cold):
     if cold:
         d = tempfile.mkdtemp(prefix="sim3fit-cold-cache-")
         try:
-            log("first call, cold numba cache (compiles everything, ~1 min)")
+            log("first call, cold numba cache (compiles everything, ~2 min)")
             t = time.perf_counter()
             out["cold"] = json.loads(run_child(FIRST_CALL_CHILD, env={"NUMBA_CACHE_DIR": d}))
             out["cold"]["wall"] = time.perf_counter() - t
@@ -674,7 +674,7 @@ def batch(B, ns, cfg, seed):
 
 PROFILE_ROWS = ("numba threads", "fit_similarity", "fit_similarity, numba.set_num_threads(1)",
                 "K.fit_ml (serial)", "K.fit_ml_threads", "python wrapper (fit_similarity - kernel used)",
-                "checks (REQ_CHECK pass, serial)", "frame (REQ_SCATTER + REQ_ALONG passes, serial)",
+                "checks (REQ_CHECK, serial)", "frame (REQ_SCATTER + REQ_ALONG, serial)",
                 "one J/g/H pass (evaluate_at, serial)", "iterations", "implied J/g/H passes (serial)",
                 "numpy Umeyama", "read all inputs once (numpy sums)", "ml shared: fit_similarity")
 
@@ -722,12 +722,13 @@ def profile(ns, seed, rounds=9, min_time=0.05):
 
             stages = {
                 "K.fit_ml (serial)": lambda: K.fit_ml(src, dst, Vs, Vd, 7, 100, 0.0),
-                "K.fit_ml_threads": lambda: K.fit_ml_threads(src, dst, Vs, Vd, 7, 100, 0.0),
-                "checks (REQ_CHECK pass, serial)": lambda: passes(K.REQ_CHECK),
-                "frame (REQ_SCATTER + REQ_ALONG passes, serial)": lambda: passes(K.REQ_SCATTER, K.REQ_ALONG),
+                "checks (REQ_CHECK, serial)": lambda: passes(K.REQ_CHECK),
+                "frame (REQ_SCATTER + REQ_ALONG, serial)": lambda: passes(K.REQ_SCATTER, K.REQ_ALONG),
                 "one J/g/H pass (evaluate_at, serial)":
                     lambda: K.evaluate_at(src, dst, Vs, Vd, cs, 1.0, cd, 1.0, R, zero, 1.0),
             }
+            if threaded:  # below the threshold the threads' spinning would slow the other rows
+                stages["K.fit_ml_threads"] = lambda: K.fit_ml_threads(src, dst, Vs, Vd, 7, 100, 0.0)
             for name, fn in stages.items():  # warm up; drop what no longer runs
                 try:
                     fn()
@@ -746,8 +747,8 @@ def profile(ns, seed, rounds=9, min_time=0.05):
         row.update({k: v["min"] for k, v in timing.items()})
         try:
             row["iterations"] = int(calls["K.fit_ml (serial)"]()[0][K.I_ITER])
-            rest = (row["K.fit_ml (serial)"] - row["checks (REQ_CHECK pass, serial)"]
-                    - row["frame (REQ_SCATTER + REQ_ALONG passes, serial)"])
+            rest = (row["K.fit_ml (serial)"] - row["checks (REQ_CHECK, serial)"]
+                    - row["frame (REQ_SCATTER + REQ_ALONG, serial)"])
             row["implied J/g/H passes (serial)"] = rest / row["one J/g/H pass (evaluate_at, serial)"]
             used = row["K.fit_ml_threads"] if threaded else row["K.fit_ml (serial)"]
             row["python wrapper (fit_similarity - kernel used)"] = row["fit_similarity"] - used
@@ -1126,7 +1127,7 @@ def main(argv=None):
     ap.add_argument("--out", default=str(HERE / "results"), help="output directory")
     ap.add_argument("--quick", action="store_true", help="short smoke run (N <= 1e4, few rounds, no cold compile)")
     ap.add_argument("--seed", type=int, default=2011)
-    ap.add_argument("--no-cold", action="store_true", help="skip the cold-cache compile (~1 min)")
+    ap.add_argument("--no-cold", action="store_true", help="skip the cold-cache compile (~2 min)")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

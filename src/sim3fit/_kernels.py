@@ -256,6 +256,9 @@ def evaluate(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, out):
     """J, gradient and H at (R, τ, σ), over all points, chunk by chunk exactly as the drivers
     sum them (so the same state gives the same bits here and in a fit)."""
     n = src.shape[0]
+    if n <= CHUNK:  # one chunk: its row is the sum (0 + x == x, so the same bits as the drivers)
+        accumulate_range(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R, tau, sigma, 0 * n, n, out)
+        return
     part = np.empty(NACC)
     for j in range(NACC):
         out[j] = 0.0
@@ -1001,21 +1004,29 @@ def _inverse_jacobi(H, n, out):
     return True
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")  # inlined for the vectoriser
+def _max2(a, b):
+    return a if a > b else b
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")  # inlined for the vectoriser
 def _cov_ok(V, i):
     """_defect(V[i]) == 0, computed without branches (the same tests, in the same arithmetic) so
-    that the check of a chunk vectorises; _defect names the defect of the matrices this rejects."""
+    that the check of a chunk vectorises; _defect names the defect of the matrices this rejects.
+
+    One shortcut: "every entry finite" is tested on the sum of their magnitudes (NaN and ±inf
+    make it non-finite); a sum that overflows has an entry beyond RANGE_MAX, rejected anyway."""
     c00 = V[i, 0, 0]; c01 = V[i, 0, 1]; c02 = V[i, 0, 2]
     c10 = V[i, 1, 0]; c11 = V[i, 1, 1]; c12 = V[i, 1, 2]
     c20 = V[i, 2, 0]; c21 = V[i, 2, 1]; c22 = V[i, 2, 2]
-    inf = np.inf
-    finite = ((abs(c00) < inf) & (abs(c01) < inf) & (abs(c02) < inf) & (abs(c10) < inf)
-              & (abs(c11) < inf) & (abs(c12) < inf) & (abs(c20) < inf) & (abs(c21) < inf)
-              & (abs(c22) < inf))
-    scale = max(max(max(abs(c00), abs(c01)), max(abs(c02), abs(c10))),
-                max(max(abs(c11), abs(c12)), max(max(abs(c20), abs(c21)), abs(c22))))
+    a00 = abs(c00); a01 = abs(c01); a02 = abs(c02)
+    a10 = abs(c10); a11 = abs(c11); a12 = abs(c12)
+    a20 = abs(c20); a21 = abs(c21); a22 = abs(c22)
+    finite = (a00 + a01 + a02 + a10 + a11 + a12 + a20 + a21 + a22) < np.inf
+    scale = _max2(_max2(_max2(a00, a01), _max2(a02, a10)),
+                  _max2(_max2(a11, a12), _max2(_max2(a20, a21), a22)))
     in_range = (scale == 0.0) | ((RANGE_MIN <= scale) & (scale <= RANGE_MAX))
-    inv = 1.0 / max(scale, RANGE_MIN)
+    inv = 1.0 / _max2(scale, RANGE_MIN)
     symmetric = ((abs(c01 - c10) * inv <= _SYM_TOL) & (abs(c02 - c20) * inv <= _SYM_TOL)
                  & (abs(c12 - c21) * inv <= _SYM_TOL))
     d0 = c00 * inv
@@ -1031,24 +1042,37 @@ def _cov_ok(V, i):
     return finite & in_range & symmetric & psd
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
-def _cov_sums(V, start, stop, out):
-    """out[:9] = Σ V[start:stop] (for the mean covariance)."""
-    for k in range(9):
-        out[k] = 0.0
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FASTMATH)
+def _point_sums(src, dst, start, stop, out):
+    """out[:6] = Σ src[start:stop], Σ dst[start:stop] (for the centroids)."""
+    s0 = 0.0; s1 = 0.0; s2 = 0.0; d0 = 0.0; d1 = 0.0; d2 = 0.0
     for i in range(start, stop):
-        for r in range(3):
-            for c in range(3):
-                out[3 * r + c] += V[i, r, c]
+        s0 += src[i, 0]; s1 += src[i, 1]; s2 += src[i, 2]
+        d0 += dst[i, 0]; d1 += dst[i, 1]; d2 += dst[i, 2]
+    out[0] = s0; out[1] = s1; out[2] = s2
+    out[3] = d0; out[4] = d1; out[5] = d2
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FASTMATH)
+def _cov_sums(V, start, stop, out):
+    """out[:9] = Σ V[start:stop], row-major (for the mean covariance)."""
+    s00 = 0.0; s01 = 0.0; s02 = 0.0; s10 = 0.0; s11 = 0.0; s12 = 0.0; s20 = 0.0; s21 = 0.0; s22 = 0.0
+    for i in range(start, stop):
+        s00 += V[i, 0, 0]; s01 += V[i, 0, 1]; s02 += V[i, 0, 2]
+        s10 += V[i, 1, 0]; s11 += V[i, 1, 1]; s12 += V[i, 1, 2]
+        s20 += V[i, 2, 0]; s21 += V[i, 2, 1]; s22 += V[i, 2, 2]
+    out[0] = s00; out[1] = s01; out[2] = s02
+    out[3] = s10; out[4] = s11; out[5] = s12
+    out[6] = s20; out[7] = s21; out[8] = s22
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _first_bad_cov(V, start, stop):
     """Index of the first defective covariance in [start, stop), or -1."""
-    bad = False
+    nbad = 0  # an integer count (not a boolean or) lets the loop vectorise
     for i in range(start, stop):
-        bad |= not _cov_ok(V, i)
-    if bad:
+        nbad += np.int64(not _cov_ok(V, i))
+    if nbad:
         for i in range(start, stop):
             if _defect(V[i]) != 0:
                 return i
@@ -1060,17 +1084,13 @@ def _check_chunk(src, dst, Vs, Vd, start, stop, out):
     """REQ_CHECK on [start, stop): the first bad point (non-finite or beyond RANGE_MAX), the first
     defective per-point covariance of each set (-1 for none) and the sums of points and covariances.
     Row: [bad point, bad Vs, bad Vd, Σsrc (3), Σdst (3), ΣVs (9), ΣVd (9)]."""
-    bad = False
-    s0 = 0.0; s1 = 0.0; s2 = 0.0; d0 = 0.0; d1 = 0.0; d2 = 0.0
+    nbad = 0  # an integer count (not a boolean or) lets the loop vectorise
     for i in range(start, stop):
-        x0 = src[i, 0]; x1 = src[i, 1]; x2 = src[i, 2]
-        y0 = dst[i, 0]; y1 = dst[i, 1]; y2 = dst[i, 2]
-        bad |= not ((abs(x0) <= RANGE_MAX) & (abs(x1) <= RANGE_MAX) & (abs(x2) <= RANGE_MAX)
-                    & (abs(y0) <= RANGE_MAX) & (abs(y1) <= RANGE_MAX) & (abs(y2) <= RANGE_MAX))
-        s0 += x0; s1 += x1; s2 += x2
-        d0 += y0; d1 += y1; d2 += y2
+        nbad += np.int64(not ((abs(src[i, 0]) <= RANGE_MAX) & (abs(src[i, 1]) <= RANGE_MAX)
+                              & (abs(src[i, 2]) <= RANGE_MAX) & (abs(dst[i, 0]) <= RANGE_MAX)
+                              & (abs(dst[i, 1]) <= RANGE_MAX) & (abs(dst[i, 2]) <= RANGE_MAX)))
     out[0] = -1.0
-    if bad:
+    if nbad:
         for i in range(start, stop):
             ok = True
             for k in range(3):
@@ -1078,8 +1098,7 @@ def _check_chunk(src, dst, Vs, Vd, start, stop, out):
             if not ok:
                 out[0] = i
                 break
-    out[3] = s0; out[4] = s1; out[5] = s2
-    out[6] = d0; out[7] = d1; out[8] = d2
+    _point_sums(src, dst, start, stop, out[3:9])
     out[1] = -1.0
     out[2] = -1.0
     for k in range(18):
