@@ -193,3 +193,24 @@ def test_concurrent_large_fits_from_python_threads():
         ref = K.fit_ml(p.src, p.dst, p.src_cov, p.dst_cov, 7, 100, 0.0)
         np.testing.assert_array_equal(f.R, ref[1])
         assert f.cost == ref[4] and f.converged
+
+
+def test_readonly_and_strided_inputs_reuse_the_compiled_kernels():
+    """Read-only, Fortran-ordered or strided arrays are copied to the layout the kernels are
+    compiled for, instead of making numba compile (and cache) another copy of each kernel."""
+    p = random_problem(30, n=40, noise=0.01)
+    src = np.asfortranarray(p.src)
+    dst = p.dst.copy()
+    dst.flags.writeable = False
+    Vs = np.repeat(p.src_cov, 2, axis=0)[::2]   # strided
+    before = {f: len(f.signatures) for f in (K.fit_ml, K.fit_ml_batch)}
+    fit = sim3fit.fit_similarity(src, dst, Vs, p.dst_cov)
+    ref = sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov)
+    assert fit.cost == ref.cost
+    wide = np.zeros((2, 40, 6))
+    wide[..., ::2] = p.src
+    batch = sim3fit.fit_similarity_batch(wide[..., ::2], np.stack([dst, dst]), Vs, p.dst_cov)
+    assert batch.cost[0] == ref.cost
+    after = {f: len(f.signatures) for f in (K.fit_ml, K.fit_ml_batch)}
+    for f in before:
+        assert after[f] <= max(before[f], 1), f"{f.__name__} compiled a new signature"

@@ -14,7 +14,8 @@ import numpy as np
 
 from . import _kernels as K
 from ._validate import NEAR_COLLINEAR_RATIO, _as_float_array
-from .fit import METHODS, fit_similarity, pipeline_problem, pipeline_status, pipeline_warnings
+from .fit import (METHODS, _kernel_array, fit_similarity, pipeline_problem, pipeline_status,
+                  pipeline_warnings)
 from .results import PARAMETER_NAMES, SimilarityFit, _frozen
 
 __all__ = ["fit_similarity_batch", "SimilarityFitBatch", "BAD_INPUT", "DEGENERATE"]
@@ -106,7 +107,7 @@ def _batch_covariances(c, name, B, N):
     elif not (a.ndim == 4 and a.shape[2:] == (3, 3) and a.shape[0] in (1, B) and a.shape[1] in (1, N)):
         raise ValueError(f"{name} must have shape (3, 3), ({N}, 3, 3), ({B}, {N}, 3, 3) or "
                          f"({B}, 1, 3, 3), got {a.shape}")
-    return np.ascontiguousarray(a)
+    return _kernel_array(a)
 
 
 def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_scale=False,
@@ -132,8 +133,8 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if not (isinstance(max_iter, (int, np.integer)) and max_iter >= 1):
         raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
-    src = _as_float_array(src, "src")
-    dst = _as_float_array(dst, "dst")
+    src = _kernel_array(_as_float_array(src, "src"))
+    dst = _kernel_array(_as_float_array(dst, "dst"))
     if src.ndim != 3 or src.shape[2] != 3:
         raise ValueError(f"src must have shape (B, N, 3), got {src.shape}")
     if dst.shape != src.shape:

@@ -316,16 +316,30 @@ def _fit_stepwise(src, dst, src_cov, dst_cov, method, fix_scale, init, max_iter,
 
 def _light_points(x, name):
     """as_points without the finiteness pass (the compiled pipeline checks that)."""
+    if type(x) is np.ndarray and x.ndim == 2 and x.shape[1] == 3 and x.shape[0] >= 3 and x.dtype == _F64:
+        return _kernel_array(x)  # the common case, tested in one go
     a = x if isinstance(x, np.ndarray) and x.dtype == np.float64 else _as_float_array(x, name)
     if a.ndim != 2 or a.shape[1] != 3:
         raise ValueError(f"{name} must have shape (N, 3), got {a.shape}")
     if a.shape[0] < 3:
         raise ValueError(f"{name} has {a.shape[0]} points; at least 3 are needed")
-    return np.ascontiguousarray(a)
+    return _kernel_array(a)
+
+
+_F64 = np.dtype(np.float64)
+
+
+def _kernel_array(a):
+    """a as the kernels are compiled for: C-contiguous, aligned and writable float64 (a read-only
+    or misaligned array would make numba compile, and cache, another copy of every kernel)."""
+    f = a.flags
+    return a if f.c_contiguous and f.writeable and f.aligned else np.array(a, order="C")
 
 
 def _light_covariances(c, name, n):
     """as_covariances without the defect checks (the compiled pipeline does them)."""
+    if type(c) is np.ndarray and c.ndim == 3 and c.shape[0] == n and c.shape[1:] == (3, 3) and c.dtype == _F64:
+        return _kernel_array(c)  # the common case, tested in one go
     if c is None:
         return np.eye(3).reshape(1, 3, 3)
     a = c if isinstance(c, np.ndarray) and c.dtype == np.float64 else _as_float_array(c, name)
@@ -333,7 +347,7 @@ def _light_covariances(c, name, n):
         a = a.reshape(1, 3, 3)
     if a.ndim != 3 or a.shape[1:] != (3, 3) or a.shape[0] not in (1, n):
         raise ValueError(f"{name} must have shape ({n}, 3, 3) or (3, 3), got {a.shape}")
-    return np.ascontiguousarray(a)
+    return _kernel_array(a)
 
 
 def pipeline_problem(info, Vs, Vd, names=("src", "dst")):

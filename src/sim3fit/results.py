@@ -46,6 +46,9 @@ class _FitStatistics:
         return float(chi2.sf(2.0 * self.cost, self.dof))
 
 
+_ARRAY_FIELDS = ("R", "t", "covariance", "covariance_apriori", "gradient")
+
+
 @dataclass(frozen=True, eq=False)
 class SimilarityFit(_FitStatistics):
     """The estimate of dst ≈ s·R·src + t and what is known about its uncertainty.
@@ -87,7 +90,7 @@ class SimilarityFit(_FitStatistics):
     warnings: tuple = ()
 
     def __post_init__(self):
-        for name in ("R", "t", "covariance", "covariance_apriori", "gradient"):
+        for name in _ARRAY_FIELDS:
             v = getattr(self, name)
             if v is not None:
                 object.__setattr__(self, name, _frozen(v))
@@ -97,8 +100,9 @@ class SimilarityFit(_FitStatistics):
         """Build from arrays the caller owns and will not touch again (the compiled pipeline's
         fresh outputs): marks them read-only instead of copying them."""
         obj = cls.__new__(cls)
-        for value in fields.values():
-            if type(value) is np.ndarray:
+        for name in _ARRAY_FIELDS:
+            value = fields.get(name)
+            if value is not None:
                 value.flags.writeable = False
         obj.__dict__.update(fields)  # what the frozen dataclass's __init__ would store
         return obj
