@@ -608,6 +608,18 @@ def scaling(ns, cfg, seed):
     return results
 
 
+def batch_in_fresh_process(B, ns, cfg, seed):
+    """batch() in a fresh interpreter. In the same process as the sections before it the batch ran
+    2-3x slower than on its own (25 000 against 72 000 fits/s, the Python loop likewise): those
+    sections leave thread pools behind (OpenBLAS's after least_squares, numba's after the threaded
+    fits) whose spinning competes for the two cores. A user's batch starts from a clean process."""
+    code = (f"import json, sys; sys.path.insert(0, {str(HERE)!r}); import run; "
+            f"print('@@' + json.dumps(run.batch({B}, {list(ns)!r}, {cfg!r}, {seed}), default=float))")
+    done = subprocess.run([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, check=True)
+    line = [ln for ln in done.stdout.splitlines() if ln.startswith("@@")][-1]
+    return {int(k): v for k, v in json.loads(line[2:]).items()}
+
+
 def batch(B, ns, cfg, seed):
     import numba
 
@@ -1159,7 +1171,7 @@ def main(argv=None):
     res["parallel_start"] = parallel_check()
 
     res["scaling"] = scaling(cfg["ns"], cfg, args.seed)
-    res["batch"] = batch(cfg["batch_B"], (10, 100), cfg, args.seed)
+    res["batch"] = batch_in_fresh_process(cfg["batch_B"], (10, 100), cfg, args.seed)
     res["threads"] = thread_info()  # after parallel calls: the threading layer is known
     res["parallel_end"] = parallel_check()
     log("profile of the ml pipeline")
