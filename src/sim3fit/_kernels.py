@@ -292,9 +292,9 @@ def rodrigues(w, out):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def cholesky_solve(A, b, n, x):
-    """Solve A[:n,:n] x = b[:n] for symmetric positive-definite A; False if A is not PD."""
-    L = np.zeros((n, n))
+def cholesky_solve(A, b, n, x, L):
+    """Solve A[:n,:n] x = b[:n] for symmetric positive-definite A; False if A is not PD.
+    L (at least n×n) is workspace for the factor, so that the LM's loop allocates nothing."""
     for i in range(n):
         for j in range(i + 1):
             acc = A[i, j]
@@ -306,14 +306,13 @@ def cholesky_solve(A, b, n, x):
                 L[i, i] = np.sqrt(acc)
             else:
                 L[i, j] = acc / L[j, j]
-    y = np.empty(n)
-    for i in range(n):
+    for i in range(n):  # L y = b, y kept in x
         acc = b[i]
         for k in range(i):
-            acc -= L[i, k] * y[k]
-        y[i] = acc / L[i, i]
-    for i in range(n - 1, -1, -1):
-        acc = y[i]
+            acc -= L[i, k] * x[k]
+        x[i] = acc / L[i, i]
+    for i in range(n - 1, -1, -1):  # Lᵀ x = y, in place
+        acc = x[i]
         for k in range(i + 1, n):
             acc -= L[k, i] * x[k]
         x[i] = acc / L[i, i]
@@ -329,9 +328,9 @@ def _jtol(J, jscale):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _decrement(Hs, g, n, work):
+def _decrement(Hs, g, n, work, L):
     """Newton decrement gᵀHs⁻¹g (twice the decrease a Newton step predicts); -1 if Hs is not PD."""
-    if not cholesky_solve(Hs, g, n, work):
+    if not cholesky_solve(Hs, g, n, work, L):
         return -1.0
     d = 0.0
     for i in range(n):
@@ -349,6 +348,14 @@ def _move(R, tau, sigma, delta, Rt, taut):
             Rt[r, c] = dR[r, 0] * R[0, c] + dR[r, 1] * R[1, c] + dR[r, 2] * R[2, c]
         taut[r] = tau[r] + delta[3 + r]
     return sigma + delta[6]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _model_hessian(acc, S, out):
+    """out = H_GN(acc) + S, the corrected Gauss–Newton model (no temporary array)."""
+    for i in range(7):
+        for j in range(7):
+            out[i, j] = acc[_H + 7 * i + j] + S[i, j]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -497,6 +504,7 @@ def _lm_steps(direct, P, Q, V1, V2, frame, R0, tau0, sigma0, nfree, max_iter, gt
     work = np.zeros(7)
     Hs = np.zeros((7, 7))
     Hd = np.empty((7, 7))
+    Lw = np.empty((7, 7))  # Cholesky workspace
     rhs = np.empty(7)
     state[0] = sigma
     state[1] = 0
@@ -526,16 +534,16 @@ def _lm_steps(direct, P, Q, V1, V2, frame, R0, tau0, sigma0, nfree, max_iter, gt
                                           rv, rR, parts, nch, Hs):
                 yield kind
         else:
-            Hs[:, :] = acc[_H:_H + 49].reshape(7, 7) + S
-        dec = _decrement(Hs, g, nfree, work)
+            _model_hessian(acc, S, Hs)
+        dec = _decrement(Hs, g, nfree, work, Lw)
         if dec < 0.0 and not exact and _SECANT:
             # the corrected model is not positive definite here: drop the correction
             S[:, :] = 0.0
             Hs[:, :] = acc[_H:_H + 49].reshape(7, 7)
-            dec = _decrement(Hs, g, nfree, work)
+            dec = _decrement(Hs, g, nfree, work, Lw)
         if dec < 0.0 and exact:
             # Far from the minimum the exact Hessian may be indefinite: measure with Gauss–Newton.
-            dec = _decrement(acc[_H:_H + 49].reshape(7, 7), g, nfree, work)
+            dec = _decrement(acc[_H:_H + 49].reshape(7, 7), g, nfree, work, Lw)
         if dec < 0.0:
             status = SINGULAR_HESSIAN
             break
@@ -558,7 +566,7 @@ def _lm_steps(direct, P, Q, V1, V2, frame, R0, tau0, sigma0, nfree, max_iter, gt
                 rhs[i] = -g[i]
             for i in range(nfree, 7):
                 delta[i] = 0.0
-            if not cholesky_solve(Hd, rhs, nfree, delta):
+            if not cholesky_solve(Hd, rhs, nfree, delta, Lw):
                 C *= 10.0
                 continue
             sigt = _move(R, tau, sigma, delta, Rt, taut)
@@ -593,19 +601,19 @@ def _lm_steps(direct, P, Q, V1, V2, frame, R0, tau0, sigma0, nfree, max_iter, gt
                                           rv, rR, parts, nch, Hs):
                 yield kind
         else:
-            Hs[:, :] = acc[_H:_H + 49].reshape(7, 7) + S
-        dec = _decrement(Hs, g, nfree, work)
+            _model_hessian(acc, S, Hs)
+        dec = _decrement(Hs, g, nfree, work, Lw)
         if dec < 0.0 and not exact:
             S[:, :] = 0.0
             Hs[:, :] = acc[_H:_H + 49].reshape(7, 7)
-            dec = _decrement(Hs, g, nfree, work)
+            dec = _decrement(Hs, g, nfree, work, Lw)
         for _ in range(_POLISH_STEPS):
             if dec < 0.0 or dec <= gtol * acc[_J] + floor or it >= max_iter:
                 break
             J = acc[_J]
             for i in range(nfree):
                 rhs[i] = -g[i]
-            if not cholesky_solve(Hs, rhs, nfree, delta):
+            if not cholesky_solve(Hs, rhs, nfree, delta, Lw):
                 break
             sigt = _move(R, tau, sigma, delta, Rt, taut)
             if not (sigt > 0.0):
@@ -620,8 +628,8 @@ def _lm_steps(direct, P, Q, V1, V2, frame, R0, tau0, sigma0, nfree, max_iter, gt
                                               rv, rR, parts, nch, Hd):
                     yield kind
             else:
-                Hd[:, :] = trial[_H:_H + 49].reshape(7, 7) + S
-            dec_t = _decrement(Hd, trial[_G:_G + 7], nfree, work)
+                _model_hessian(trial, S, Hd)
+            dec_t = _decrement(Hd, trial[_G:_G + 7], nfree, work, Lw)
             if not (0.0 <= dec_t < 0.5 * dec):
                 break
             it += 1
@@ -635,7 +643,7 @@ def _lm_steps(direct, P, Q, V1, V2, frame, R0, tau0, sigma0, nfree, max_iter, gt
         # At the precision limit, converged when the gradient is negligible by a looser standard
         # (measured with Gauss–Newton where the exact Hessian is not positive definite).
         if dec < 0.0:
-            dec = _decrement(acc[_H:_H + 49].reshape(7, 7), acc[_G:_G + 7], nfree, work)
+            dec = _decrement(acc[_H:_H + 49].reshape(7, 7), acc[_G:_G + 7], nfree, work, Lw)
         if dec >= 0.0 and dec <= _GTOL_LIMIT * acc[_J] + floor:
             status = CONVERGED
         else:
