@@ -410,6 +410,24 @@ def _secant_update(S, acc, trial, delta, n):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def _frame(c, inv_a, cp, inv_b):
+    """The normalising frame as _ask_eval takes it: rows c, c', (1/a, 1/b, -)."""
+    frame = np.zeros((3, 3))
+    frame[0] = c
+    frame[1] = cp
+    frame[2, 0] = inv_a
+    frame[2, 1] = inv_b
+    return frame
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _pass_buffers(n):
+    """(number of chunks, parts, rv, rR): what a driver and its pipeline share for n points."""
+    nch = n_chunks(n)
+    return nch, np.empty((nch, NACC)), np.zeros((NRV, 3)), np.zeros((3, 3, 3))
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def _ask_eval(direct, P, Q, V1, V2, frame, R, tau, sigma, rv, rR, out):
     """J, gradient and H at (R, τ, σ) of the points (P, Q, V1, V2) in `frame` (rows c, c',
     (1/a, 1/b, -)), or a request for them. `direct`: computed here, serially, into out, and False
@@ -660,15 +678,8 @@ def lm_fit(src, dst, Vs, Vd, csrc, inv_a, cdst, inv_b, R0, tau0, sigma0, nfree, 
 
     Returns (R, τ, σ, acc, iterations, status), acc the accumulator row at the returned state."""
     n = src.shape[0]
-    nch = n_chunks(n)
-    parts = np.empty((nch, NACC))
-    rv = np.zeros((NRV, 3))
-    rR = np.zeros((3, 3, 3))
-    frame = np.zeros((3, 3))
-    frame[0] = csrc
-    frame[1] = cdst
-    frame[2, 0] = inv_a
-    frame[2, 1] = inv_b
+    nch, parts, rv, rR = _pass_buffers(n)
+    frame = _frame(csrc, inv_a, cdst, inv_b)
     R = np.empty((3, 3))
     tau = np.empty(3)
     state = np.zeros(3)
@@ -841,15 +852,9 @@ def eigh3(S):
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _mm(A, B, ta=False, tb=False):
-    """A·B for 3×3 A, B (Aᵀ with ta, Bᵀ with tb), as a new array. numba's @ would call BLAS, which
-    costs more than the arithmetic at this size and wakes OpenBLAS's threads."""
+    """A·B for 3×3 A, B (Aᵀ with ta, Bᵀ with tb), as a new array (see _matmul3)."""
     out = np.empty((3, 3))
-    for r in range(3):
-        for c in range(3):
-            acc = 0.0
-            for k in range(3):
-                acc += (A[k, r] if ta else A[r, k]) * (B[c, k] if tb else B[k, c])
-            out[r, c] = acc
+    _matmul3(A, B, out, ta, tb)
     return out
 
 
@@ -1087,6 +1092,13 @@ def _first_bad_cov(V, start, stop):
     return -1
 
 
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")  # inlined for the vectoriser
+def _point_ok(src, dst, i):
+    """Both points i finite and within RANGE_MAX (NaN fails the comparisons); no branches."""
+    return ((abs(src[i, 0]) <= RANGE_MAX) & (abs(src[i, 1]) <= RANGE_MAX) & (abs(src[i, 2]) <= RANGE_MAX)
+            & (abs(dst[i, 0]) <= RANGE_MAX) & (abs(dst[i, 1]) <= RANGE_MAX) & (abs(dst[i, 2]) <= RANGE_MAX))
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def _check_chunk(src, dst, Vs, Vd, start, stop, out):
     """REQ_CHECK on [start, stop): the first bad point (non-finite or beyond RANGE_MAX), the first
@@ -1094,16 +1106,11 @@ def _check_chunk(src, dst, Vs, Vd, start, stop, out):
     Row: [bad point, bad Vs, bad Vd, Σsrc (3), Σdst (3), ΣVs (9), ΣVd (9)]."""
     nbad = 0  # an integer count (not a boolean or) lets the loop vectorise
     for i in range(start, stop):
-        nbad += np.int64(not ((abs(src[i, 0]) <= RANGE_MAX) & (abs(src[i, 1]) <= RANGE_MAX)
-                              & (abs(src[i, 2]) <= RANGE_MAX) & (abs(dst[i, 0]) <= RANGE_MAX)
-                              & (abs(dst[i, 1]) <= RANGE_MAX) & (abs(dst[i, 2]) <= RANGE_MAX)))
+        nbad += np.int64(not _point_ok(src, dst, i))
     out[0] = -1.0
     if nbad:
         for i in range(start, stop):
-            ok = True
-            for k in range(3):
-                ok &= abs(src[i, k]) <= RANGE_MAX and abs(dst[i, k]) <= RANGE_MAX
-            if not ok:
+            if not _point_ok(src, dst, i):
                 out[0] = i
                 break
     _point_sums(src, dst, start, stop, out[3:9])
@@ -1195,6 +1202,14 @@ def _geometry_code(a, c, axes_s, b, cp, axes_d, info):
             info[I_RATIO] = axes[1] / axes[0]
             return SRC_COLLINEAR if which == 0 else DST_COLLINEAR
     return OK
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _prepare_outputs():
+    """Arrays for _prepare_steps to fill (a generator cannot return them): c, c', (a, b), Ssrc,
+    Sdst, K."""
+    return (np.empty(3), np.empty(3), np.empty(2), np.empty((3, 3)), np.empty((3, 3)),
+            np.empty((3, 3)))
 
 
 @njit(nogil=True, error_model="numpy")  # a generator: see "Reverse communication"
@@ -1308,10 +1323,15 @@ def _skew_into(w, out):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _matmul3(A, B, out):
+def _matmul3(A, B, out, ta=False, tb=False):
+    """out = A·B for 3×3 A, B (Aᵀ with ta, Bᵀ with tb). numba's @ would call BLAS, which costs
+    more than the arithmetic at this size and wakes OpenBLAS's threads."""
     for r in range(3):
-        for k in range(3):
-            out[r, k] = A[r, 0] * B[0, k] + A[r, 1] * B[1, k] + A[r, 2] * B[2, k]
+        for c in range(3):
+            acc = 0.0
+            for k in range(3):
+                acc += (A[k, r] if ta else A[r, k]) * (B[c, k] if tb else B[k, c])
+            out[r, c] = acc
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -1416,13 +1436,8 @@ def _ml_steps(direct, src, dst, Vs, Vd, nfree, max_iter, gtol, rv, rR, parts, nc
     Fills info (see fit_ml), R, t, res = (s, J) and cov (a-priori, (ω, t, s) order), grad (the
     gradient of J over (ω, t, s) in the user's units)."""
     n = src.shape[0]
-    c = np.empty(3)
-    cp = np.empty(3)
-    ab = np.empty(2)
+    c, cp, ab, Ssrc, Sdst, Kc = _prepare_outputs()
     R1 = np.eye(3)
-    Ssrc = np.empty((3, 3))
-    Sdst = np.empty((3, 3))
-    Kc = np.empty((3, 3))
     for kind in _prepare_steps(direct, src, dst, Vs, Vd, rv, rR, parts, nch, info, c, cp, ab, R1,
                                Ssrc, Sdst, Kc):
         yield kind
@@ -1434,11 +1449,7 @@ def _ml_steps(direct, src, dst, Vs, Vd, nfree, max_iter, gtol, rv, rR, parts, nc
     inv_b = 1.0 / b
     s1 = 1.0 if nfree == 6 else b / a
     sigma1 = s1 * a / b
-    frame = np.zeros((3, 3))
-    frame[0] = c
-    frame[1] = cp
-    frame[2, 0] = inv_a
-    frame[2, 1] = inv_b
+    frame = _frame(c, inv_a, cp, inv_b)
     # --- LM -------------------------------------------------------------------------------
     tau0 = np.zeros(3)
     shared = Vs.shape[0] == 1 and Vd.shape[0] == 1 and n > 12
@@ -1474,9 +1485,8 @@ def _ml_steps(direct, src, dst, Vs, Vd, nfree, max_iter, gtol, rv, rR, parts, nc
         Q = pd
         V1 = Vs_p
         V2 = Vd_p
-        frame = np.zeros((3, 3))  # the pseudo-points are in the normalised frame
-        frame[2, 0] = 1.0
-        frame[2, 1] = 1.0
+        zero3 = np.zeros(3)
+        frame = _frame(zero3, 1.0, zero3, 1.0)  # the pseudo-points are in the normalised frame
     Rf = np.empty((3, 3))
     tau = np.empty(3)
     state = np.zeros(3)
@@ -1552,12 +1562,7 @@ def _iso_steps(direct, src, dst, Vs, Vd, nfree, rv, rR, parts, nch, info, R, t, 
     ∂ω/∂r_α = -G⁻¹[ũ'_α]×R, ∂ω/∂r'_α = G⁻¹[Rũ_α]×, G = tr B·I - B, B = K Rᵀ; ∂s/∂r_α = -s ũ_α/S,
     ∂s/∂r'_α = ũ'_α/(sS); δt = δr'_c - δs·Rr_c + s[Rr_c]×δω). Fills info, R, t, res = (s, J), cov."""
     n = src.shape[0]
-    c = np.empty(3)
-    cp = np.empty(3)
-    ab = np.empty(2)
-    Ssrc = np.empty((3, 3))
-    Sdst = np.empty((3, 3))
-    K3 = np.empty((3, 3))
+    c, cp, ab, Ssrc, Sdst, K3 = _prepare_outputs()
     for kind in _prepare_steps(direct, src, dst, Vs, Vd, rv, rR, parts, nch, info, c, cp, ab, R,
                                Ssrc, Sdst, K3):
         yield kind
@@ -1570,11 +1575,7 @@ def _iso_steps(direct, src, dst, Vs, Vd, nfree, rv, rR, parts, nch, info, R, t, 
     for j in range(3):
         t[j] = cp[j] - s * Rc[j]
     # J at the estimate, in the frame (τ = 0 there since t = r'_c - sRr_c)
-    frame = np.zeros((3, 3))
-    frame[0] = c
-    frame[1] = cp
-    frame[2, 0] = 1.0 / a
-    frame[2, 1] = 1.0 / b
+    frame = _frame(c, 1.0 / a, cp, 1.0 / b)
     acc = np.empty(NACC)
     if _ask_eval(direct, src, dst, Vs, Vd, frame, R, np.zeros(3), s * a / b, rv, rR, acc):
         yield REQ_EVAL
@@ -1627,8 +1628,8 @@ def _outputs(n):
     res = np.array([1.0, np.inf])
     cov = np.full((7, 7), np.inf)
     grad = np.zeros(7)
-    nch = n_chunks(n)
-    return info, R, t, res, cov, grad, nch, np.empty((nch, NACC)), np.zeros((NRV, 3)), np.zeros((3, 3, 3))
+    nch, parts, rv, rR = _pass_buffers(n)
+    return info, R, t, res, cov, grad, nch, parts, rv, rR
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
