@@ -316,9 +316,7 @@ def _fit_stepwise(src, dst, src_cov, dst_cov, method, fix_scale, init, max_iter,
 
 def _light_points(x, name):
     """as_points without the finiteness pass (the compiled pipeline checks that)."""
-    if type(x) is np.ndarray and x.ndim == 2 and x.shape[1] == 3 and x.shape[0] >= 3 and x.dtype == _F64:
-        return _kernel_array(x)  # the common case, tested in one go
-    a = x if isinstance(x, np.ndarray) and x.dtype == np.float64 else _as_float_array(x, name)
+    a = x if type(x) is np.ndarray and x.dtype == _F64 else _as_float_array(x, name)
     if a.ndim != 2 or a.shape[1] != 3:
         raise ValueError(f"{name} must have shape (N, 3), got {a.shape}")
     if a.shape[0] < 3:
@@ -338,11 +336,9 @@ def _kernel_array(a):
 
 def _light_covariances(c, name, n):
     """as_covariances without the defect checks (the compiled pipeline does them)."""
-    if type(c) is np.ndarray and c.ndim == 3 and c.shape[0] == n and c.shape[1:] == (3, 3) and c.dtype == _F64:
-        return _kernel_array(c)  # the common case, tested in one go
     if c is None:
         return np.eye(3).reshape(1, 3, 3)
-    a = c if isinstance(c, np.ndarray) and c.dtype == np.float64 else _as_float_array(c, name)
+    a = c if type(c) is np.ndarray and c.dtype == _F64 else _as_float_array(c, name)
     if a.shape == (3, 3):
         a = a.reshape(1, 3, 3)
     if a.ndim != 3 or a.shape[1:] != (3, 3) or a.shape[0] not in (1, n):
