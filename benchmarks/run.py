@@ -608,6 +608,19 @@ def scaling(ns, cfg, seed):
     return results
 
 
+def on_one_thread(fn, threads):
+    """fn run with numba.set_num_threads(1), then `threads` again."""
+    import numba
+
+    def run():
+        numba.set_num_threads(1)
+        try:
+            return fn()
+        finally:
+            numba.set_num_threads(threads)
+    return run
+
+
 def batch_in_fresh_process(B, ns, cfg, seed):
     """batch() in a fresh interpreter. In the same process as the sections before it the batch ran
     2-3x slower than on its own (25 000 against 72 000 fits/s, the Python loop likewise): those
@@ -642,12 +655,7 @@ def batch(B, ns, cfg, seed):
         def run_batch():
             return sim3fit.fit_similarity_batch(src, dst, vs, vd)
 
-        def run_batch_1():
-            numba.set_num_threads(1)
-            try:
-                return sim3fit.fit_similarity_batch(src, dst, vs, vd)
-            finally:
-                numba.set_num_threads(threads)
+        run_batch_1 = on_one_thread(run_batch, threads)
 
         run_batch(), run_batch_1()
         # the Python loop: on a subset when the whole batch would take long
@@ -707,12 +715,7 @@ def profile(ns, seed, rounds=9, min_time=0.05):
         src, dst, Vs, Vd = p.src, p.dst, p.src_cov, p.dst_cov
         threaded = n >= sim3fit.fit.THREADS_MIN_POINTS and threads > 1
 
-        def one_thread():
-            numba.set_num_threads(1)
-            try:
-                return sim3fit.fit_similarity(src, dst, Vs, Vd)
-            finally:
-                numba.set_num_threads(threads)
+        one_thread = on_one_thread(lambda: sim3fit.fit_similarity(src, dst, Vs, Vd), threads)
 
         cs, cd = src.mean(0), dst.mean(0)
         R = np.array(p.truth.R, dtype=float)  # writable: read-only arrays compile other overloads
