@@ -336,7 +336,7 @@ def test_isotropic_equal_covariances_make_method_2_method_1():
 @pytest.mark.parametrize("case", ["per-point", "shared", "shared-small", "rigid", "ecef", "src-exact"])
 def test_compiled_pipeline_equals_stepwise_reference(case):
     """sim3fit._kernels (one compiled call) against the step-by-step numpy path of fit.py,
-    including the 12-pseudo-point reduction for shared covariances."""
+    shared covariances included."""
     from sim3fit.fit import _fit_stepwise
 
     n = 9 if case == "shared-small" else 40

@@ -718,12 +718,6 @@ def unpack(acc):
 #
 # Passes over the data before the LM: REQ_CHECK (checks, centroids, mean covariances; it reads
 # every input once), REQ_SCATTER and REQ_ALONG (points only).
-#
-# Shared covariances. When every point has the same V0[r] and the same V0[r'], W is the same for
-# all points and J, its gradient and H depend on the data only through the centroids and the 6×6
-# second moment M of the stacked centred points (u, u'). Twelve pseudo-points ±sqrt(6/N)·z_k
-# (M = Σ z_k z_kᵀ) with covariances scaled by 12/N reproduce every sum exactly, so the LM runs on
-# 12 points whatever N is: the fit costs the three passes above, like an Umeyama.
 # ==================================================================================================
 
 
@@ -1452,46 +1446,15 @@ def _ml_steps(direct, src, dst, Vs, Vd, nfree, max_iter, gtol, rv, rR, parts, nc
     frame = _frame(c, inv_a, cp, inv_b)
     # --- LM -------------------------------------------------------------------------------
     tau0 = np.zeros(3)
-    shared = Vs.shape[0] == 1 and Vd.shape[0] == 1 and n > 12
-    P = src
-    Q = dst
-    V1 = Vs
-    V2 = Vd
-    if shared:
-        # twelve pseudo-points with the data's centroid (zero) and second moment in the frame
-        M = np.empty((6, 6))
-        for j in range(3):
-            for k in range(3):
-                M[j, k] = Ssrc[j, k] * inv_a * inv_a
-                M[3 + j, k] = Kc[j, k] * inv_a * inv_b
-                M[k, 3 + j] = M[3 + j, k]
-                M[3 + j, 3 + k] = Sdst[j, k] * inv_b * inv_b
-        lam, Z = np.linalg.eigh(M)
-        ps = np.empty((12, 3))
-        pd = np.empty((12, 3))
-        for kk in range(6):
-            f = np.sqrt(max(lam[kk], 0.0) * 6.0 / n)
-            for j in range(3):
-                ps[2 * kk, j] = f * Z[j, kk]
-                ps[2 * kk + 1, j] = -f * Z[j, kk]
-                pd[2 * kk, j] = f * Z[3 + j, kk]
-                pd[2 * kk + 1, j] = -f * Z[3 + j, kk]
-        w12 = 12.0 / n
-        Vs_p = np.empty((1, 3, 3))
-        Vd_p = np.empty((1, 3, 3))
-        Vs_p[0] = Vs[0] * (w12 * inv_a * inv_a)
-        Vd_p[0] = Vd[0] * (w12 * inv_b * inv_b)
-        P = ps
-        Q = pd
-        V1 = Vs_p
-        V2 = Vd_p
-        zero3 = np.zeros(3)
-        frame = _frame(zero3, 1.0, zero3, 1.0)  # the pseudo-points are in the normalised frame
+    # Shared covariances run through the same per-point passes (the stride of Vs/Vd is 0 there).
+    # An earlier shortcut replaced the data by 12 pseudo-points built from the eigenvectors of the
+    # 6×6 second moment; at ECEF scale the residual information lies far below the float64
+    # resolution of that matrix, and J, ε̂ and the covariance came out wrong (issue 10).
     Rf = np.empty((3, 3))
     tau = np.empty(3)
     state = np.zeros(3)
     acc = np.empty(NACC)
-    for kind in _lm_steps(direct or shared, P, Q, V1, V2, frame, R1, tau0, sigma1, nfree, max_iter,
+    for kind in _lm_steps(direct, src, dst, Vs, Vd, frame, R1, tau0, sigma1, nfree, max_iter,
                           gtol, rv, rR, parts, nch, Rf, tau, state, acc):
         yield kind
     sigma = state[0]

@@ -1,0 +1,117 @@
+"""Right numbers at the scales users have: ECEF metres with millimetre noise, 100 km networks.
+
+Issue 10: with one shared covariance the ML fit reported J = 18 180 where the true J at its own
+estimate was 48.98 (a shortcut through a 6×6 second moment lost the millimetres below float64's
+resolution of 6·10⁶ m²). Every covariance form must give the per-point path's numbers to rounding,
+and those numbers must be the twin's J at the estimate.
+"""
+
+import numpy as np
+import pytest
+
+import sim3fit
+from twins import cost as twin_cost
+
+SIGMA = 2e-3  # 2 mm
+
+
+def geodetic_problem(seed, radius, n=30, sigma=SIGMA):
+    """n stations on a sphere of `radius` metres, a datum shift of a few ppm and arc-seconds, and
+    isotropic noise of `sigma` in both sets."""
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(n, 3))
+    src_true = radius * d / np.linalg.norm(d, axis=1)[:, None]
+    truth = sim3fit.Similarity.from_rotvec([1e-5, 2e-5, -1e-5], t=[10.0, 20.0, 30.0], s=1 + 1e-6)
+    dst = truth.apply(src_true) + rng.normal(scale=sigma, size=(n, 3))
+    src = src_true + rng.normal(scale=sigma, size=(n, 3))
+    return src, dst, truth
+
+
+def forms(n, sigma=SIGMA):
+    """The covariance forms of one isotropic σ² per point, each as (src_cov, dst_cov)."""
+    V = sigma**2 * np.eye(3)
+    per_point = np.broadcast_to(V, (n, 3, 3)).copy()
+    return {"per-point": (per_point, per_point.copy()), "shared": (V, V)}
+
+
+@pytest.mark.parametrize("radius", [6371e3, 100e3, 1e3])
+@pytest.mark.parametrize("method", ["ml", "isotropic"])
+@pytest.mark.parametrize("fix_scale", [False, True])
+def test_shared_covariance_equals_per_point_at_geodetic_scale(radius, method, fix_scale):
+    src, dst, _ = geodetic_problem(1, radius)
+    fits = {name: sim3fit.fit_similarity(src, dst, Vs, Vd, method=method, fix_scale=fix_scale)
+            for name, (Vs, Vd) in forms(len(src)).items()}
+    ref = fits["per-point"]
+    assert ref.converged
+    # the per-point number is J at the estimate, by the twin
+    assert ref.cost == pytest.approx(twin_cost(src, dst, SIGMA**2 * np.eye(3), SIGMA**2 * np.eye(3),
+                                               ref.R, ref.t, ref.s), rel=1e-7)
+    for name, f in fits.items():
+        assert f.converged, name
+        assert f.cost == pytest.approx(ref.cost, rel=1e-12), name
+        assert f.noise_level == pytest.approx(ref.noise_level, rel=1e-12), name
+        assert f.p_value == pytest.approx(ref.p_value, rel=1e-9, abs=1e-15), name
+        np.testing.assert_allclose(f.covariance, ref.covariance, rtol=1e-10,
+                                   atol=1e-14 * np.abs(ref.covariance).max(), err_msg=name)
+        np.testing.assert_allclose(f.t, ref.t, rtol=0, atol=1e-9 * radius, err_msg=name)
+
+
+def test_shared_covariance_statistics_are_calibrated_at_ecef_scale():
+    """Seeded Monte Carlo: with correctly specified noise, 2J ~ χ²(dof) — mean ε̂² ≈ 1 and the
+    p-values uniform — on the shared-covariance path at the Earth's radius."""
+    eps2, p = [], []
+    for seed in range(200):
+        src, dst, _ = geodetic_problem(100 + seed, 6371e3, n=20)
+        f = sim3fit.fit_similarity(src, dst, SIGMA**2 * np.eye(3), SIGMA**2 * np.eye(3))
+        assert f.converged
+        eps2.append(f.noise_level**2)
+        p.append(f.p_value)
+    dof = 3 * 20 - 7
+    # mean of 200 draws of χ²(53)/53: standard error sqrt(2/53/200) = 0.0137; 4 σ
+    assert abs(np.mean(eps2) - 1.0) < 4 * np.sqrt(2 / dof / 200)
+    assert 0.3 < np.mean(p) < 0.7
+
+
+def test_paper_example_of_issue_10():
+    """The figures of the report: 30 points, R = 6371 km, 2 mm in both sets: J at the estimate,
+    ε̂ near 1 and a p-value that is not 0 on the shared path."""
+    src, dst, truth = geodetic_problem(1, 6371e3)
+    V = SIGMA**2 * np.eye(3)
+    f = sim3fit.fit_similarity(src, dst, V, V)
+    assert f.cost == pytest.approx(twin_cost(src, dst, V, V, f.R, f.t, f.s), rel=1e-7)
+    assert 0.5 < f.noise_level < 1.5
+    assert f.p_value > 1e-3
+    # the standard errors of t are those of the per-point path, not 15-35 times larger
+    g = sim3fit.fit_similarity(src, dst, np.broadcast_to(V, (30, 3, 3)), np.broadcast_to(V, (30, 3, 3)))
+    np.testing.assert_allclose(f.std_errors, g.std_errors, rtol=1e-9)
+
+
+def test_no_covariances_is_the_identity_at_scale():
+    """None for both sets means V0 = I (equal isotropic noise of unknown size): the same numbers
+    as the identity given per point, at 100 km."""
+    src, dst, _ = geodetic_problem(3, 100e3)
+    a = sim3fit.fit_similarity(src, dst)
+    I = np.broadcast_to(np.eye(3), (len(src), 3, 3))
+    b = sim3fit.fit_similarity(src, dst, I, I)
+    assert a.cost == pytest.approx(b.cost, rel=1e-12)
+    np.testing.assert_allclose(a.covariance, b.covariance, rtol=1e-10)
+
+
+@pytest.mark.parametrize("radius", [6371e3, 100e3])
+def test_batch_shared_covariance_equals_per_point(radius):
+    problems = [geodetic_problem(10 + b, radius) for b in range(8)]
+    src = np.stack([p[0] for p in problems])
+    dst = np.stack([p[1] for p in problems])
+    V = SIGMA**2 * np.eye(3)
+    shared = sim3fit.fit_similarity_batch(src, dst, V, V)
+    full = np.broadcast_to(V, src.shape[:2] + (3, 3)).copy()
+    per_point = sim3fit.fit_similarity_batch(src, dst, full, full)
+    assert shared.converged.all() and per_point.converged.all()
+    np.testing.assert_allclose(shared.cost, per_point.cost, rtol=1e-12)
+    np.testing.assert_allclose(shared.covariance, per_point.covariance, rtol=1e-10,
+                               atol=1e-14 * np.abs(per_point.covariance).max())
+    for b in range(len(src)):
+        single = sim3fit.fit_similarity(src[b], dst[b], V, V)
+        assert shared.cost[b] == pytest.approx(single.cost, rel=1e-12)
+    # correctly specified noise: ε̂ near 1 (the report: median 24)
+    assert 0.6 < np.median(shared.noise_level) < 1.4
