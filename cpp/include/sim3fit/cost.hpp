@@ -1,0 +1,201 @@
+// The Mahalanobis cost (9) of the paper, its exact gradient and the Gauss–Newton Hessian (30),
+// in one fused pass over the points.
+//
+// Model: dst ≈ s·R·src + t, every point α with covariances ε²·V0[r_α] (src) and ε²·V0[r'_α] (dst).
+// The pass works in a normalised frame, u = (r − c)/a and u' = (r' − c')/b, computed on the fly
+// from the caller's arrays: there the model is u' = σ·R·u + τ with σ = s·a/b and
+// τ = (s·R·c + t − c')/b, the covariances become V/a² and V'/b², and J is exactly the number of the
+// user's frame (b² cancels between e and W). The centred, unit-RMS frame keeps J, its gradient and
+// H well conditioned for ECEF-size data (NOTES: numerical pitfalls).
+//
+// Parameters are ordered (ω, τ, σ) as in (30); ω is a left perturbation R ← exp([ω]×)R (32).
+#pragma once
+
+#include <cmath>
+#include <cstdint>
+
+namespace sim3fit {
+
+// The data of one problem, read in place: points (n, 3) row-major; covariances (n, 3, 3) with a
+// stride of 9 doubles, or one (3, 3) matrix for every point (stride 0). Only the upper triangle
+// of a covariance is read (the checks test symmetry).
+struct Problem {
+  const double* src;
+  const double* dst;
+  const double* Vs;
+  const double* Vd;
+  int64_t n;
+  int64_t vs_stride;  // 9 or 0
+  int64_t vd_stride;  // 9 or 0
+};
+
+// The normalising frame: u = (r − c)·inv_a, u' = (r' − cp)·inv_b.
+struct Frame {
+  double c[3];
+  double cp[3];
+  double inv_a;
+  double inv_b;
+};
+
+// One accumulator row, a flat array so that the rows of chunks add up entry by entry:
+// J, J-scale (the size J would have if the residuals were as large as the data), the number of
+// points whose weight is singular, the gradient (7) and H (7×7 row-major).
+namespace acc {
+constexpr int J = 0, JSCALE = 1, NBAD = 2, G = 3, H = 10, SIZE = 59;
+}
+
+// A pivot of the unit-trace-scaled M at or below this: W counts as singular for that point.
+constexpr double kPivotTol = 1e-14;
+
+// One fused pass over points [start, stop): J (9), its exact gradient and the Gauss–Newton H,
+// into out[acc::SIZE].
+//
+// Per point, with q = R u, e = u' − σq − τ, P = R V Rᵀ, W = (σ²P + V')⁻¹ (8), y = W e:
+//   J     += ½ eᵀ W e                                 (9)
+//   ∇ω J  += σ y × (q + σ P y)                        (19)
+//   ∇τ J  += −y                                       (20)
+//   ∂J/∂σ += −(q·y) − σ yᵀ P y     (20) plus the term from ∂W/∂σ that (20) omits (erratum 1)
+//   H     += Aᵀ W A,  A = ∂e/∂(ω, τ, σ) = [σ[q]×, −I, −q]: (22), (23), (27), (28), and (29)
+//            without its spurious factor s (erratum 2)
+// Block by block, AᵀWA is ττ: W; τσ: Wq; σσ: qᵀWq; ωτ: σ[q]×W; ωσ: σ q×(Wq); ωω: −σ²[q]×W[q]×.
+// Only sums of per-point terms are accumulated; σ and σ² are applied once at the end.
+//
+// The loop body has no branches, so that it vectorises across points: W is the cofactor inverse
+// of M = σ²P + V' scaled to unit trace (no overflow or underflow for any covariance size the
+// checks admit), and a point whose scaled M has a Cholesky pivot at or below kPivotTol gets
+// W = 0 and is counted in nbad.
+inline void accumulate_range(const Problem& p, const Frame& f, const double R[3][3], const double tau[3],
+                             double sigma, int64_t start, int64_t stop, double* out) {
+  const double r00 = R[0][0], r01 = R[0][1], r02 = R[0][2];
+  const double r10 = R[1][0], r11 = R[1][1], r12 = R[1][2];
+  const double r20 = R[2][0], r21 = R[2][1], r22 = R[2][2];
+  const double ia2 = f.inv_a * f.inv_a, ib2 = f.inv_b * f.inv_b, inv_a = f.inv_a, inv_b = f.inv_b;
+  const double s2 = sigma * sigma;
+  const double cs0 = f.c[0], cs1 = f.c[1], cs2 = f.c[2];
+  const double cd0 = f.cp[0], cd1 = f.cp[1], cd2 = f.cp[2];
+  const double t0 = tau[0], t1 = tau[1], t2 = tau[2];
+  const double tol = kPivotTol;
+  const double* src = p.src;
+  const double* dst = p.dst;
+  const double* Vs = p.Vs;
+  const double* Vd = p.Vd;
+  const int64_t ss = p.vs_stride, sd = p.vd_stride;
+  double J = 0, jscale = 0, nbad = 0;
+  double g0 = 0, g1 = 0, g2 = 0, g3 = 0, g4 = 0, g5 = 0, g6 = 0;
+  double W00 = 0, W01 = 0, W02 = 0, W11 = 0, W12 = 0, W22 = 0;
+  double P0 = 0, P1 = 0, P2 = 0, Q = 0;
+  double X00 = 0, X01 = 0, X02 = 0, X10 = 0, X11 = 0, X12 = 0, X20 = 0, X21 = 0, X22 = 0;
+  double C0 = 0, C1 = 0, C2 = 0;
+  double Y00 = 0, Y01 = 0, Y02 = 0, Y11 = 0, Y12 = 0, Y22 = 0;
+#pragma omp simd reduction(+ : J, jscale, nbad, g0, g1, g2, g3, g4, g5, g6, W00, W01, W02, W11, W12, W22, \
+                           P0, P1, P2, Q, X00, X01, X02, X10, X11, X12, X20, X21, X22, C0, C1, C2, Y00, \
+                           Y01, Y02, Y11, Y12, Y22)
+  for (int64_t i = start; i < stop; ++i) {
+    const double ux = (src[3 * i] - cs0) * inv_a;
+    const double uy = (src[3 * i + 1] - cs1) * inv_a;
+    const double uz = (src[3 * i + 2] - cs2) * inv_a;
+    const double vx = (dst[3 * i] - cd0) * inv_b;
+    const double vy = (dst[3 * i + 1] - cd1) * inv_b;
+    const double vz = (dst[3 * i + 2] - cd2) * inv_b;
+    const double qx = r00 * ux + r01 * uy + r02 * uz;
+    const double qy = r10 * ux + r11 * uy + r12 * uz;
+    const double qz = r20 * ux + r21 * uy + r22 * uz;
+    const double ex = vx - sigma * qx - t0;
+    const double ey = vy - sigma * qy - t1;
+    const double ez = vz - sigma * qz - t2;
+    const double* V = Vs + i * ss;
+    const double c00 = V[0] * ia2, c01 = V[1] * ia2, c02 = V[2] * ia2;
+    const double c11 = V[4] * ia2, c12 = V[5] * ia2, c22 = V[8] * ia2;
+    const double a00 = r00 * c00 + r01 * c01 + r02 * c02;
+    const double a01 = r00 * c01 + r01 * c11 + r02 * c12;
+    const double a02 = r00 * c02 + r01 * c12 + r02 * c22;
+    const double a10 = r10 * c00 + r11 * c01 + r12 * c02;
+    const double a11 = r10 * c01 + r11 * c11 + r12 * c12;
+    const double a12 = r10 * c02 + r11 * c12 + r12 * c22;
+    const double a20 = r20 * c00 + r21 * c01 + r22 * c02;
+    const double a21 = r20 * c01 + r21 * c11 + r22 * c12;
+    const double a22 = r20 * c02 + r21 * c12 + r22 * c22;
+    const double p00 = a00 * r00 + a01 * r01 + a02 * r02;
+    const double p01 = a00 * r10 + a01 * r11 + a02 * r12;
+    const double p02 = a00 * r20 + a01 * r21 + a02 * r22;
+    const double p11 = a10 * r10 + a11 * r11 + a12 * r12;
+    const double p12 = a10 * r20 + a11 * r21 + a12 * r22;
+    const double p22 = a20 * r20 + a21 * r21 + a22 * r22;
+    const double* Vp = Vd + i * sd;
+    const double m00 = s2 * p00 + Vp[0] * ib2;
+    const double m01 = s2 * p01 + Vp[1] * ib2;
+    const double m02 = s2 * p02 + Vp[2] * ib2;
+    const double m11 = s2 * p11 + Vp[4] * ib2;
+    const double m12 = s2 * p12 + Vp[5] * ib2;
+    const double m22 = s2 * p22 + Vp[8] * ib2;
+    // scale to unit trace, inverse by cofactors
+    const double fs = 1.0 / (m00 + m11 + m22);
+    const double n00 = m00 * fs, n01 = m01 * fs, n02 = m02 * fs, n11 = m11 * fs, n12 = m12 * fs, n22 = m22 * fs;
+    const double k00 = n11 * n22 - n12 * n12;
+    const double k01 = n02 * n12 - n01 * n22;
+    const double k02 = n01 * n12 - n02 * n11;
+    const double k11 = n00 * n22 - n02 * n02;
+    const double k12 = n01 * n02 - n00 * n12;
+    const double k22 = n00 * n11 - n01 * n01;
+    const double det = n00 * k00 + n01 * k01 + n02 * k02;
+    const bool ok = (n00 > tol) & (k22 > tol * n00) & (det > tol * k22);
+    const double h = ok ? fs / det : 0.0;
+    nbad += ok ? 0.0 : 1.0;
+    const double w00 = k00 * h, w01 = k01 * h, w02 = k02 * h, w11 = k11 * h, w12 = k12 * h, w22 = k22 * h;
+    const double yx = w00 * ex + w01 * ey + w02 * ez;
+    const double yy = w01 * ex + w11 * ey + w12 * ez;
+    const double yz = w02 * ex + w12 * ey + w22 * ez;
+    J += ex * yx + ey * yy + ez * yz;
+    jscale += (vx * vx + vy * vy + vz * vz + s2 * (qx * qx + qy * qy + qz * qz)) * (w00 + w11 + w22);
+    const double pyx = p00 * yx + p01 * yy + p02 * yz;
+    const double pyy = p01 * yx + p11 * yy + p12 * yz;
+    const double pyz = p02 * yx + p12 * yy + p22 * yz;
+    const double zx = qx + sigma * pyx, zy = qy + sigma * pyy, zz = qz + sigma * pyz;
+    g0 += yy * zz - yz * zy;
+    g1 += yz * zx - yx * zz;
+    g2 += yx * zy - yy * zx;
+    g3 -= yx;
+    g4 -= yy;
+    g5 -= yz;
+    g6 -= qx * yx + qy * yy + qz * yz + sigma * (yx * pyx + yy * pyy + yz * pyz);
+    W00 += w00; W01 += w01; W02 += w02; W11 += w11; W12 += w12; W22 += w22;
+    const double wq0 = w00 * qx + w01 * qy + w02 * qz;
+    const double wq1 = w01 * qx + w11 * qy + w12 * qz;
+    const double wq2 = w02 * qx + w12 * qy + w22 * qz;
+    P0 += wq0; P1 += wq1; P2 += wq2;
+    Q += qx * wq0 + qy * wq1 + qz * wq2;
+    // X = [q]× W
+    const double x00 = qy * w02 - qz * w01, x01 = qy * w12 - qz * w11, x02 = qy * w22 - qz * w12;
+    const double x10 = qz * w00 - qx * w02, x11 = qz * w01 - qx * w12, x12 = qz * w02 - qx * w22;
+    const double x20 = qx * w01 - qy * w00, x21 = qx * w11 - qy * w01, x22 = qx * w12 - qy * w02;
+    X00 += x00; X01 += x01; X02 += x02; X10 += x10; X11 += x11; X12 += x12; X20 += x20; X21 += x21; X22 += x22;
+    C0 += qy * wq2 - qz * wq1; C1 += qz * wq0 - qx * wq2; C2 += qx * wq1 - qy * wq0;
+    // Y = X [q]× (H_ωω = −σ² Y)
+    Y00 += x01 * qz - x02 * qy;
+    Y01 += -x00 * qz + x02 * qx;
+    Y02 += x00 * qy - x01 * qx;
+    Y11 += -x10 * qz + x12 * qx;
+    Y12 += x10 * qy - x11 * qx;
+    Y22 += x20 * qy - x21 * qx;
+  }
+  out[acc::J] = 0.5 * J;
+  out[acc::JSCALE] = jscale / 6.0;
+  out[acc::NBAD] = nbad;
+  double* g = out + acc::G;
+  g[0] = sigma * g0; g[1] = sigma * g1; g[2] = sigma * g2;
+  g[3] = g3; g[4] = g4; g[5] = g5; g[6] = g6;
+  double* H = out + acc::H;
+  H[0 * 7 + 0] = -s2 * Y00; H[0 * 7 + 1] = -s2 * Y01; H[0 * 7 + 2] = -s2 * Y02;
+  H[1 * 7 + 1] = -s2 * Y11; H[1 * 7 + 2] = -s2 * Y12; H[2 * 7 + 2] = -s2 * Y22;
+  H[0 * 7 + 3] = sigma * X00; H[0 * 7 + 4] = sigma * X01; H[0 * 7 + 5] = sigma * X02;
+  H[1 * 7 + 3] = sigma * X10; H[1 * 7 + 4] = sigma * X11; H[1 * 7 + 5] = sigma * X12;
+  H[2 * 7 + 3] = sigma * X20; H[2 * 7 + 4] = sigma * X21; H[2 * 7 + 5] = sigma * X22;
+  H[0 * 7 + 6] = sigma * C0; H[1 * 7 + 6] = sigma * C1; H[2 * 7 + 6] = sigma * C2;
+  H[3 * 7 + 3] = W00; H[3 * 7 + 4] = W01; H[3 * 7 + 5] = W02;
+  H[4 * 7 + 4] = W11; H[4 * 7 + 5] = W12; H[5 * 7 + 5] = W22;
+  H[3 * 7 + 6] = P0; H[4 * 7 + 6] = P1; H[5 * 7 + 6] = P2; H[6 * 7 + 6] = Q;
+  for (int r = 0; r < 7; ++r)
+    for (int c = 0; c < r; ++c) H[r * 7 + c] = H[c * 7 + r];
+}
+
+}  // namespace sim3fit

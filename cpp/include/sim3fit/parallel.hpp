@@ -1,0 +1,80 @@
+// The thread layer: passes over the points in fixed chunks, spread over OpenMP threads.
+//
+// Each chunk writes its own row of partial sums, and the rows are added in chunk order, so that a
+// pass — and hence a whole fit — gives the same bits on any number of threads.
+#pragma once
+
+#include <algorithm>
+#include <atomic>
+#include <cstdint>
+#include <cstdlib>
+#include <thread>
+#include <vector>
+
+#ifdef _OPENMP
+#include <omp.h>
+#endif
+
+namespace sim3fit {
+
+constexpr int64_t kChunk = 4096;
+// Single fits of at least this many points spread their passes over threads; below it the
+// threads cost more than they save (benchmarks/).
+constexpr int64_t kThreadsMinPoints = 20000;
+
+inline int64_t n_chunks(int64_t n) { return std::max<int64_t>(1, (n + kChunk - 1) / kChunk); }
+
+// The process-wide default thread count: SIM3FIT_NUM_THREADS if set, else the hardware's.
+inline std::atomic<int>& default_threads_slot() {
+  static std::atomic<int> slot([] {
+    if (const char* env = std::getenv("SIM3FIT_NUM_THREADS")) {
+      const int v = std::atoi(env);
+      if (v >= 1) return v;
+    }
+    const unsigned hw = std::thread::hardware_concurrency();
+    return hw ? static_cast<int>(hw) : 1;
+  }());
+  return slot;
+}
+inline int default_threads() { return default_threads_slot().load(std::memory_order_relaxed); }
+inline void set_default_threads(int n) { default_threads_slot().store(std::max(1, n)); }
+
+// out[0:width] = Σ_k body(chunk k) over the chunks of [0, n), in chunk order. body(start, stop,
+// row) writes `width` doubles into row. `parts` is workspace (resized as needed).
+template <class Body>
+void chunked_sum(int64_t n, int width, int threads, Body&& body, double* out, std::vector<double>& parts) {
+  const int64_t nch = n_chunks(n);
+  if (nch == 1) {  // one chunk: its row is the sum (0 + x == x: the same bits as below)
+    body(int64_t(0), n, out);
+    return;
+  }
+  parts.resize(static_cast<size_t>(nch * width));
+  double* rows = parts.data();
+#ifdef _OPENMP
+  const int nt = static_cast<int>(std::min<int64_t>(std::max(threads, 1), nch));
+#pragma omp parallel for schedule(static) num_threads(nt) if (nt > 1)
+  for (int64_t k = 0; k < nch; ++k) body(k * kChunk, std::min(n, (k + 1) * kChunk), rows + k * width);
+#else
+  (void)threads;
+  for (int64_t k = 0; k < nch; ++k) body(k * kChunk, std::min(n, (k + 1) * kChunk), rows + k * width);
+#endif
+  for (int j = 0; j < width; ++j) out[j] = 0.0;
+  for (int64_t k = 0; k < nch; ++k)
+    for (int j = 0; j < width; ++j) out[j] += rows[k * width + j];
+}
+
+// body(b) for b in [0, count), on up to `threads` threads (problems of a batch; dynamic schedule,
+// since problems converge in different numbers of iterations).
+template <class Body>
+void parallel_for(int64_t count, int threads, Body&& body) {
+#ifdef _OPENMP
+  const int nt = static_cast<int>(std::min<int64_t>(std::max(threads, 1), std::max<int64_t>(count, 1)));
+#pragma omp parallel for schedule(dynamic, 16) num_threads(nt) if (nt > 1)
+  for (int64_t b = 0; b < count; ++b) body(b);
+#else
+  (void)threads;
+  for (int64_t b = 0; b < count; ++b) body(b);
+#endif
+}
+
+}  // namespace sim3fit
