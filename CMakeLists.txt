@@ -9,7 +9,10 @@ if(NOT CMAKE_BUILD_TYPE)
   set(CMAKE_BUILD_TYPE Release)
 endif()
 
-option(SIM3FIT_NATIVE "Compile for this machine's CPU (-march=native); off for portable wheels" OFF)
+# sim3fit is built from source where it runs (pip install .): the passes over the points
+# vectorise 4-8 wide with this machine's instructions (5x faster than SSE2 here). Turn it off for
+# wheels meant for other machines.
+option(SIM3FIT_NATIVE "Compile for this machine's CPU (-march=native)" ON)
 
 find_package(Python 3.10 COMPONENTS Interpreter Development.Module REQUIRED)
 find_package(nanobind CONFIG REQUIRED)
@@ -31,7 +34,9 @@ endif()
 # -O3 for the vectorised passes; no fast-math: NaN and infinity keep their meaning (the checks
 # depend on it), and the sums over points are vectorised by `omp simd` reductions instead.
 target_compile_options(_core PRIVATE $<$<CXX_COMPILER_ID:GNU,Clang>:-O3 -fno-math-errno>)
-if(SIM3FIT_NATIVE)
+include(CheckCXXCompilerFlag)
+check_cxx_compiler_flag(-march=native SIM3FIT_HAS_MARCH_NATIVE)
+if(SIM3FIT_NATIVE AND SIM3FIT_HAS_MARCH_NATIVE)
   target_compile_options(_core PRIVATE -march=native)
 endif()
 

@@ -1,4 +1,4 @@
-"""Method 3 (ML similarity) and Method 1: kernels against numpy twins, derivatives against finite
+"""Method 3 (ML similarity) and Method 1: the compiled core against numpy twins, derivatives against finite
 differences, optima against an independent optimiser, closed forms against Umeyama/scikit-image."""
 
 import numpy as np
@@ -7,7 +7,8 @@ from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
 import sim3fit
-from sim3fit import _kernels as K
+from sim3fit import _core
+from sim3fit.fit import unpack
 from sim3fit.problems import random_problem
 from sim3fit.transform import rotation_angle
 
@@ -18,7 +19,7 @@ IDENTITY_FRAME = (np.zeros(3), 1.0, np.zeros(3), 1.0)
 
 def kernel_row(p, R, t, s, frame=IDENTITY_FRAME):
     c, ia, cp, ib = frame
-    return K.evaluate_at(p.src, p.dst, np.ascontiguousarray(p.src_cov), np.ascontiguousarray(p.dst_cov),
+    return _core.evaluate(p.src, p.dst, np.ascontiguousarray(p.src_cov), np.ascontiguousarray(p.dst_cov),
                          c, ia, cp, ib, np.ascontiguousarray(R), np.asarray(t, float), float(s))
 
 
@@ -31,7 +32,7 @@ def test_kernel_matches_numpy_twin(problem):
     p = problem
     R = Rotation.from_rotvec([0.1, -0.2, 0.05]).as_matrix() @ p.truth.R
     t, s = p.truth.t + 0.01, p.truth.s * 1.02
-    J, _, nbad, g, H = K.unpack(kernel_row(p, R, t, s))
+    J, _, nbad, g, H = unpack(kernel_row(p, R, t, s))
     assert nbad == 0
     assert J == pytest.approx(twins.cost(p.src, p.dst, p.src_cov, p.dst_cov, R, t, s), rel=1e-12)
     np.testing.assert_allclose(g, twins.gradient(p.src, p.dst, p.src_cov, p.dst_cov, R, t, s), rtol=1e-10, atol=1e-10 * np.abs(g).max())
@@ -42,9 +43,9 @@ def test_shared_covariance_equals_per_point(problem):
     p = problem
     C = p.dst_cov[0]
     args = (p.src, p.dst, np.zeros((1, 3, 3)), C.reshape(1, 3, 3)) + IDENTITY_FRAME
-    shared = K.evaluate_at(*args, p.truth.R.copy(), p.truth.t.copy(), p.truth.s)
+    shared = _core.evaluate(*args, p.truth.R.copy(), p.truth.t.copy(), p.truth.s)
     args = (p.src, p.dst, np.zeros((15, 3, 3)), np.repeat(C[None], 15, axis=0)) + IDENTITY_FRAME
-    per_point = K.evaluate_at(*args, p.truth.R.copy(), p.truth.t.copy(), p.truth.s)
+    per_point = _core.evaluate(*args, p.truth.R.copy(), p.truth.t.copy(), p.truth.s)
     np.testing.assert_allclose(shared, per_point, rtol=1e-14, atol=0)
 
 
@@ -54,8 +55,8 @@ def test_normalised_frame_gives_the_same_cost(problem):
     a, b = 2.5, 0.7
     R, t, s = p.truth.R, p.truth.t, p.truth.s
     tau, sigma = (s * R @ c + t - cp) / b, s * a / b
-    J_user = K.unpack(kernel_row(p, R, t, s))[0]
-    J_norm = K.unpack(kernel_row(p, R, tau, sigma, (c, 1 / a, cp, 1 / b)))[0]
+    J_user = unpack(kernel_row(p, R, t, s))[0]
+    J_norm = unpack(kernel_row(p, R, tau, sigma, (c, 1 / a, cp, 1 / b)))[0]
     assert J_norm == pytest.approx(J_user, rel=1e-12)
 
 
@@ -65,7 +66,7 @@ def test_gradient_against_central_differences(problem):
     p = problem
     R = Rotation.from_rotvec([0.3, 0.1, -0.2]).as_matrix() @ p.truth.R
     t, s = p.truth.t - 0.05, p.truth.s * 0.9
-    g = K.unpack(kernel_row(p, R, t, s))[3]
+    g = unpack(kernel_row(p, R, t, s))[3]
     h = 1e-6
     fd = np.zeros(7)
     for i in range(7):
@@ -81,7 +82,7 @@ def test_printed_scale_derivative_is_incomplete(problem):
     """Documents erratum 1: (20) as printed differs from the true ∂J/∂s."""
     p = problem
     R, t, s = p.truth.R, p.truth.t, p.truth.s
-    g = K.unpack(kernel_row(p, R, t, s))[3]
+    g = unpack(kernel_row(p, R, t, s))[3]
     printed = 0.0
     for a in range(len(p.src)):
         e = p.dst[a] - s * R @ p.src[a] - t
@@ -93,14 +94,14 @@ def test_printed_scale_derivative_is_incomplete(problem):
 def test_hessian_against_differences_of_gradient_at_zero_residual():
     p = random_problem(7, n=12, noise=0.0, condition=50.0, scale=0.9)
     R, t, s = p.truth.R, p.truth.t, p.truth.s
-    H = K.unpack(kernel_row(p, R, t, s))[4]
+    H = unpack(kernel_row(p, R, t, s))[4]
     h = 1e-6
     fd = np.zeros((7, 7))
     for i in range(7):
         x = np.zeros(7)
         x[i] = h
-        gp = K.unpack(kernel_row(p, *twins.perturbed(R, t, s, x)))[3]
-        gm = K.unpack(kernel_row(p, *twins.perturbed(R, t, s, -x)))[3]
+        gp = unpack(kernel_row(p, *twins.perturbed(R, t, s, x)))[3]
+        gm = unpack(kernel_row(p, *twins.perturbed(R, t, s, -x)))[3]
         fd[:, i] = (gp - gm) / (2 * h)
     np.testing.assert_allclose(H, fd, rtol=1e-6, atol=1e-7 * np.abs(H).max())
     # erratum 2: (29) with its factor s would be wrong here since s = 0.9
@@ -335,7 +336,7 @@ def test_isotropic_equal_covariances_make_method_2_method_1():
 
 @pytest.mark.parametrize("case", ["per-point", "shared", "shared-small", "rigid", "ecef", "src-exact"])
 def test_compiled_pipeline_equals_stepwise_reference(case):
-    """sim3fit._kernels (one compiled call) against the step-by-step numpy path of fit.py,
+    """sim3fit._core.fit_ml (one compiled call) against the step-by-step numpy path of fit.py,
     shared covariances included."""
     from sim3fit.fit import _fit_stepwise
 
@@ -361,7 +362,7 @@ def test_compiled_pipeline_equals_stepwise_reference(case):
 
 @pytest.mark.parametrize("case", ["per-point", "shared", "rigid", "ecef", "src-exact"])
 def test_compiled_method_1_equals_stepwise_reference(case):
-    """sim3fit._kernels.fit_isotropic against the numpy path (closed form, J, first-order covariance)."""
+    """sim3fit._core.fit_isotropic against the numpy path (closed form, J, first-order covariance)."""
     from sim3fit.fit import _fit_stepwise
 
     p = random_problem(43, n=30, noise=0.05, condition=100.0, offset=4e6 if case == "ecef" else 0.0,
@@ -380,7 +381,7 @@ def test_compiled_method_1_equals_stepwise_reference(case):
 
 
 def test_eigh3_against_lapack():
-    from sim3fit._kernels import eigh3
+    from sim3fit._core import eigh3
 
     rng = np.random.default_rng(0)
     for cond in (1.0, 1e3, 1e8, 1e14):
@@ -396,8 +397,8 @@ def test_eigh3_against_lapack():
 def test_status_codes_are_distinct_and_all_have_messages():
     from sim3fit.fit import _STATUS_MESSAGES
 
-    codes = [K.CONVERGED, K.MAX_ITER, K.STALLED, K.SINGULAR_WEIGHT, K.NONFINITE, K.SINGULAR_HESSIAN]
-    assert len(set(codes)) == len(codes)
+    codes = list(_core.LmStatus)
+    assert len({int(c) for c in codes}) == len(codes)
     assert set(_STATUS_MESSAGES) == set(codes)
     p = random_problem(2, n=12, noise=0.05, condition=100.0)
     f = sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov, max_iter=1)
@@ -422,7 +423,7 @@ def _svd_cases(rng):
 
 
 def test_svd3_against_lapack():
-    """The kernels' 3×3 Jacobi SVD: orthogonal factors, reconstruction and singular values to a few
+    """The core's 3×3 Jacobi SVD: orthogonal factors, reconstruction and singular values to a few
     eps, and the same Method-1 rotation U·diag(1, 1, det)·Vᵀ as numpy's LAPACK SVD."""
     rng = np.random.default_rng(21)
 
@@ -431,7 +432,7 @@ def test_svd3_against_lapack():
         return U @ np.diag([1.0, 1.0, d]) @ Vt
 
     for kind, A in _svd_cases(rng):
-        U, s, Vt = K.svd3(A)
+        U, s, Vt = _core.svd3(A)
         U2, s2, Vt2 = np.linalg.svd(A)
         assert np.all(np.diff(s) <= 0)
         np.testing.assert_allclose(s, s2, rtol=0, atol=4e-15 * s2[0])
@@ -440,6 +441,6 @@ def test_svd3_against_lapack():
         np.testing.assert_allclose((U * s) @ Vt, A, rtol=0, atol=4e-15 * s2[0])
         np.testing.assert_allclose(rotation(U, Vt), rotation(U2, Vt2), atol=1e-12)
     for A in (np.zeros((3, 3)), np.outer([1.0, 2.0, 3.0], [0.0, 1.0, 1.0]), np.eye(3), np.diag([3.0, 2.0, 2.0])):
-        U, s, Vt = K.svd3(A)     # rank < 2 and repeated values: still a valid factorisation
+        U, s, Vt = _core.svd3(A)     # rank < 2 and repeated values: still a valid factorisation
         np.testing.assert_allclose(U @ U.T, np.eye(3), atol=1e-15)
         np.testing.assert_allclose((U * s) @ Vt, A, atol=1e-15)

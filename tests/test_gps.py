@@ -81,9 +81,25 @@ def test_table2_json_is_serialisable(result):
     assert set(back["methods"]) >= {"isotropic", "ml"}
 
 
-def test_method_2_reproduces_the_printed_column(result):
-    """All printed digits of s, l, Ω; t to 3e-8 m (float64 noise of this geometry, see Method 1),
-    with the sign erratum of t2."""
+def t_resolution(data, method):
+    """How far t moves when one input coordinate moves by one ulp (the largest over all of
+    them): the float64 resolution of t for these data (the rotation about the Earth's centre
+    multiplies ulp-level changes of the centred data by |r_c| = 6.4e6 m)."""
+    src, dst = data
+    ref = sim3fit.fit_similarity(src.points, dst.points, src.cov, dst.cov, method=method).t
+    moves = []
+    for i in range(len(src.points)):
+        for k in range(3):
+            x = src.points.copy()
+            x[i, k] = np.nextafter(x[i, k], np.inf)
+            moves.append(np.abs(sim3fit.fit_similarity(x, dst.points, src.cov, dst.cov, method=method).t - ref).max())
+    return max(moves)
+
+
+def test_method_2_reproduces_the_printed_column(result, data):
+    """All printed digits of s, l, Ω, with the sign erratum of t2; t within its float64
+    resolution (docs/gps.md: Method 2's t moves by 9e-7 m with a one-ulp change of the src
+    centroid, and the core's centroid is the exactly rounded one)."""
     m = result["methods"]["ml-rotation"]
     paper = m["paper"]
     assert m["paper_as_printed"]["t"][1] == pytest.approx(-paper["t"][1])
@@ -91,5 +107,7 @@ def test_method_2_reproduces_the_printed_column(result):
     for i in range(3):
         assert round(m["axis"][i], 8) == pytest.approx(paper["l"][i], abs=1e-12)
     assert round(m["angle_deg"], 8) == pytest.approx(paper["angle_deg"], abs=1e-12)
-    np.testing.assert_allclose(m["t"], paper["t"], atol=3e-8, rtol=0)
+    resolution = t_resolution(data, "ml-rotation")
+    assert 1e-7 < resolution < 1e-5  # measured: 7.8e-6 m
+    np.testing.assert_allclose(m["t"], paper["t"], atol=resolution, rtol=0)
     assert result["methods"]["ml"]["cost"] < m["cost"] < result["methods"]["isotropic"]["cost"]

@@ -37,12 +37,12 @@ from scipy.spatial.transform import Rotation
 
 import sim3fit
 from sim3fit import Similarity, fit_similarity, fit_similarity_batch, rotation_angle
-from sim3fit import _kernels as K
+from sim3fit import _core
 from sim3fit.problems import random_problem
 
 EPS = np.finfo(float).eps
 ROUND_K = 30.0  # roundings per coordinate on the way through a fit: centring, products, sums
-GTOL_LIMIT = K._GTOL_LIMIT  # the LM's loosest accepted Newton decrement, relative to J
+GTOL_LIMIT = _core.GTOL_LIMIT  # the LM's loosest accepted Newton decrement, relative to J
 NOISE = 0.01  # point noise relative to the extent, for the comparisons of noisy fits
 # The comparisons assert convergence; a few draws (N = 4, condition 1e8) need just over the
 # default 100 LM iterations (test_ml_converges_given_enough_iterations).

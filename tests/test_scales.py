@@ -27,6 +27,17 @@ def geodetic_problem(seed, radius, n=30, sigma=SIGMA):
     return src, dst, truth
 
 
+def twin_cost_and_rounding(src, dst, V, T):
+    """The twin's J at T for one shared V, and the size of J's change from rounding the stored
+    estimate and the coordinates (each residual is known to ~eps·(‖sRr‖ + ‖t‖ + ‖r'‖) at best:
+    at 6.4·10⁶ m that is ~10⁻⁹ m against millimetre residuals)."""
+    J = twin_cost(src, dst, V, V, T.R, T.t, T.s)
+    e = dst - T.apply(src)
+    W = np.linalg.inv((T.s**2 + 1.0) * V)  # R V Rᵀ = V for an isotropic V
+    size = (T.s * np.linalg.norm(src, axis=1) + np.linalg.norm(T.t) + np.linalg.norm(dst, axis=1))
+    return J, 8 * np.finfo(float).eps * float(np.sum(np.linalg.norm(e @ W, axis=1) * size))
+
+
 def forms(n, sigma=SIGMA):
     """The covariance forms of one isotropic σ² per point, each as (src_cov, dst_cov)."""
     V = sigma**2 * np.eye(3)
@@ -43,9 +54,9 @@ def test_shared_covariance_equals_per_point_at_geodetic_scale(radius, method, fi
             for name, (Vs, Vd) in forms(len(src)).items()}
     ref = fits["per-point"]
     assert ref.converged
-    # the per-point number is J at the estimate, by the twin
-    assert ref.cost == pytest.approx(twin_cost(src, dst, SIGMA**2 * np.eye(3), SIGMA**2 * np.eye(3),
-                                               ref.R, ref.t, ref.s), rel=1e-7)
+    # the per-point number is J at the estimate, by the twin, to the rounding of the estimate
+    J, rounding = twin_cost_and_rounding(src, dst, SIGMA**2 * np.eye(3), ref.transform)
+    assert abs(ref.cost - J) <= rounding
     for name, f in fits.items():
         assert f.converged, name
         assert f.cost == pytest.approx(ref.cost, rel=1e-12), name
@@ -78,7 +89,8 @@ def test_paper_example_of_issue_10():
     src, dst, truth = geodetic_problem(1, 6371e3)
     V = SIGMA**2 * np.eye(3)
     f = sim3fit.fit_similarity(src, dst, V, V)
-    assert f.cost == pytest.approx(twin_cost(src, dst, V, V, f.R, f.t, f.s), rel=1e-7)
+    J, rounding = twin_cost_and_rounding(src, dst, V, f.transform)
+    assert abs(f.cost - J) <= rounding and rounding < 1e-4 * J
     assert 0.5 < f.noise_level < 1.5
     assert f.p_value > 1e-3
     # the standard errors of t are those of the per-point path, not 15-35 times larger

@@ -1,25 +1,18 @@
-"""Threads over points: the threaded kernels against the serial ones (bit for bit), the chunked
-input checks against the exact ones, and the threaded kernels loaded from numba's cache in a
-fresh process (numba issue #8578 made a cached serial-calls-parallel kernel crash there)."""
+"""Threads: a fit is bit for bit the same on any number of threads (fixed chunks of the core's
+thread layer), the chunked input checks name the same point as the exact sequential rules, the
+branch-free covariance test agrees with the exact one, and concurrent fits from Python threads."""
 
-import json
-import os
-import subprocess
-import sys
-import textwrap
-
-import numba
 import numpy as np
 import pytest
 
 import sim3fit
-from sim3fit import _kernels as K
+from sim3fit import _core
 from sim3fit import fit as fit_module
 from sim3fit.problems import random_problem
 
-C = K.CHUNK
-# sizes around the chunk boundaries, and one beyond the public layer's threshold
-SIZES = (10, C - 1, C, C + 1, 3 * C + 5)
+C = _core.CHUNK
+# sizes around the chunk boundaries, and one beyond the threshold for threads
+SIZES = (10, C - 1, C, C + 1, 3 * C + 5, fit_module.THREADS_MIN_POINTS + 7)
 
 
 def _arrays(p, shared_src=False, shared_dst=False):
@@ -29,36 +22,41 @@ def _arrays(p, shared_src=False, shared_dst=False):
 
 
 def _assert_identical(a, b):
+    """Two results of the core: FitInfo first, then arrays and numbers."""
     assert len(a) == len(b)
-    for x, y in zip(a, b):
+    for name in ("code", "index", "iterations", "status", "nbad", "reflection", "collinearity", "singular_h"):
+        assert getattr(a[0], name) == getattr(b[0], name), name
+    for x, y in zip(a[1:], b[1:]):
         np.testing.assert_array_equal(x, y)
 
 
 @pytest.mark.parametrize("n", SIZES)
 @pytest.mark.parametrize("shared", [(False, False), (True, True), (False, True)])
-def test_threaded_kernels_are_bit_identical_to_serial(n, shared):
+def test_fits_are_bit_identical_on_one_two_and_three_threads(n, shared):
     p = random_problem(n, n=n, noise=0.05, condition=100.0)
     args = _arrays(p, *shared)
     for nfree in (7, 6):
-        serial = K.fit_ml(*args, nfree, 100, 0.0)
-        threaded = K.fit_ml_threads(*args, nfree, 100, 0.0)
-        assert serial[0][K.I_CODE] == K.OK and serial[0][K.I_STATUS] == K.CONVERGED
-        _assert_identical(serial, threaded)
-        _assert_identical(K.fit_isotropic(*args, nfree), K.fit_isotropic_threads(*args, nfree))
+        serial = _core.fit_ml(*args, nfree, 100, 0.0, 1)
+        assert serial[0].code == _core.ProblemCode.OK and serial[0].status == _core.LmStatus.CONVERGED
+        for threads in (2, 3):
+            _assert_identical(serial, _core.fit_ml(*args, nfree, 100, 0.0, threads))
+            _assert_identical(_core.fit_isotropic(*args, nfree, 1), _core.fit_isotropic(*args, nfree, threads))
 
 
 def test_public_fit_same_on_one_and_two_threads():
     n = fit_module.THREADS_MIN_POINTS + 123
     p = random_problem(3, n=n, noise=0.02, condition=30.0)
-    before = numba.get_num_threads()
+    before = sim3fit.get_num_threads()
     try:
         fits = {}
-        for threads in sorted({1, numba.config.NUMBA_NUM_THREADS}):
-            numba.set_num_threads(threads)
+        for threads in (1, 2):
+            sim3fit.set_num_threads(threads)
             fits[threads] = [sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov, method=m)
                              for m in ("ml", "isotropic")]
+        fits[3] = [sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov, method=m, threads=3)
+                   for m in ("ml", "isotropic")]
     finally:
-        numba.set_num_threads(before)
+        sim3fit.set_num_threads(before)
     ref = fits[1]
     for other in fits.values():
         for a, b in zip(ref, other):
@@ -75,31 +73,33 @@ def _bad_problem(n, seed=0):
     return p.src.copy(), p.dst.copy(), p.src_cov.copy(), p.dst_cov.copy()
 
 
-@pytest.mark.parametrize("kernel", ["serial", "threads"])
-def test_first_problem_is_reported_whatever_the_chunk(kernel):
+@pytest.mark.parametrize("threads", [1, 2])
+def test_first_problem_is_reported_whatever_the_chunk(threads):
     """The checks run chunk by chunk (and in parallel); the problem reported must be the one the
     exact, sequential rules name: points before src_cov before dst_cov, lowest index first."""
-    fit = K.fit_ml if kernel == "serial" else K.fit_ml_threads
-    n = 3 * C + 7
+    n = fit_module.THREADS_MIN_POINTS + 7  # beyond the threshold: the checks run on threads
+
+    def fit(src, dst, Vs, Vd, *options):
+        info = _core.fit_ml(src, dst, Vs, Vd, *options, threads)[0]
+        return (info.code, info.index, info.defect, info.ratio)
+
     src, dst, Vs, Vd = _bad_problem(n)
+    P, D = _core.ProblemCode, _core.DefectKind
     vs_saved = Vs[2 * C + 1].copy()
     Vd[C + 3] = -Vd[C + 3]            # dst_cov not PSD, in chunk 1
     Vs[2 * C + 1, 0, 1] += 1.0        # src_cov asymmetric, in chunk 2
     dst[3 * C + 2, 1] = np.inf        # a point, in the last chunk
     src[3 * C + 2, 2] = 1e200         # same point: dst's inf comes first (coordinate 1 < 2)
-    info = fit(src, dst, Vs, Vd, 7, 100, 0.0)[0]
-    assert (info[K.I_CODE], info[K.I_INDEX]) == (K.DST_NONFINITE, 3 * C + 2)
+    assert fit(src, dst, Vs, Vd, 7, 100, 0.0)[:2] == (P.DST_NONFINITE, 3 * C + 2)
     dst[3 * C + 2, 1] = 0.0
-    info = fit(src, dst, Vs, Vd, 7, 100, 0.0)[0]
-    assert (info[K.I_CODE], info[K.I_INDEX], info[K.I_RATIO]) == (K.SRC_RANGE, 3 * C + 2, 1e200)
+    code, index, _, ratio = fit(src, dst, Vs, Vd, 7, 100, 0.0)
+    assert (code, index, ratio) == (P.SRC_RANGE, 3 * C + 2, 1e200)
     src[3 * C + 2, 2] = 0.0
-    info = fit(src, dst, Vs, Vd, 7, 100, 0.0)[0]
-    assert (info[K.I_CODE], info[K.I_INDEX], info[K.I_DEFECT]) == (K.SRC_COV_DEFECT, 2 * C + 1, K.DEFECT_ASYMMETRIC)
+    assert fit(src, dst, Vs, Vd, 7, 100, 0.0)[:3] == (P.SRC_COV_DEFECT, 2 * C + 1, D.ASYMMETRIC)
     Vs[2 * C + 1] = vs_saved
-    info = fit(src, dst, Vs, Vd, 7, 100, 0.0)[0]
-    assert (info[K.I_CODE], info[K.I_INDEX], info[K.I_DEFECT]) == (K.DST_COV_DEFECT, C + 3, K.DEFECT_NOT_PSD)
+    assert fit(src, dst, Vs, Vd, 7, 100, 0.0)[:3] == (P.DST_COV_DEFECT, C + 3, D.NOT_PSD)
     Vd[C + 3] = -Vd[C + 3]
-    assert fit(src, dst, Vs, Vd, 7, 100, 0.0)[0][K.I_CODE] == K.OK
+    assert fit(src, dst, Vs, Vd, 7, 100, 0.0)[0] == P.OK
 
 
 def test_public_error_names_the_point_in_a_late_chunk():
@@ -112,7 +112,7 @@ def test_public_error_names_the_point_in_a_late_chunk():
 
 
 def _matrices(rng):
-    """Covariances on both sides of every acceptance rule of _defect."""
+    """Covariances on both sides of every acceptance rule of the core's covariance_defect."""
     out = []
     for scale in (0.0, 1e-160, 1e-150, 1e-3, 1.0, 1e150, 1e151):
         A = rng.standard_normal((3, 3))
@@ -140,49 +140,21 @@ def _matrices(rng):
 def test_branch_free_covariance_check_agrees_with_defect():
     rng = np.random.default_rng(5)
     V = np.concatenate([_matrices(rng), _matrices(rng) * 7.3])
-    expected = np.array([K._defect(V[i]) == 0 for i in range(len(V))])
-    got = np.array([K._cov_ok(V, i) for i in range(len(V))])
+    V = np.ascontiguousarray(V)
+    kinds = [_core.covariance_defect(V[i]) for i in range(len(V))]
+    expected = np.array([k == _core.DefectKind.NONE for k in kinds])
+    got = np.array([_core.covariance_ok(V[i]) for i in range(len(V))])
     np.testing.assert_array_equal(got, expected)
     # both outcomes are exercised, and each defect kind is among the rejected
-    kinds = {K._defect(V[i]) for i in range(len(V))}
-    assert kinds == {0, K.DEFECT_NONFINITE, K.DEFECT_ASYMMETRIC, K.DEFECT_NOT_PSD, K.DEFECT_RANGE}
-    assert K._first_bad_cov(V, 0, len(V)) == int(np.argmin(expected))
-
-
-_RELOAD_SCRIPT = textwrap.dedent("""
-    import json, numpy as np, sim3fit
-    from sim3fit import _kernels as K, fit as F
-    from sim3fit.problems import random_problem
-    p = random_problem(11, n=F.THREADS_MIN_POINTS + 1, noise=0.02)
-    a = sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov)
-    b = sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov, method="isotropic")
-    q = random_problem(12, n=10)
-    c = sim3fit.fit_similarity_batch(np.stack([q.src] * 4), np.stack([q.dst] * 4), q.src_cov, q.dst_cov)
-    print(json.dumps({"s": [a.s, b.s, float(c.s[0])], "converged": bool(a.converged),
-                      "hits": {f.__name__: sum(f.stats.cache_hits.values())
-                               for f in (K.fit_ml_threads, K.fit_isotropic_threads, K.fit_ml_batch)}}))
-""")
-
-
-def test_threaded_kernels_load_from_cache_in_a_fresh_process():
-    """The crash of numba #8578 only shows when a kernel is loaded from the cache: run the
-    threaded and batch kernels in fresh interpreters (the first may compile, the second loads)."""
-    env = dict(os.environ)
-    env.pop("NUMBA_DISABLE_JIT", None)
-    runs = []
-    for _ in range(2):
-        done = subprocess.run([sys.executable, "-c", _RELOAD_SCRIPT], capture_output=True, text=True,
-                              env=env, timeout=900)
-        assert done.returncode == 0, done.stderr[-2000:]
-        runs.append(json.loads(done.stdout.strip().splitlines()[-1]))
-    assert runs[0]["s"] == runs[1]["s"] and runs[1]["converged"]
-    assert all(h >= 1 for h in runs[1]["hits"].values()), runs[1]["hits"]
+    assert set(kinds) == set(_core.DefectKind)
+    # the same verdicts as the public layer's numpy checks (sim3fit._validate)
+    from sim3fit._validate import covariance_defects
+    np.testing.assert_array_equal(covariance_defects(V), [int(k) for k in kinds])
 
 
 def test_concurrent_large_fits_from_python_threads():
-    """Two threads fitting at once: one may take numba's threads, the other runs serially (a
-    concurrent parallel launch would abort the process under numba's workqueue layer); both
-    give the serial kernel's result."""
+    """Two Python threads fitting at once, each on the core's threads (the GIL is released):
+    both give the serial result, bit for bit."""
     from concurrent.futures import ThreadPoolExecutor
 
     n = fit_module.THREADS_MIN_POINTS + 50
@@ -190,20 +162,19 @@ def test_concurrent_large_fits_from_python_threads():
     with ThreadPoolExecutor(max_workers=2) as ex:
         fits = list(ex.map(lambda p: sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov), problems))
     for p, f in zip(problems, fits):
-        ref = K.fit_ml(p.src, p.dst, p.src_cov, p.dst_cov, 7, 100, 0.0)
+        ref = _core.fit_ml(p.src, p.dst, p.src_cov, p.dst_cov, 7, 100, 0.0, 1)
         np.testing.assert_array_equal(f.R, ref[1])
         assert f.cost == ref[4] and f.converged
 
 
-def test_readonly_and_strided_inputs_reuse_the_compiled_kernels():
-    """Read-only, Fortran-ordered or strided arrays are copied to the layout the kernels are
-    compiled for, instead of making numba compile (and cache) another copy of each kernel."""
+def test_readonly_and_strided_inputs_give_the_same_fit():
+    """Read-only, Fortran-ordered or strided arrays are taken as they are (copied to C order
+    where needed) and give the same numbers."""
     p = random_problem(30, n=40, noise=0.01)
     src = np.asfortranarray(p.src)
     dst = p.dst.copy()
     dst.flags.writeable = False
     Vs = np.repeat(p.src_cov, 2, axis=0)[::2]   # strided
-    before = {f: len(f.signatures) for f in (K.fit_ml, K.fit_ml_batch)}
     fit = sim3fit.fit_similarity(src, dst, Vs, p.dst_cov)
     ref = sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov)
     assert fit.cost == ref.cost
@@ -211,6 +182,23 @@ def test_readonly_and_strided_inputs_reuse_the_compiled_kernels():
     wide[..., ::2] = p.src
     batch = sim3fit.fit_similarity_batch(wide[..., ::2], np.stack([dst, dst]), Vs, p.dst_cov)
     assert batch.cost[0] == ref.cost
-    after = {f: len(f.signatures) for f in (K.fit_ml, K.fit_ml_batch)}
-    for f in before:
-        assert after[f] <= max(before[f], 1), f"{f.__name__} compiled a new signature"
+
+
+def test_batch_is_bit_identical_on_any_thread_count():
+    problems = [random_problem(40 + b, n=12, noise=0.02, condition=30.0) for b in range(37)]
+    src = np.stack([q.src for q in problems])
+    dst = np.stack([q.dst for q in problems])
+    Vs = np.stack([q.src_cov for q in problems])
+    Vd = np.stack([q.dst_cov for q in problems])
+    runs = [sim3fit.fit_similarity_batch(src, dst, Vs, Vd, threads=k) for k in (1, 2, 3)]
+    for other in runs[1:]:
+        for name in ("R", "t", "s", "cost", "covariance", "iterations", "status"):
+            np.testing.assert_array_equal(getattr(runs[0], name), getattr(other, name))
+
+
+def test_thread_settings_are_checked():
+    with pytest.raises(ValueError, match="n must be a positive integer, got 0"):
+        sim3fit.set_num_threads(0)
+    p = random_problem(1, n=10)
+    with pytest.raises(ValueError, match="threads must be a positive integer or None, got -1"):
+        sim3fit.fit_similarity(p.src, p.dst, threads=-1)

@@ -1,4 +1,253 @@
 // Bindings of the cost, the LM and the end-to-end fits (cpp/include/sim3fit/fit.hpp).
-#include "bindings.hpp"
+// Input arrays are C-contiguous float64 of the shapes the Python layer has checked: points
+// (N, 3); covariances (N, 3, 3) or (1, 3, 3); batches (B, N, 3) and (Bv, Nv, 3, 3).
+#include <sim3fit/fit.hpp>
 
-void bind_fit(nb::module_&) {}
+#include <nanobind/stl/tuple.h>
+
+#include "arrays.hpp"
+
+using namespace sim3fit;
+
+namespace {
+
+Problem as_problem(const CArray& src, const CArray& dst, const CArray& Vs, const CArray& Vd) {
+  return Problem{src.data(), dst.data(), Vs.data(), Vd.data(), static_cast<int64_t>(src.shape(0)),
+                 matrix_stride(Vs), matrix_stride(Vd)};
+}
+
+Frame as_frame(const CArray& c, double inv_a, const CArray& cp, double inv_b) {
+  Frame f;
+  for (int k = 0; k < 3; ++k) {
+    f.c[k] = c.data()[k];
+    f.cp[k] = cp.data()[k];
+  }
+  f.inv_a = inv_a;
+  f.inv_b = inv_b;
+  return f;
+}
+
+void as_mat3(const CArray& a, double out[3][3]) {
+  for (int r = 0; r < 3; ++r)
+    for (int c = 0; c < 3; ++c) out[r][c] = a.data()[3 * r + c];
+}
+
+nb::tuple ml_result(const FitResult& r) {
+  return nb::make_tuple(r.info, new_array({3, 3}, &r.R[0][0]), new_array({3}, r.t), r.s, r.cost,
+                        new_array({7, 7}, r.cov), new_array({7}, r.grad));
+}
+
+}  // namespace
+
+void bind_fit_parts(nb::module_& m);
+
+void bind_fit(nb::module_& m) {
+  bind_fit_parts(m);
+  nb::enum_<ProblemCode>(m, "ProblemCode", nb::is_arithmetic(), "What is wrong with a problem before fitting.")
+      .value("OK", kOk)
+      .value("SRC_NONFINITE", kSrcNonfinite)
+      .value("DST_NONFINITE", kDstNonfinite)
+      .value("SRC_COV_DEFECT", kSrcCovDefect)
+      .value("DST_COV_DEFECT", kDstCovDefect)
+      .value("SRC_COINCIDENT", kSrcCoincident)
+      .value("SRC_COLLINEAR", kSrcCollinear)
+      .value("DST_COINCIDENT", kDstCoincident)
+      .value("DST_COLLINEAR", kDstCollinear)
+      .value("SINGULAR_START", kSingularStart)
+      .value("SRC_RANGE", kSrcRange)
+      .value("DST_RANGE", kDstRange);
+  nb::enum_<DefectKind>(m, "DefectKind", nb::is_arithmetic(), "What is wrong with one covariance matrix.")
+      .value("NONE", kDefectNone)
+      .value("NONFINITE", kDefectNonfinite)
+      .value("ASYMMETRIC", kDefectAsymmetric)
+      .value("NOT_PSD", kDefectNotPsd)
+      .value("RANGE", kDefectRange);
+  nb::enum_<LmStatus>(m, "LmStatus", nb::is_arithmetic(), "How the Levenberg-Marquardt iteration ended.")
+      .value("CONVERGED", kConverged)
+      .value("MAX_ITER", kMaxIter)
+      .value("STALLED", kStalled)
+      .value("SINGULAR_WEIGHT", kSingularWeight)
+      .value("NONFINITE", kNonfinite)
+      .value("SINGULAR_HESSIAN", kSingularHessian);
+
+  nb::class_<FitInfo>(m, "FitInfo", "Diagnostics of one fit (codes, iterations, warning flags).")
+      .def_prop_ro("code", [](const FitInfo& i) { return static_cast<ProblemCode>(i.code); })
+      .def_ro("index", &FitInfo::index)
+      .def_prop_ro("defect", [](const FitInfo& i) { return static_cast<DefectKind>(i.defect); })
+      .def_ro("ratio", &FitInfo::ratio)
+      .def_ro("iterations", &FitInfo::iterations)
+      .def_prop_ro("status", [](const FitInfo& i) { return static_cast<LmStatus>(i.status); })
+      .def_ro("nbad", &FitInfo::nbad)
+      .def_ro("reflection", &FitInfo::reflection)
+      .def_ro("collinearity", &FitInfo::collinearity)
+      .def_ro("singular_h", &FitInfo::singular_h);
+
+  m.attr("RANGE_MIN") = kRangeMin;
+  m.attr("RANGE_MAX") = kRangeMax;
+  m.attr("ACC_SIZE") = acc::SIZE;
+  m.attr("GTOL_LIMIT") = lm_detail::kGtolLimit;
+
+  m.def(
+      "fit_ml",
+      [](const CArray& src, const CArray& dst, const CArray& Vs, const CArray& Vd, int npar, int max_iter,
+         double gtol, int threads) {
+        const Problem p = as_problem(src, dst, Vs, Vd);
+        FitResult r;
+        {
+          nb::gil_scoped_release release;
+          fit_ml(p, npar, max_iter, gtol, threads, r);
+        }
+        return ml_result(r);
+      },
+      nb::arg("src"), nb::arg("dst"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("npar"), nb::arg("max_iter"),
+      nb::arg("gtol"), nb::arg("threads"),
+      "Method 3 for one problem: (info, R, t, s, cost, cov_apriori (7, 7), gradient (7)).");
+
+  m.def(
+      "fit_isotropic",
+      [](const CArray& src, const CArray& dst, const CArray& Vs, const CArray& Vd, int npar, int threads) {
+        const Problem p = as_problem(src, dst, Vs, Vd);
+        FitResult r;
+        {
+          nb::gil_scoped_release release;
+          fit_isotropic(p, npar, threads, r);
+        }
+        return nb::make_tuple(r.info, new_array({3, 3}, &r.R[0][0]), new_array({3}, r.t), r.s, r.cost,
+                              new_array({7, 7}, r.cov));
+      },
+      nb::arg("src"), nb::arg("dst"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("npar"), nb::arg("threads"),
+      "Method 1 for one problem: (info, R, t, s, cost, cov_apriori (7, 7)).");
+
+  m.def(
+      "evaluate",
+      [](const CArray& src, const CArray& dst, const CArray& Vs, const CArray& Vd, const CArray& c, double inv_a,
+         const CArray& cp, double inv_b, const CArray& R, const CArray& tau, double sigma, int threads) {
+        const Problem p = as_problem(src, dst, Vs, Vd);
+        const Frame f = as_frame(c, inv_a, cp, inv_b);
+        double Rm[3][3], row[acc::SIZE];
+        as_mat3(R, Rm);
+        {
+          nb::gil_scoped_release release;
+          Passes passes(p.n, threads);
+          evaluate(p, f, Rm, tau.data(), sigma, passes, row);
+        }
+        return new_array({static_cast<size_t>(acc::SIZE)}, row);
+      },
+      nb::arg("src"), nb::arg("dst"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("c"), nb::arg("inv_a"), nb::arg("cp"),
+      nb::arg("inv_b"), nb::arg("R"), nb::arg("tau"), nb::arg("sigma"), nb::arg("threads") = 1,
+      "The accumulator row (J, J-scale, singular points, gradient (7), H (49)) at (R, tau, sigma) in the "
+      "frame u = (r - c)*inv_a, u' = (r' - cp)*inv_b.");
+
+  m.def(
+      "lm_fit",
+      [](const CArray& src, const CArray& dst, const CArray& Vs, const CArray& Vd, const CArray& c, double inv_a,
+         const CArray& cp, double inv_b, const CArray& R0, const CArray& tau0, double sigma0, int nfree,
+         int max_iter, double gtol, int threads) {
+        const Problem p = as_problem(src, dst, Vs, Vd);
+        const Frame f = as_frame(c, inv_a, cp, inv_b);
+        double Rm[3][3];
+        as_mat3(R0, Rm);
+        LmOptions opt;
+        opt.nfree = nfree;
+        opt.max_iter = max_iter;
+        opt.gtol = gtol;
+        LmState st;
+        {
+          nb::gil_scoped_release release;
+          Passes passes(p.n, threads);
+          lm_minimise([&](const double R[3][3], const double tau[3], double sigma,
+                          double* row) { evaluate(p, f, R, tau, sigma, passes, row); },
+                      Rm, tau0.data(), sigma0, opt, st);
+        }
+        return nb::make_tuple(new_array({3, 3}, &st.R[0][0]), new_array({3}, st.tau), st.sigma,
+                              new_array({static_cast<size_t>(acc::SIZE)}, st.acc), st.iterations,
+                              static_cast<LmStatus>(st.status));
+      },
+      nb::arg("src"), nb::arg("dst"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("c"), nb::arg("inv_a"), nb::arg("cp"),
+      nb::arg("inv_b"), nb::arg("R0"), nb::arg("tau0"), nb::arg("sigma0"), nb::arg("nfree"), nb::arg("max_iter"),
+      nb::arg("gtol"), nb::arg("threads") = 1,
+      "The LM of section 5 over (omega, tau, sigma)[:nfree] in the given frame: (R, tau, sigma, acc row, "
+      "iterations, status).");
+
+  m.def(
+      "fit_ml_batch",
+      [](const CArray& src, const CArray& dst, const CArray& Vs, const CArray& Vd, int npar, int max_iter,
+         double gtol, int threads) {
+        BatchInput in;
+        in.src = src.data();
+        in.dst = dst.data();
+        in.Vs = Vs.data();
+        in.Vd = Vd.data();
+        in.B = static_cast<int64_t>(src.shape(0));
+        in.N = static_cast<int64_t>(src.shape(1));
+        in.vs_problem_stride = Vs.shape(0) > 1 ? static_cast<int64_t>(Vs.shape(1)) * 9 : 0;
+        in.vs_point_stride = Vs.shape(1) > 1 ? 9 : 0;
+        in.vd_problem_stride = Vd.shape(0) > 1 ? static_cast<int64_t>(Vd.shape(1)) * 9 : 0;
+        in.vd_point_stride = Vd.shape(1) > 1 ? 9 : 0;
+        const size_t B = static_cast<size_t>(in.B);
+        NumpyArray R = new_array({B, 3, 3}), t = new_array({B, 3}), s = new_array({B}), cost = new_array({B}),
+                   cov = new_array({B, 7, 7}), grad = new_array({B, 7});
+        // diagnostics per problem: code, index, defect, ratio, iterations, status, nbad, reflection,
+        // collinearity, singular_h
+        NumpyArray info = new_array({B, 10});
+        double *pR = R.data(), *pt = t.data(), *ps = s.data(), *pc = cost.data(), *pv = cov.data(),
+               *pg = grad.data(), *pi = info.data();
+        {
+          nb::gil_scoped_release release;
+          fit_ml_batch(in, npar, max_iter, gtol, threads, [&](int64_t b, const FitResult& r) {
+            std::copy(&r.R[0][0], &r.R[0][0] + 9, pR + 9 * b);
+            std::copy(r.t, r.t + 3, pt + 3 * b);
+            ps[b] = r.s;
+            pc[b] = r.cost;
+            std::copy(r.cov, r.cov + 49, pv + 49 * b);
+            std::copy(r.grad, r.grad + 7, pg + 7 * b);
+            const FitInfo& i = r.info;
+            const double row[10] = {double(i.code),   double(i.index),  double(i.defect), i.ratio,
+                                    double(i.iterations), double(i.status), i.nbad,
+                                    double(i.reflection), i.collinearity, double(i.singular_h)};
+            std::copy(row, row + 10, pi + 10 * b);
+          });
+        }
+        nb::dict out;
+        out["R"] = R;
+        out["t"] = t;
+        out["s"] = s;
+        out["cost"] = cost;
+        out["cov"] = cov;
+        out["grad"] = grad;
+        out["info"] = info;
+        return out;
+      },
+      nb::arg("src"), nb::arg("dst"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("npar"), nb::arg("max_iter"),
+      nb::arg("gtol"), nb::arg("threads"),
+      "Method 3 for B problems in parallel: a dict of stacked R, t, s, cost, cov, grad and info rows "
+      "(code, index, defect, ratio, iterations, status, nbad, reflection, collinearity, singular_h).");
+}
+
+// The core's small documented building blocks, for tests against LAPACK and the numpy checks.
+void bind_fit_parts(nb::module_& m) {
+  m.def(
+      "svd3",
+      [](const CArray& A) {
+        double M[3][3], U[3][3], sv[3], Vt[3][3];
+        as_mat3(A, M);
+        svd3(M, U, sv, Vt);
+        return nb::make_tuple(new_array({3, 3}, &U[0][0]), new_array({3}, sv), new_array({3, 3}, &Vt[0][0]));
+      },
+      nb::arg("A"), "A = U diag(sv) Vt for a 3x3 A (one-sided Jacobi): (U, sv descending, Vt).");
+  m.def(
+      "eigh3",
+      [](const CArray& S) {
+        double M[3][3], w[3], E[3][3];
+        as_mat3(S, M);
+        eigh3(M, w, E);
+        return nb::make_tuple(new_array({3}, w), new_array({3, 3}, &E[0][0]));
+      },
+      nb::arg("S"), "Eigen-decomposition of a symmetric 3x3 S (cyclic Jacobi): (w ascending, E in columns).");
+  m.def(
+      "covariance_defect", [](const CArray& C) { return static_cast<DefectKind>(covariance_defect(C.data())); },
+      nb::arg("C"), "The defect of one 3x3 covariance (DefectKind.NONE if it is usable).");
+  m.def(
+      "covariance_ok", [](const CArray& C) { return covariance_ok(C.data()); }, nb::arg("C"),
+      "covariance_defect(C) == NONE, by the branch-free test of the check pass.");
+}

@@ -176,8 +176,11 @@ def _principal_spreads(d):
 
 
 def spread(points):
-    """Centroid, RMS distance from it, and the RMS spreads along the principal axes (descending)."""
-    c = points.mean(axis=0)
+    """Centroid, RMS distance from it, and the RMS spreads along the principal axes (descending).
+
+    The centroid is taken about the first point, so that its rounding is relative to the spread
+    of the points, not to their distance from the origin (as the core does it)."""
+    c = points[0] + (points - points[0]).mean(axis=0)
     axes = _principal_spreads(points - c)
     return c, float(np.sqrt((axes**2).sum())), axes
 

@@ -1,7 +1,7 @@
 """Many independent similarity problems at once: fit_similarity_batch.
 
-The "ml" method runs every problem's Levenberg–Marquardt in one compiled call, the problems spread
-over numba's threads. A problem that is bad (NaN, degenerate geometry, a covariance that is not
+The "ml" method runs every problem's Levenberg–Marquardt in one call of the compiled core, the
+problems spread over its threads (see :func:`sim3fit.set_num_threads`). A problem that is bad (NaN, degenerate geometry, a covariance that is not
 PSD, ...) or whose numerics fail is reported on that problem — status, converged=False and a
 message — and never stops the others. Shape errors of the whole batch raise ValueError.
 """
@@ -12,17 +12,37 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import _kernels as K
+from . import _core
+from ._core import DefectKind, LmStatus, ProblemCode
 from ._validate import NEAR_COLLINEAR_RATIO, _as_float_array
-from .fit import (METHODS, _kernel_array, fit_similarity, pipeline_problem, pipeline_status,
-                  pipeline_warnings)
+from .fit import (_GEOMETRY_CODES, METHODS, _kernel_array, _threads, fit_similarity, pipeline_problem,
+                  pipeline_status, pipeline_warnings)
 from .results import PARAMETER_NAMES, SimilarityFit, _frozen
 
 __all__ = ["fit_similarity_batch", "SimilarityFitBatch", "BAD_INPUT", "DEGENERATE"]
 
-# Status codes beyond the kernel's (sim3fit._kernels): problems rejected before fitting.
+# Status codes beyond the LM's (sim3fit._core.LmStatus): problems rejected before fitting.
 BAD_INPUT = 10
 DEGENERATE = 11
+
+
+class _RowInfo:
+    """A problem's row of the batch's diagnostics with the attributes of sim3fit._core.FitInfo."""
+
+    __slots__ = ("code", "index", "defect", "ratio", "iterations", "status", "nbad", "reflection",
+                 "collinearity", "singular_h")
+
+    def __init__(self, row):
+        self.code = ProblemCode(int(row[0]))
+        self.index = int(row[1])
+        self.defect = DefectKind(int(row[2]))
+        self.ratio = float(row[3])
+        self.iterations = int(row[4])
+        self.status = LmStatus(int(row[5]))
+        self.nbad = float(row[6])
+        self.reflection = bool(row[7])
+        self.collinearity = float(row[8])
+        self.singular_h = bool(row[9])
 
 
 @dataclass(frozen=True, eq=False)
@@ -111,7 +131,7 @@ def _batch_covariances(c, name, B, N):
 
 
 def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_scale=False,
-                         max_iter=100, gtol=0.0) -> SimilarityFitBatch:
+                         max_iter=100, gtol=0.0, threads=None) -> SimilarityFitBatch:
     """Fit B independent problems dst[b] ≈ s_b·R_b·src[b] + t_b.
 
     Parameters
@@ -122,6 +142,9 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
     method, fix_scale, max_iter, gtol : as in :func:`sim3fit.fit_similarity`. "ml" runs every
         problem's compiled pipeline in parallel in one call; the other methods loop over
         fit_similarity.
+    threads : int, optional
+        Threads over the problems (default: see :func:`sim3fit.set_num_threads`); the results do
+        not depend on it.
 
     Returns
     -------
@@ -133,6 +156,7 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if not (isinstance(max_iter, (int, np.integer)) and max_iter >= 1):
         raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+    nthreads = _threads(threads)
     src = _kernel_array(_as_float_array(src, "src"))
     dst = _kernel_array(_as_float_array(dst, "dst"))
     if src.ndim != 3 or src.shape[2] != 3:
@@ -149,41 +173,41 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
     if method != "ml":
         return _loop(src, dst, Vs, Vd, method, fix_scale, max_iter, gtol, dof, npar)
 
-    info, R, t, s, cost, cov_ap, _ = K.fit_ml_batch(src, dst, Vs, Vd, npar, int(max_iter), float(gtol))
+    out = _core.fit_ml_batch(src, dst, Vs, Vd, npar, int(max_iter), float(gtol), nthreads)
+    info = out["info"]  # rows: code, index, defect, ratio, iterations, status, nbad, reflection,
+    #                     collinearity, singular_h (sim3fit._core.fit_ml_batch)
+    R, t, s, cost, cov_ap = out["R"], out["t"], out["s"], out["cost"], out["cov"]
     cost = np.where(np.isfinite(cost), cost, np.inf)  # NaN-free placeholders (status says why)
-    status = info[:, K.I_STATUS].astype(np.int64)
-    plain = (info[:, K.I_CODE] == K.OK) & (status == K.CONVERGED) & (info[:, K.I_SINGULAR_H] == 0)
+    status = info[:, 5].astype(np.int64)
+    plain = (info[:, 0] == ProblemCode.OK) & (status == LmStatus.CONVERGED) & (info[:, 9] == 0)
     converged = plain.copy()
     messages = ["converged"] * B
     for b in np.flatnonzero(~plain):  # messages only where something happened
         vs = Vs[b if Vs.shape[0] > 1 else 0]
         vd = Vd[b if Vd.shape[0] > 1 else 0]
-        problem = pipeline_problem(info[b], vs, vd)
-        code = int(info[b, K.I_CODE])
+        row = _RowInfo(info[b])
+        problem = pipeline_problem(row, vs, vd)
         if problem is not None:
-            status[b] = (K.SINGULAR_WEIGHT if code == K.SINGULAR_START else
-                         DEGENERATE if code in _GEOMETRY_CODES else BAD_INPUT)
+            status[b] = (LmStatus.SINGULAR_WEIGHT if row.code == ProblemCode.SINGULAR_START else
+                         DEGENERATE if row.code in _GEOMETRY_CODES else BAD_INPUT)
             messages[b] = problem
             continue
-        converged[b], messages[b] = pipeline_status(info[b], max_iter)
-        if info[b, K.I_SINGULAR_H] and status[b] == K.CONVERGED:
-            status[b] = K.SINGULAR_HESSIAN
+        converged[b], messages[b] = pipeline_status(row, max_iter)
+        if row.singular_h and status[b] == LmStatus.CONVERGED:
+            status[b] = LmStatus.SINGULAR_HESSIAN
     cov_ap = np.ascontiguousarray(cov_ap[:, :npar, :npar])
     finite = np.isfinite(cov_ap)
     eps2 = 2.0 * np.where(np.isfinite(cost), cost, 0.0) / dof
     cov = np.full_like(cov_ap, np.inf)
     cov[finite] = (np.broadcast_to(eps2[:, None, None], cov_ap.shape))[finite] * cov_ap[finite]
-    flagged = (info[:, K.I_REFLECT] != 0) | (info[:, K.I_COLLIN] < NEAR_COLLINEAR_RATIO)
+    flagged = (info[:, 7] != 0) | (info[:, 8] < NEAR_COLLINEAR_RATIO)
     warns = [()] * B
-    for b in np.flatnonzero(flagged & (info[:, K.I_CODE] == K.OK)):
-        warns[b] = pipeline_warnings(info[b])
+    for b in np.flatnonzero(flagged & (info[:, 0] == ProblemCode.OK)):
+        warns[b] = pipeline_warnings(_RowInfo(info[b]))
     return SimilarityFitBatch(R=R, t=t, s=s, cost=cost, dof=dof, covariance=cov,
-                              covariance_apriori=cov_ap, iterations=info[:, K.I_ITER].astype(np.int64),
+                              covariance_apriori=cov_ap, iterations=info[:, 4].astype(np.int64),
                               converged=converged, status=status, message=tuple(messages),
                               method=method, n_points=N, fix_scale=fix_scale, warnings=tuple(warns))
-
-
-_GEOMETRY_CODES = (K.SRC_COINCIDENT, K.SRC_COLLINEAR, K.DST_COINCIDENT, K.DST_COLLINEAR)
 
 
 def _loop(src, dst, Vs, Vd, method, fix_scale, max_iter, gtol, dof, npar):
@@ -216,7 +240,7 @@ def _loop(src, dst, Vs, Vd, method, fix_scale, max_iter, gtol, dof, npar):
             continue
         R[b], t[b], s[b], cost[b] = f.R, f.t, f.s, f.cost
         cov[b], cov_ap[b], iters[b], converged[b] = f.covariance, f.covariance_apriori, f.iterations, f.converged
-        status[b] = K.CONVERGED if f.converged else K.MAX_ITER
+        status[b] = LmStatus.CONVERGED if f.converged else LmStatus.MAX_ITER
         messages[b] = f.message
         warns[b] = f.warnings
     return SimilarityFitBatch(R=R, t=t, s=s, cost=cost, dof=dof, covariance=cov,

@@ -9,13 +9,12 @@ radians, the user's units, and 1.
 from __future__ import annotations
 
 import math
-import threading
 import warnings as _warnings
 
-import numba
 import numpy as np
 
-from . import _kernels as K
+from . import _core
+from ._core import LmStatus, ProblemCode
 
 from ._closed_form import (isotropic_covariance, isotropic_fit, ml_rotation_covariance,
                            reflection_fits_better, skew, svd_rotation)
@@ -27,20 +26,31 @@ from ._validate import (DEFECT_MESSAGES, NEAR_COLLINEAR_RATIO, GeometryError, Ge
 from .results import RotationFit, SimilarityFit
 from .transform import Similarity
 
-__all__ = ["fit_similarity", "fit_rotation", "kcr_bound", "METHODS"]
+__all__ = ["fit_similarity", "fit_rotation", "kcr_bound", "METHODS", "set_num_threads", "get_num_threads"]
 
 METHODS = ("ml", "isotropic", "ml-rotation")
 
 _DEFAULT_GTOL = 0.0  # iterate to machine precision (the polish phase of lm_fit ends it)
 
 _STATUS_MESSAGES = {
-    K.CONVERGED: "converged",
-    K.MAX_ITER: "maximum number of iterations ({max_iter}) reached before convergence",
-    K.STALLED: "stalled: J cannot be decreased further, but the gradient is not negligible",
-    K.SINGULAR_WEIGHT: "s²·R·V0[r]·Rᵀ + V0[r'] became singular for {nbad} point(s) during the iteration",
-    K.NONFINITE: "J is not finite at the initial estimate",
-    K.SINGULAR_HESSIAN: "the Gauss-Newton Hessian is singular: the parameters are not determined by the data",
+    LmStatus.CONVERGED: "converged",
+    LmStatus.MAX_ITER: "maximum number of iterations ({max_iter}) reached before convergence",
+    LmStatus.STALLED: "stalled: J cannot be decreased further, but the gradient is not negligible",
+    LmStatus.SINGULAR_WEIGHT: "s²·R·V0[r]·Rᵀ + V0[r'] became singular for {nbad} point(s) during the iteration",
+    LmStatus.NONFINITE: "J is not finite at the initial estimate",
+    LmStatus.SINGULAR_HESSIAN: "the Gauss-Newton Hessian is singular: the parameters are not determined by the data",
 }
+
+# Layout of the core's accumulator row (cpp/include/sim3fit/cost.hpp): J, J-scale, singular
+# points, gradient (7), H (7×7).
+_ACC_G = 3
+_ACC_H = 10
+
+
+def unpack(row):
+    """(J, jscale, nbad, gradient (7,), H (7, 7)) from an accumulator row of sim3fit._core."""
+    return (float(row[0]), float(row[1]), int(row[2]), np.array(row[_ACC_G:_ACC_H]),
+            np.array(row[_ACC_H:_ACC_H + 49]).reshape(7, 7))
 
 
 class _Problem:
@@ -79,9 +89,8 @@ class _Problem:
                                np.array([self.b]), npar)[0]
 
     def evaluate(self, R, tau, sigma):
-        # fresh writable copies: read-only arrays would compile (and cache) separate overloads
-        return K.unpack(K.evaluate_at(*self.args(), np.array(R, dtype=float), np.array(tau, dtype=float),
-                                      float(sigma)))
+        return unpack(_core.evaluate(*self.args(), np.ascontiguousarray(R, dtype=float),
+                                     np.ascontiguousarray(tau, dtype=float), float(sigma)))
 
     @staticmethod
     def singular_point(nbad):
@@ -169,23 +178,33 @@ def orthonormalise(R):
     return U @ Vt
 
 
-# Single fits of at least this many points spread their passes over numba's threads (the
-# serial and threaded kernels give bit-identical results; below this the threads cost more
-# than they save, see benchmarks/). One threaded kernel runs at a time: numba's workqueue
-# threading layer aborts the process on concurrent parallel launches, so a fit called while
-# another holds the lock (from a user's thread pool, say) runs serially instead.
-THREADS_MIN_POINTS = 20_000
-_PARALLEL_LOCK = threading.Lock()
+# Single fits of at least this many points spread their passes over the core's threads (the
+# result is bit for bit the same on any number of threads; below this the threads cost more
+# than they save, see benchmarks/).
+THREADS_MIN_POINTS = _core.THREADS_MIN_POINTS
 
 
-def _run_kernel(serial, threaded, n, *args):
-    """serial(*args), or threaded(*args) for large n when more than one numba thread is set."""
-    if n >= THREADS_MIN_POINTS and numba.get_num_threads() > 1 and _PARALLEL_LOCK.acquire(blocking=False):
-        try:
-            return threaded(*args)
-        finally:
-            _PARALLEL_LOCK.release()
-    return serial(*args)
+def set_num_threads(n):
+    """Set the number of threads of batches and of single fits of at least THREADS_MIN_POINTS
+    points, for the whole process (default: the environment variable SIM3FIT_NUM_THREADS, else
+    the number of CPUs). Results do not depend on it."""
+    if not (isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n >= 1):
+        raise ValueError(f"n must be a positive integer, got {n!r}")
+    _core.set_num_threads(int(n))
+
+
+def get_num_threads():
+    """The number of threads of batches and large single fits (see set_num_threads)."""
+    return _core.get_num_threads()
+
+
+def _threads(threads):
+    """The thread count of one call: `threads` if given, else the process default."""
+    if threads is None:
+        return _core.get_num_threads()
+    if not (isinstance(threads, (int, np.integer)) and not isinstance(threads, bool) and threads >= 1):
+        raise ValueError(f"threads must be a positive integer or None, got {threads!r}")
+    return int(threads)
 
 
 def _check_options(method, max_iter):
@@ -196,7 +215,7 @@ def _check_options(method, max_iter):
 
 
 def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_scale=False,
-                   init=None, max_iter=100, gtol=_DEFAULT_GTOL) -> SimilarityFit:
+                   init=None, max_iter=100, gtol=_DEFAULT_GTOL, threads=None) -> SimilarityFit:
     """Estimate the similarity dst ≈ s·R·src + t from corresponding points with covariances.
 
     Parameters
@@ -221,6 +240,9 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
     gtol : float
         Stop when the Newton decrement gᵀH⁻¹g (twice the predicted remaining decrease of J)
         is below gtol·J; the default 0 iterates until float64 allows no further progress.
+    threads : int, optional
+        Threads for a fit of at least ``THREADS_MIN_POINTS`` points (default: see
+        :func:`set_num_threads`). The result does not depend on it.
 
     Returns
     -------
@@ -237,16 +259,16 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
     Notes
     -----
     Threads: "ml" and "isotropic" fits of at least ``THREADS_MIN_POINTS`` (20 000) points spread
-    their passes over the data across numba's threads (``numba.set_num_threads``,
-    ``NUMBA_NUM_THREADS``). The points are summed in fixed chunks, so the result is bit for bit
-    the same on any number of threads. A fit started while another thread of the process is in
-    such a fit runs on one thread.
+    their passes over the data across the core's threads. The points are summed in fixed chunks,
+    so the result is bit for bit the same on any number of threads. The GIL is released while
+    the core computes.
     """
     _check_options(method, max_iter)
+    nthreads = _threads(threads)
     if method == "ml" and init is None:
-        return _fit_ml_compiled(src, dst, src_cov, dst_cov, fix_scale, max_iter, gtol)
+        return _fit_ml_compiled(src, dst, src_cov, dst_cov, fix_scale, max_iter, gtol, nthreads)
     if method == "isotropic":
-        return _fit_isotropic_compiled(src, dst, src_cov, dst_cov, fix_scale)
+        return _fit_isotropic_compiled(src, dst, src_cov, dst_cov, fix_scale, nthreads)
     return _fit_stepwise(src, dst, src_cov, dst_cov, method, fix_scale, init, max_iter, gtol)
 
 
@@ -285,11 +307,11 @@ def _fit_stepwise(src, dst, src_cov, dst_cov, method, fix_scale, init, max_iter,
         tau0, sigma0 = P.to_normalised(R0, init.t, s0)
     else:
         R0, tau0, sigma0 = R1, tau1, sigma1
-    R, tau, sigma, acc, iters, status = K.lm_fit(
-        *P.args(), np.array(R0, dtype=float), np.ascontiguousarray(tau0, dtype=float),
+    R, tau, sigma, acc, iters, status = _core.lm_fit(
+        *P.args(), np.ascontiguousarray(R0, dtype=float), np.ascontiguousarray(tau0, dtype=float),
         float(sigma0), npar, int(max_iter), float(gtol))
-    J, _, nbad, g, H = K.unpack(acc)
-    if status == K.SINGULAR_WEIGHT and iters == 0:
+    J, _, nbad, g, H = unpack(acc)
+    if status == LmStatus.SINGULAR_WEIGHT and iters == 0:
         raise ValueError(P.singular_point(nbad))
     R = orthonormalise(R)
     t, s = P.from_normalised(R, tau, sigma)
@@ -298,12 +320,12 @@ def _fit_stepwise(src, dst, src_cov, dst_cov, method, fix_scale, init, max_iter,
     Jm = P.jacobian(R, s, npar)
     Hinv = _inverse_hessian(H[:npar, :npar])
     message = _STATUS_MESSAGES[status].format(max_iter=max_iter, nbad=nbad)
-    converged = status == K.CONVERGED
+    converged = status == LmStatus.CONVERGED
     if Hinv is None:
         cov_ap = np.full((npar, npar), np.inf)
         if converged:
             converged = False
-            message = _STATUS_MESSAGES[K.SINGULAR_HESSIAN]
+            message = _STATUS_MESSAGES[LmStatus.SINGULAR_HESSIAN]
     else:
         cov_ap = Jm @ Hinv @ Jm.T
     gradient = np.linalg.solve(Jm.T, g[:npar])
@@ -328,10 +350,9 @@ _F64 = np.dtype(np.float64)
 
 
 def _kernel_array(a):
-    """a as the kernels are compiled for: C-contiguous, aligned and writable float64 (a read-only
-    or misaligned array would make numba compile, and cache, another copy of every kernel)."""
+    """a as the core reads it: C-contiguous and aligned float64 (copied only if it is not)."""
     f = a.flags
-    return a if f.c_contiguous and f.writeable and f.aligned else np.array(a, order="C")
+    return a if f.c_contiguous and f.aligned else np.array(a, order="C")
 
 
 def _light_covariances(c, name, n):
@@ -347,54 +368,58 @@ def _light_covariances(c, name, n):
 
 
 def pipeline_problem(info, Vs, Vd, names=("src", "dst")):
-    """The message of a problem code of sim3fit._kernels (None when there is none)."""
-    code = int(info[K.I_CODE])
-    i = int(info[K.I_INDEX])
-    if code == K.OK:
+    """The message of the problem code of a sim3fit._core.FitInfo (None when there is none)."""
+    code = info.code
+    i = int(info.index)
+    if code == ProblemCode.OK:
         return None
-    if code in (K.SRC_NONFINITE, K.DST_NONFINITE):
-        return f"{names[code - 1]} contains NaN or Inf (first at point {i})"
-    if code in (K.SRC_RANGE, K.DST_RANGE):
-        return range_message(names[0] if code == K.SRC_RANGE else names[1], info[K.I_RATIO])
-    if code in (K.SRC_COV_DEFECT, K.DST_COV_DEFECT):
-        name, V = ("src_cov", Vs) if code == K.SRC_COV_DEFECT else ("dst_cov", Vd)
-        kind = int(info[K.I_DEFECT])
-        if kind == K.DEFECT_NOT_PSD and np.all(np.isfinite(V[i])):
+    if code in (ProblemCode.SRC_NONFINITE, ProblemCode.DST_NONFINITE):
+        return f"{names[0] if code == ProblemCode.SRC_NONFINITE else names[1]} contains NaN or Inf (first at point {i})"
+    if code in (ProblemCode.SRC_RANGE, ProblemCode.DST_RANGE):
+        return range_message(names[0] if code == ProblemCode.SRC_RANGE else names[1], info.ratio)
+    if code in (ProblemCode.SRC_COV_DEFECT, ProblemCode.DST_COV_DEFECT):
+        name, V = ("src_cov", Vs) if code == ProblemCode.SRC_COV_DEFECT else ("dst_cov", Vd)
+        i = max(i, 0)
+        kind = int(info.defect)
+        if kind == _core.DefectKind.NOT_PSD and np.all(np.isfinite(V[i])):
             return not_psd_message(name, i, V[i])
-        if kind == K.DEFECT_NONFINITE:
+        if kind == _core.DefectKind.NONFINITE:
             return f"{name} contains NaN or Inf (first at point {i})"
         return f"{name}[{i}] {DEFECT_MESSAGES[kind]}"
-    if code in (K.SRC_COINCIDENT, K.DST_COINCIDENT):
-        return coincident_message(names[0] if code == K.SRC_COINCIDENT else names[1])
-    if code in (K.SRC_COLLINEAR, K.DST_COLLINEAR):
-        return collinear_message(names[0] if code == K.SRC_COLLINEAR else names[1], info[K.I_RATIO])
-    if code == K.SINGULAR_START:
-        return _singular_start_message(int(info[K.I_NBAD]))
+    if code in (ProblemCode.SRC_COINCIDENT, ProblemCode.DST_COINCIDENT):
+        return coincident_message(names[0] if code == ProblemCode.SRC_COINCIDENT else names[1])
+    if code in (ProblemCode.SRC_COLLINEAR, ProblemCode.DST_COLLINEAR):
+        return collinear_message(names[0] if code == ProblemCode.SRC_COLLINEAR else names[1], info.ratio)
+    if code == ProblemCode.SINGULAR_START:
+        return _singular_start_message(int(info.nbad))
     return f"unknown problem code {code}"
 
 
 def pipeline_warnings(info):
-    """GeometryWarning texts from the flags of sim3fit._kernels."""
-    if not info[K.I_REFLECT] and info[K.I_COLLIN] >= NEAR_COLLINEAR_RATIO:
+    """GeometryWarning texts from the flags of a sim3fit._core.FitInfo."""
+    if not info.reflection and info.collinearity >= NEAR_COLLINEAR_RATIO:
         return ()
     out = []
-    if info[K.I_REFLECT]:
+    if info.reflection:
         out.append(_REFLECTION_WARNING)
-    ratio = info[K.I_COLLIN]
+    ratio = info.collinearity
     if ratio < NEAR_COLLINEAR_RATIO:
         out.append(_collinear_warning(ratio))
     return tuple(out)
 
 
 def pipeline_status(info, max_iter):
-    """(converged, message) from the LM status of sim3fit._kernels."""
-    status = int(info[K.I_STATUS])
-    if status == K.CONVERGED and not info[K.I_SINGULAR_H]:
-        return True, _STATUS_MESSAGES[K.CONVERGED]
-    if info[K.I_SINGULAR_H] and status == K.CONVERGED:
-        return False, _STATUS_MESSAGES[K.SINGULAR_HESSIAN]
-    message = _STATUS_MESSAGES[status].format(max_iter=max_iter, nbad=int(info[K.I_NBAD]))
-    return status == K.CONVERGED, message
+    """(converged, message) from the LM status of a sim3fit._core.FitInfo."""
+    status = info.status
+    if status == LmStatus.CONVERGED:
+        if info.singular_h:
+            return False, _STATUS_MESSAGES[LmStatus.SINGULAR_HESSIAN]
+        return True, _STATUS_MESSAGES[LmStatus.CONVERGED]
+    return False, _STATUS_MESSAGES[status].format(max_iter=max_iter, nbad=int(info.nbad))
+
+
+_GEOMETRY_CODES = (ProblemCode.SRC_COINCIDENT, ProblemCode.DST_COINCIDENT, ProblemCode.SRC_COLLINEAR,
+                   ProblemCode.DST_COLLINEAR)
 
 
 def _compiled_inputs(src, dst, src_cov, dst_cov):
@@ -408,26 +433,22 @@ def _compiled_inputs(src, dst, src_cov, dst_cov):
 
 def _raise_problem(info, Vs, Vd):
     """Raise the ValueError (GeometryError for geometry) of a problem code, if there is one."""
-    if info[K.I_CODE] == K.OK:
+    if info.code == ProblemCode.OK:
         return
     problem = pipeline_problem(info, Vs, Vd)
-    if problem is None:
-        return
-    code = int(info[K.I_CODE])
-    if code in (K.SRC_COINCIDENT, K.DST_COINCIDENT, K.SRC_COLLINEAR, K.DST_COLLINEAR):
+    if info.code in _GEOMETRY_CODES:
         raise GeometryError(problem)
     err = ValueError(problem)
-    err.index = int(info[K.I_INDEX])
+    err.index = max(int(info.index), 0)
     raise err
 
 
-def _fit_isotropic_compiled(src, dst, src_cov, dst_cov, fix_scale):
-    """Method 1 through the compiled kernel (K.fit_isotropic); the stepwise numpy path is its reference."""
+def _fit_isotropic_compiled(src, dst, src_cov, dst_cov, fix_scale, threads):
+    """Method 1 through the core (sim3fit._core.fit_isotropic); the stepwise numpy path is its reference."""
     src, dst, Vs, Vd = _compiled_inputs(src, dst, src_cov, dst_cov)
     n = src.shape[0]
     npar = 6 if fix_scale else 7
-    info, R, t, s, J, cov = _run_kernel(K.fit_isotropic, K.fit_isotropic_threads, n,
-                                        src, dst, Vs, Vd, npar)
+    info, R, t, s, J, cov = _core.fit_isotropic(src, dst, Vs, Vd, npar, threads)
     _raise_problem(info, Vs, Vd)
     geometry_warnings = pipeline_warnings(info)
     for w in geometry_warnings:
@@ -441,12 +462,11 @@ def _fit_isotropic_compiled(src, dst, src_cov, dst_cov, fix_scale):
         warnings=geometry_warnings)
 
 
-def _fit_ml_compiled(src, dst, src_cov, dst_cov, fix_scale, max_iter, gtol):
+def _fit_ml_compiled(src, dst, src_cov, dst_cov, fix_scale, max_iter, gtol, threads):
     src, dst, Vs, Vd = _compiled_inputs(src, dst, src_cov, dst_cov)
     n = src.shape[0]
     npar = 6 if fix_scale else 7
-    info, R, t, s, J, cov, grad = _run_kernel(K.fit_ml, K.fit_ml_threads, n, src, dst, Vs, Vd, npar,
-                                              int(max_iter), float(gtol))
+    info, R, t, s, J, cov, grad = _core.fit_ml(src, dst, Vs, Vd, npar, int(max_iter), float(gtol), threads)
     _raise_problem(info, Vs, Vd)
     geometry_warnings = pipeline_warnings(info)
     for w in geometry_warnings:
@@ -460,7 +480,7 @@ def _fit_ml_compiled(src, dst, src_cov, dst_cov, fix_scale, max_iter, gtol):
     return SimilarityFit._trusted(
         R=R, t=t, s=float(s), cost=float(J), dof=dof,
         covariance=(2.0 * J / dof) * cov_ap if _all_finite(cov_ap) else cov_ap.copy(),
-        covariance_apriori=cov_ap, iterations=int(info[K.I_ITER]), converged=converged,
+        covariance_apriori=cov_ap, iterations=info.iterations, converged=converged,
         message=message, method="ml", n_points=n, fix_scale=fix_scale,
         gradient=grad if npar == 7 else grad[:npar].copy(), warnings=geometry_warnings)
 
@@ -523,18 +543,18 @@ def fit_rotation(src, dst, src_cov=None, dst_cov=None, *, solver="lm", max_iter=
         if nbad:
             raise ValueError(P.singular_point(nbad))
     else:
-        R, tau, sigma, acc, iters, status = K.lm_fit(
-            *P.args(), np.array(R0, dtype=float), np.zeros(3), 1.0, 3, int(max_iter), float(gtol))
-        J, _, nbad, g, H = K.unpack(acc)
-        if status == K.SINGULAR_WEIGHT and iters == 0:
+        R, tau, sigma, acc, iters, status = _core.lm_fit(
+            *P.args(), np.ascontiguousarray(R0, dtype=float), np.zeros(3), 1.0, 3, int(max_iter), float(gtol))
+        J, _, nbad, g, H = unpack(acc)
+        if status == LmStatus.SINGULAR_WEIGHT and iters == 0:
             raise ValueError(P.singular_point(nbad))
-        converged = status == K.CONVERGED
+        converged = status == LmStatus.CONVERGED
         message = _STATUS_MESSAGES[status].format(max_iter=max_iter, nbad=nbad)
     Hinv = _inverse_hessian(H[:3, :3])
     if Hinv is None:
         Hinv = np.full((3, 3), np.inf)
         converged = False
-        message = _STATUS_MESSAGES[K.SINGULAR_HESSIAN]
+        message = _STATUS_MESSAGES[LmStatus.SINGULAR_HESSIAN]
     dof = 3 * P.n - 3
     return RotationFit(R=orthonormalise(R), cost=J, dof=dof, covariance=2.0 * J / dof * Hinv,
                        covariance_apriori=Hinv, iterations=int(iters), converged=converged,

@@ -22,7 +22,10 @@ TABLE2_NOTES = (
     "6.4e6 m, amplify rounding by ~4000): recomputed in 40-digit arithmetic from the float64 inputs, "
     "t = (-199.86035620, 42.52530292, 143.65787064), and from the exact decimal inputs of Table 1 "
     "t moves by 2.3e-6 m. The printed l3 = -0.25684003 is an erratum for -0.35684003 (unit axis).",
-    "Method 2's printed t2 = -85.279 has the wrong sign (erratum; the data give +85.279).",
+    "Method 2's printed t2 = -85.279 has the wrong sign (erratum; the data give +85.279). Its t "
+    "differs from the printed one by up to 9e-7 m, within t's float64 resolution for these data "
+    "(one ulp of one input coordinate moves t by up to 7.8e-6 m): the centroid is the exactly "
+    "rounded one; the plain float64 mean, one ulp off, gives the printed digits.",
     "Method 3: our result is a verified minimum of J (9) (zero gradient, no lower J found by an "
     "independent optimiser in the tests). The printed column differs from it by much less than one "
     "standard error in every parameter; the printed ∂J/∂s (20) lacks the term from W's dependence "

@@ -93,7 +93,9 @@ inline bool point_ok(const double* src, const double* dst, int64_t i) {
 }
 
 // Layout of a row of the check pass: first bad point, first bad src covariance, first bad dst
-// covariance (−1: none; these are minima over chunks, not sums), Σsrc (3), Σdst (3), ΣVs (9), ΣVd (9).
+// covariance (−1: none; found in chunk order, not summed), Σ(src − src₀) (3), Σ(dst − dst₀) (3),
+// ΣVs (9), ΣVd (9). The point sums are taken about the first point, so that their rounding is
+// relative to the spread of the points, not to their distance from the origin (ECEF: 6·10⁶ m).
 namespace chk {
 constexpr int BAD_POINT = 0, BAD_VS = 1, BAD_VD = 2, SUM_SRC = 3, SUM_DST = 6, SUM_VS = 9, SUM_VD = 18, SIZE = 27;
 }
@@ -121,10 +123,11 @@ inline void check_range(const Problem& p, int64_t start, int64_t stop, double* o
         break;
       }
   double s0 = 0, s1 = 0, s2 = 0, d0 = 0, d1 = 0, d2 = 0;
+  const double o0 = p.src[0], o1 = p.src[1], o2 = p.src[2], q0 = p.dst[0], q1 = p.dst[1], q2 = p.dst[2];
 #pragma omp simd reduction(+ : s0, s1, s2, d0, d1, d2)
   for (int64_t i = start; i < stop; ++i) {
-    s0 += p.src[3 * i]; s1 += p.src[3 * i + 1]; s2 += p.src[3 * i + 2];
-    d0 += p.dst[3 * i]; d1 += p.dst[3 * i + 1]; d2 += p.dst[3 * i + 2];
+    s0 += p.src[3 * i] - o0; s1 += p.src[3 * i + 1] - o1; s2 += p.src[3 * i + 2] - o2;
+    d0 += p.dst[3 * i] - q0; d1 += p.dst[3 * i + 1] - q1; d2 += p.dst[3 * i + 2] - q2;
   }
   out[chk::SUM_SRC] = s0; out[chk::SUM_SRC + 1] = s1; out[chk::SUM_SRC + 2] = s2;
   out[chk::SUM_DST] = d0; out[chk::SUM_DST + 1] = d1; out[chk::SUM_DST + 2] = d2;

@@ -46,6 +46,23 @@ inline double det3(const Mat3 A) {
          A[0][2] * (A[1][0] * A[2][1] - A[1][1] * A[2][0]);
 }
 
+// A⁻¹ by cofactors; false if A is singular (det == 0 or not finite).
+inline bool inverse3(const Mat3 A, Mat3 out) {
+  const double d = det3(A);
+  if (!(d != 0.0) || !std::isfinite(d)) return false;
+  const double id = 1.0 / d;
+  out[0][0] = (A[1][1] * A[2][2] - A[1][2] * A[2][1]) * id;
+  out[0][1] = (A[0][2] * A[2][1] - A[0][1] * A[2][2]) * id;
+  out[0][2] = (A[0][1] * A[1][2] - A[0][2] * A[1][1]) * id;
+  out[1][0] = (A[1][2] * A[2][0] - A[1][0] * A[2][2]) * id;
+  out[1][1] = (A[0][0] * A[2][2] - A[0][2] * A[2][0]) * id;
+  out[1][2] = (A[0][2] * A[1][0] - A[0][0] * A[1][2]) * id;
+  out[2][0] = (A[1][0] * A[2][1] - A[1][1] * A[2][0]) * id;
+  out[2][1] = (A[0][1] * A[2][0] - A[0][0] * A[2][1]) * id;
+  out[2][2] = (A[0][0] * A[1][1] - A[0][1] * A[1][0]) * id;
+  return true;
+}
+
 // [w]×, the cross-product matrix: [w]× x = w × x.
 inline void hat(const Vec3 w, Mat3 out) {
   out[0][0] = 0.0;   out[0][1] = -w[2]; out[0][2] = w[1];

@@ -39,29 +39,55 @@ inline std::atomic<int>& default_threads_slot() {
 inline int default_threads() { return default_threads_slot().load(std::memory_order_relaxed); }
 inline void set_default_threads(int n) { default_threads_slot().store(std::max(1, n)); }
 
-// out[0:width] = Σ_k body(chunk k) over the chunks of [0, n), in chunk order. body(start, stop,
-// row) writes `width` doubles into row. `parts` is workspace (resized as needed).
-template <class Body>
-void chunked_sum(int64_t n, int width, int threads, Body&& body, double* out, std::vector<double>& parts) {
-  const int64_t nch = n_chunks(n);
-  if (nch == 1) {  // one chunk: its row is the sum (0 + x == x: the same bits as below)
-    body(int64_t(0), n, out);
-    return;
-  }
-  parts.resize(static_cast<size_t>(nch * width));
-  double* rows = parts.data();
+// The passes over the n points of one problem: fixed chunks of kChunk, one row of partial results
+// per chunk, on `threads` threads when n is at least kThreadsMinPoints (serially otherwise).
+class Passes {
+ public:
+  static constexpr int kMaxWidth = 64;
+
+  Passes(int64_t n, int threads) : n_(n), nch_(n_chunks(n)), threads_(n >= kThreadsMinPoints ? threads : 1) {}
+
+  int64_t chunks() const { return nch_; }
+
+  // The rows (chunks() of them, `width` doubles each) of body(start, stop, row) over the chunks.
+  template <class Body>
+  const double* rows(int width, Body&& body) {
+    if (nch_ == 1) {  // no allocation for small problems
+      body(int64_t(0), n_, small_);
+      return small_;
+    }
+    parts_.resize(static_cast<size_t>(nch_ * width));
+    double* rows = parts_.data();
+    const int64_t n = n_, nch = nch_;
 #ifdef _OPENMP
-  const int nt = static_cast<int>(std::min<int64_t>(std::max(threads, 1), nch));
+    const int nt = static_cast<int>(std::min<int64_t>(std::max(threads_, 1), nch));
 #pragma omp parallel for schedule(static) num_threads(nt) if (nt > 1)
-  for (int64_t k = 0; k < nch; ++k) body(k * kChunk, std::min(n, (k + 1) * kChunk), rows + k * width);
+    for (int64_t k = 0; k < nch; ++k) body(k * kChunk, std::min(n, (k + 1) * kChunk), rows + k * width);
 #else
-  (void)threads;
-  for (int64_t k = 0; k < nch; ++k) body(k * kChunk, std::min(n, (k + 1) * kChunk), rows + k * width);
+    for (int64_t k = 0; k < nch; ++k) body(k * kChunk, std::min(n, (k + 1) * kChunk), rows + k * width);
 #endif
-  for (int j = 0; j < width; ++j) out[j] = 0.0;
-  for (int64_t k = 0; k < nch; ++k)
-    for (int j = 0; j < width; ++j) out[j] += rows[k * width + j];
-}
+    return rows;
+  }
+
+  // out[0:width] = the sum of the rows, in chunk order.
+  template <class Body>
+  void sum(int width, Body&& body, double* out) {
+    if (nch_ == 1) {  // one chunk: its row is the sum (0 + x == x: the same bits as below)
+      body(int64_t(0), n_, out);
+      return;
+    }
+    const double* r = rows(width, body);
+    for (int j = 0; j < width; ++j) out[j] = 0.0;
+    for (int64_t k = 0; k < nch_; ++k)
+      for (int j = 0; j < width; ++j) out[j] += r[k * width + j];
+  }
+
+ private:
+  int64_t n_, nch_;
+  int threads_;
+  double small_[kMaxWidth];
+  std::vector<double> parts_;
+};
 
 // body(b) for b in [0, count), on up to `threads` threads (problems of a batch; dynamic schedule,
 // since problems converge in different numbers of iterations).

@@ -1,0 +1,142 @@
+// End-to-end fits of one problem: Method 3 (the ML similarity by LM, §5) and Method 1 (the closed
+// form of §6 with J and its first-order covariance), checks and frame included; and the batch.
+#pragma once
+
+#include <cmath>
+#include <cstdint>
+#include <limits>
+
+#include "cost.hpp"
+#include "frame.hpp"
+#include "lm.hpp"
+#include "method1.hpp"
+#include "parallel.hpp"
+
+namespace sim3fit {
+
+// The estimate in the user's units with its a-priori covariance over (ω, t, s) (H⁻¹, leading
+// npar block; inf where H is singular) and the gradient of J over (ω, t, s).
+struct FitResult {
+  FitInfo info;
+  double R[3][3] = {{1, 0, 0}, {0, 1, 0}, {0, 0, 1}};
+  double t[3] = {0, 0, 0};
+  double s = 1.0;
+  double cost = std::numeric_limits<double>::infinity();
+  double cov[49];
+  double grad[7] = {0, 0, 0, 0, 0, 0, 0};
+  FitResult() {
+    for (double& v : cov) v = std::numeric_limits<double>::infinity();
+  }
+};
+
+// J, gradient and H (accumulator row) at (R, τ, σ) in `frame`, over all points.
+inline void evaluate(const Problem& p, const Frame& frame, const double R[3][3], const double tau[3], double sigma,
+                     Passes& passes, double* row) {
+  passes.sum(acc::SIZE,
+             [&](int64_t s, int64_t e, double* out) { accumulate_range(p, frame, R, tau, sigma, s, e, out); }, row);
+}
+
+// Method 3 for one problem; npar 7 (similarity) or 6 (rigid).
+inline void fit_ml(const Problem& p, int npar, int max_iter, double gtol, int threads, FitResult& res) {
+  Passes passes(p.n, threads);
+  Prepared pr;
+  if (!prepare(p, passes, res.info, pr)) return;
+  const double a = pr.a, b = pr.b;
+  const Frame frame{{pr.c[0], pr.c[1], pr.c[2]}, {pr.cp[0], pr.cp[1], pr.cp[2]}, 1.0 / a, 1.0 / b};
+  const double s1 = npar == 6 ? 1.0 : b / a;
+  const double tau0[3] = {0, 0, 0};  // t = r'_c − sRr_c
+  LmOptions opt;
+  opt.nfree = npar;
+  opt.max_iter = max_iter;
+  opt.gtol = gtol;
+  LmState st;
+  lm_minimise([&](const double R[3][3], const double tau[3], double sigma,
+                  double* row) { evaluate(p, frame, R, tau, sigma, passes, row); },
+              pr.R1, tau0, s1 * a / b, opt, st);
+  res.info.iterations = st.iterations;
+  res.info.status = st.status;
+  res.info.nbad = st.acc[acc::NBAD];
+  if (st.status == kSingularWeight && st.iterations == 0) {
+    res.info.code = kSingularStart;
+    return;
+  }
+  // --- back to the user's frame ----------------------------------------------------------------
+  reorthonormalise(st.R, res.R);
+  const double s = npar == 6 ? 1.0 : st.sigma * b / a;
+  double Rc[3];
+  matvec3(res.R, pr.c, Rc);
+  for (int j = 0; j < 3; ++j) res.t[j] = b * st.tau[j] - s * Rc[j] + pr.cp[j];
+  res.s = s;
+  res.cost = st.acc[acc::J];
+  double Jm[49];
+  frame_jacobian(res.R, s, pr.c, a, b, npar, Jm);
+  if (!transformed_inverse(st.acc + acc::H, Jm, npar, res.cov)) res.info.singular_h = true;
+  // gradient in the user's frame: Jmᵀ g_user = g_frame, solved block by block
+  // (Jm = [[I, 0, 0], [A, bI, c], [0, 0, b/a]])
+  const double* g = st.acc + acc::G;
+  for (int i = 0; i < 3; ++i) res.grad[3 + i] = g[3 + i] / b;
+  if (npar == 7) {
+    double a3 = 0.0;
+    for (int i = 0; i < 3; ++i) a3 += Jm[7 * (3 + i) + 6] * res.grad[3 + i];
+    res.grad[6] = (g[6] - a3) * a / b;
+  }
+  for (int i = 0; i < 3; ++i) {
+    double a3 = 0.0;
+    for (int k = 0; k < 3; ++k) a3 += Jm[7 * (3 + k) + i] * res.grad[3 + k];
+    res.grad[i] = g[i] - a3;
+  }
+}
+
+// Method 1 for one problem: the closed form, J (9) at it and its first-order covariance.
+inline void fit_isotropic(const Problem& p, int npar, int threads, FitResult& res) {
+  Passes passes(p.n, threads);
+  Prepared pr;
+  if (!prepare(p, passes, res.info, pr)) return;
+  const double a = pr.a, b = pr.b;
+  const double s = npar == 6 ? 1.0 : b / a;
+  mat3_copy(pr.R1, res.R);
+  double Rc[3];
+  matvec3(res.R, pr.c, Rc);
+  for (int j = 0; j < 3; ++j) res.t[j] = pr.cp[j] - s * Rc[j];
+  // J at the estimate, in the frame (τ = 0 there, since t = r'_c − sRr_c)
+  const Frame frame{{pr.c[0], pr.c[1], pr.c[2]}, {pr.cp[0], pr.cp[1], pr.cp[2]}, 1.0 / a, 1.0 / b};
+  const double tau0[3] = {0, 0, 0};
+  double row[acc::SIZE];
+  evaluate(p, frame, res.R, tau0, s * a / b, passes, row);
+  if (row[acc::NBAD] > 0) {
+    res.info.code = kSingularStart;
+    res.info.nbad = row[acc::NBAD];
+    return;
+  }
+  res.s = s;
+  res.cost = row[acc::J];
+  method1_covariance(p, pr, res.R, s, npar, passes, res.cov);
+}
+
+// Many problems, one per thread: src, dst (B, N, 3); covariances (Bv, Nv, 3, 3) with Bv, Nv in
+// {1, B}, {1, N} (strides given in doubles per problem and per point).
+struct BatchInput {
+  const double* src;
+  const double* dst;
+  const double* Vs;
+  const double* Vd;
+  int64_t B, N;
+  int64_t vs_problem_stride, vs_point_stride;
+  int64_t vd_problem_stride, vd_point_stride;
+};
+
+inline Problem batch_problem(const BatchInput& in, int64_t b) {
+  return Problem{in.src + b * 3 * in.N, in.dst + b * 3 * in.N, in.Vs + b * in.vs_problem_stride,
+                 in.Vd + b * in.vd_problem_stride, in.N, in.vs_point_stride, in.vd_point_stride};
+}
+
+template <class Store>
+void fit_ml_batch(const BatchInput& in, int npar, int max_iter, double gtol, int threads, Store&& store) {
+  parallel_for(in.B, threads, [&](int64_t b) {
+    FitResult res;
+    fit_ml(batch_problem(in, b), npar, max_iter, gtol, 1, res);
+    store(b, res);
+  });
+}
+
+}  // namespace sim3fit
