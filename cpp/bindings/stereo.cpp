@@ -1,4 +1,58 @@
 // Bindings of the stereo optimal correction (cpp/include/sim3fit/stereo.hpp).
 #include "bindings.hpp"
 
-void bind_stereo(nb::module_&) {}
+#include <nanobind/ndarray.h>
+
+#include <cstddef>
+#include <cstdint>
+#include <initializer_list>
+#include <memory>
+#include <stdexcept>
+
+#include <sim3fit/stereo.hpp>
+
+namespace {
+
+using Matrix3In = nb::ndarray<const double, nb::shape<3, 3>, nb::c_contig, nb::device::cpu>;
+using PointsIn = nb::ndarray<const double, nb::shape<-1, 2>, nb::c_contig, nb::device::cpu>;
+
+// A numpy array that takes over `data`: a capsule frees it when numpy drops the array.
+template <class T>
+nb::ndarray<nb::numpy, T> numpy_owning(std::unique_ptr<T[]> data, std::initializer_list<size_t> shape) {
+  T* raw = data.get();
+  nb::capsule owner(raw, [](void* p) noexcept { delete[] static_cast<T*>(p); });
+  data.release();  // only now: if the capsule could not be made, unique_ptr still frees it
+  return nb::ndarray<nb::numpy, T>(raw, shape, owner);
+}
+
+nb::tuple optimal_correction(Matrix3In Fp, PointsIn x1, PointsIn x2, double f0, int64_t max_iter,
+                             double tol, double eps_floor) {
+  if (x1.shape(0) != x2.shape(0))
+    throw std::invalid_argument("x1 and x2 must have the same number of points");
+  const size_t n = x1.shape(0);
+  // new[] rather than make_unique: the kernel writes every entry, no need to zero them first.
+  std::unique_ptr<double[]> x1_hat(new double[2 * n]);
+  std::unique_ptr<double[]> x2_hat(new double[2 * n]);
+  std::unique_ptr<int64_t[]> n_iter(new int64_t[n]);
+  std::unique_ptr<int64_t[]> status(new int64_t[n]);
+  std::unique_ptr<double[]> E(new double[n]);
+  const sim3fit::CorrectionSettings settings{f0, max_iter, tol, eps_floor};
+  {
+    nb::gil_scoped_release release;
+    sim3fit::optimal_correction(Fp.data(), x1.data(), x2.data(), static_cast<int64_t>(n), settings,
+                                x1_hat.get(), x2_hat.get(), n_iter.get(), status.get(), E.get());
+  }
+  return nb::make_tuple(numpy_owning(std::move(x1_hat), {n, 2}), numpy_owning(std::move(x2_hat), {n, 2}),
+                        numpy_owning(std::move(n_iter), {n}), numpy_owning(std::move(status), {n}),
+                        numpy_owning(std::move(E), {n}));
+}
+
+}  // namespace
+
+void bind_stereo(nb::module_& m) {
+  m.def("optimal_correction", &optimal_correction, nb::arg("Fp"), nb::arg("x1"), nb::arg("x2"),
+        nb::arg("f0"), nb::arg("max_iter"), nb::arg("tol"), nb::arg("eps_floor"),
+        "Optimal correction of point pairs (appendix, eqs. (35)-(40)). Fp: the paper's F for\n"
+        "(x, y, f0) vectors, (x, Fp x') = 0, unit norm; x1, x2: (N, 2) float64. Returns (x1_hat,\n"
+        "x2_hat, n_iter, status, E): status 0 converged, 1 max_iter reached, 2 on an epipole.");
+}

@@ -1,0 +1,142 @@
+// Optimal correction of two-view point pairs: the iteration of the paper's appendix, eqs. (35)–(40)
+// (Kanatani, Sugaya & Niitsuma, "Triangulation from two views revisited: Hartley-Sturm vs. optimal
+// correction", BMVC 2008), with the errata of NOTES.md item 5.
+//
+// Each pair (x, y) ↔ (x', y') is moved to the nearest pair (x̂, ŷ) ↔ (x̂', ŷ') — nearest in the sum
+// of squared displacements — that satisfies the epipolar equation (x̂, F x̂') = 0, where
+// x̂ = (x̂, ŷ, f0) and x̂' = (x̂', ŷ', f0). This is the Hartley–Sturm optimum.
+//
+// F here is the paper's F (eq. (35)), i.e. the transpose of the x'ᵀ F x = 0 matrix of
+// Hartley–Zisserman and OpenCV, already divided for the vectors (x, y, f0); the caller builds it.
+// The iteration does not depend on the scale of F, but the epipole test below assumes ‖F‖ = 1.
+//
+// The 9-vectors ξ*, f and the 9×9 V0[ξ̂] of eqs. (35)–(37) are never formed: the two scalars the
+// iteration needs from them are contracted by hand (see correct_pair), which is exact and cheap.
+#pragma once
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <limits>
+
+#include "linalg.hpp"
+
+namespace sim3fit {
+
+// How the iteration of one pair ended.
+enum CorrectionStatus : int64_t {
+  kCorrectionConverged = 0,
+  kCorrectionIterationCap = 1,  // max_iter reached; the last iterate is returned
+  kCorrectionOnEpipole = 2,     // the constraint has no gradient there (both points on epipoles)
+};
+
+struct CorrectionSettings {
+  double f0;          // third component of the homogeneous vectors (x, y, f0)
+  int64_t max_iter;   // iterations per pair at most
+  double tol;         // stop when E changes by at most tol·E (plus its rounding level)
+  double eps_floor;   // relative rounding level of the coordinates, e.g. 16·eps
+};
+
+struct CorrectedPair {
+  double x1[2];    // (x̂, ŷ), image 1
+  double x2[2];    // (x̂', ŷ'), image 2
+  double E;        // eq. (40) at the last iterate: the squared displacement of the pair
+  int64_t n_iter;  // iterations used, counting the one that stopped
+  int64_t status;  // a CorrectionStatus
+};
+
+// The iteration for one pair (x, y) ↔ (xp, yp), F the paper's F of unit norm.
+inline CorrectedPair correct_pair(const Mat3 F, double x, double y, double xp, double yp,
+                                  const CorrectionSettings& settings) {
+  const double f0 = settings.f0;
+  // Step (1): start at the data, x̂ = x, with zero displacement x̃ = 0 (and E0 = ∞).
+  double xh = x, yh = y, xph = xp, yph = yp;
+  double xt = 0.0, yt = 0.0, xpt = 0.0, ypt = 0.0;
+  double E_previous = std::numeric_limits<double>::infinity();
+  double E = 0.0;
+  // The rounding level of the coordinates. E cannot be resolved more finely than about
+  // 2·sqrt(E)·δ + δ², so the stopping rule below allows that much besides tol·E (otherwise a pair
+  // that is already consistent, E ≈ 0, could never meet a purely relative test).
+  const double delta =
+      settings.eps_floor * std::max({std::abs(x), std::abs(y), std::abs(xp), std::abs(yp), f0});
+  int64_t status = kCorrectionIterationCap;
+  int64_t k = 0;
+  while (k < settings.max_iter) {
+    ++k;
+    // F x̂' and Fᵀ x̂ — errata 5: the vectors multiplied by F are (x̂', ŷ', f0)ᵀ and (x̂, ŷ, f0)ᵀ.
+    // They are the gradient of the epipolar equation: ∂/∂(x̂, ŷ) = (a1, a2), ∂/∂(x̂', ŷ') = (b1, b2).
+    const double a1 = F[0][0] * xph + F[0][1] * yph + F[0][2] * f0;
+    const double a2 = F[1][0] * xph + F[1][1] * yph + F[1][2] * f0;
+    const double a3 = F[2][0] * xph + F[2][1] * yph + F[2][2] * f0;
+    const double b1 = F[0][0] * xh + F[1][0] * yh + F[2][0] * f0;
+    const double b2 = F[0][1] * xh + F[1][1] * yh + F[2][1] * f0;
+    // Step (2), eq. (36): (f, V0[ξ̂] f). V0[ξ̂] = Σ_k (∂ξ/∂z_k)(∂ξ/∂z_k)ᵀ over z = (x, y, x', y'),
+    // so the quadratic form is the squared norm of the gradient above.
+    const double gradient_norm2 = a1 * a1 + a2 * a2 + b1 * b1 + b2 * b2;
+    // With ‖F‖ = 1 and vectors of size ~max(|x|, f0), a gradient at rounding level means both
+    // points sit on the epipoles, where the constraint surface has no normal: λ would be 0/0.
+    if (!(gradient_norm2 > 16.0 * delta * delta)) {
+      status = kCorrectionOnEpipole;
+      break;
+    }
+    // Step (3), eq. (37): (f, ξ*). Errata 5: ξ* carries f0 in components 3, 6, 7, 8 and f0² in
+    // the 9th, and then (f, ξ*) is the first-order expansion of the epipolar equation about x̂:
+    // (x̂, F x̂') + x̃ (F x̂')₁ + ỹ (F x̂')₂ + x̃' (Fᵀ x̂)₁ + ỹ' (Fᵀ x̂)₂.
+    const double constraint = xh * a1 + yh * a2 + f0 * a3 + xt * a1 + yt * a2 + xpt * b1 + ypt * b2;
+    const double lambda = constraint / gradient_norm2;
+    // Step (4), eq. (38): (x̃, ỹ) from the rows of F applied to x̂'; eq. (39), errata 5: (x̃', ỹ')
+    // from its columns, i.e. Fᵀ applied to x̂.
+    xt = lambda * a1;
+    yt = lambda * a2;
+    xpt = lambda * b1;
+    ypt = lambda * b2;
+    // The step the printed appendix lost (errata 5): x̂ ← x − x̃, ŷ ← y − ỹ, x̂' ← x' − x̃', ŷ' ← y' − ỹ'.
+    // x̃ is the whole displacement from the data, not an increment: each step minimises ‖x̃‖² under
+    // the constraint linearised at the current x̂ (eq. (37)), so the fixed point is the optimum.
+    xh = x - xt;
+    yh = y - yt;
+    xph = xp - xpt;
+    yph = yp - ypt;
+    // Step (5), eq. (40) as corrected by errata 5: E = x̃² + ỹ² + x̃'² + ỹ'²; stop once it is
+    // stationary to tol and to the rounding level of E.
+    E = xt * xt + yt * yt + xpt * xpt + ypt * ypt;
+    if (std::abs(E - E_previous) <= settings.tol * E + 2.0 * std::sqrt(E) * delta + delta * delta) {
+      status = kCorrectionConverged;
+      break;
+    }
+    E_previous = E;
+  }
+  CorrectedPair out;
+  out.x1[0] = xh;
+  out.x1[1] = yh;
+  out.x2[0] = xph;
+  out.x2[1] = yph;
+  out.E = E;
+  out.n_iter = k;
+  out.status = status;
+  return out;
+}
+
+// The correction of n pairs. F_row_major: the paper's F (9 doubles, unit norm); x1, x2: (n, 2)
+// row-major; outputs x1_hat, x2_hat (n, 2), n_iter, status and E (n) in caller-owned storage,
+// which must not alias the inputs. The pairs are independent, and each gets exactly the numbers
+// correct_pair gives it alone.
+inline void optimal_correction(const double* F_row_major, const double* x1, const double* x2,
+                               int64_t n, const CorrectionSettings& settings, double* x1_hat,
+                               double* x2_hat, int64_t* n_iter, int64_t* status, double* E) {
+  Mat3 F;
+  for (int r = 0; r < 3; ++r)
+    for (int c = 0; c < 3; ++c) F[r][c] = F_row_major[3 * r + c];
+  for (int64_t a = 0; a < n; ++a) {
+    const CorrectedPair pair = correct_pair(F, x1[2 * a], x1[2 * a + 1], x2[2 * a], x2[2 * a + 1], settings);
+    x1_hat[2 * a] = pair.x1[0];
+    x1_hat[2 * a + 1] = pair.x1[1];
+    x2_hat[2 * a] = pair.x2[0];
+    x2_hat[2 * a + 1] = pair.x2[1];
+    n_iter[a] = pair.n_iter;
+    status[a] = pair.status;
+    E[a] = pair.E;
+  }
+}
+
+}  // namespace sim3fit
