@@ -39,7 +39,8 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
-from numba import njit
+
+from sim3fit import _core
 
 __all__ = [
     "Camera",
@@ -282,78 +283,6 @@ def _paper_F(F_hz: np.ndarray, f0: float) -> np.ndarray:
 # ---------------------------------------------------------------------------------------------
 # Optimal correction (appendix, eqs. (35)–(40))
 # ---------------------------------------------------------------------------------------------
-@njit(cache=True, nogil=True)
-def _optimal_correction_kernel(Fp, x1, x2, f0, max_iter, tol, eps_floor):
-    """Optimal correction of each point pair; loops over points inside numba.
-
-    Fp is the paper's F for (x, y, f0) vectors, ``(x, Fp x') = 0`` with x ↔ image 1, x' ↔ image 2.
-    Returns corrected points, iteration counts, status (0 converged, 1 iteration cap, 2 no
-    constraint gradient: a point on an epipole) and the final E of eq. (40).
-
-    The 9-vectors of eqs. (35)–(37) are contracted analytically instead of being formed:
-    * V0[ξ̂] of eq. (36) is Σ_k (∂ξ/∂z_k)(∂ξ/∂z_k)ᵀ over z = (x, y, x', y'), so
-      (f, V0[ξ̂] f) = ‖(F x̂')₁,₂‖² + ‖(Fᵀ x̂)₁,₂‖² with x̂ = (x̂, ŷ, f0), x̂' = (x̂', ŷ', f0);
-    * (f, ξ*) of eq. (37) (with errata 5: f0 on components 3, 6, 7, 8 and f0² on the 9th) is the
-      first-order Taylor expansion of the epipolar equation about the corrected points:
-      (x̂, F x̂') + x̃ (F x̂')₁ + ỹ (F x̂')₂ + x̃' (Fᵀ x̂)₁ + ỹ' (Fᵀ x̂)₂.
-    """
-    n = x1.shape[0]
-    out1 = np.empty((n, 2))
-    out2 = np.empty((n, 2))
-    n_iter = np.zeros(n, dtype=np.int64)
-    status = np.zeros(n, dtype=np.int64)
-    err = np.zeros(n)
-    for a in range(n):
-        x, y = x1[a, 0], x1[a, 1]
-        xp, yp = x2[a, 0], x2[a, 1]
-        # Step (1): start at the data, zero displacement.
-        xh, yh, xph, yph = x, y, xp, yp
-        xt, yt, xpt, ypt = 0.0, 0.0, 0.0, 0.0
-        E0 = np.inf
-        E = 0.0
-        # Rounding level of the coordinates: E cannot be resolved below ~2·sqrt(E)·δ + δ².
-        delta = eps_floor * max(abs(x), abs(y), abs(xp), abs(yp), f0)
-        st = 1
-        k = 0
-        while k < max_iter:
-            k += 1
-            # F x̂' and Fᵀ x̂ (errata 5: the vectors multiplied by F end in f0).
-            a1 = Fp[0, 0] * xph + Fp[0, 1] * yph + Fp[0, 2] * f0
-            a2 = Fp[1, 0] * xph + Fp[1, 1] * yph + Fp[1, 2] * f0
-            a3 = Fp[2, 0] * xph + Fp[2, 1] * yph + Fp[2, 2] * f0
-            b1 = Fp[0, 0] * xh + Fp[1, 0] * yh + Fp[2, 0] * f0
-            b2 = Fp[0, 1] * xh + Fp[1, 1] * yh + Fp[2, 1] * f0
-            # Step (2), eq. (36): (f, V0[ξ̂] f).
-            den = a1 * a1 + a2 * a2 + b1 * b1 + b2 * b2
-            # ‖F‖ = 1 and the vectors are of size ~m, so a gradient at rounding level means the
-            # pair sits on the epipoles, where the constraint has no normal direction.
-            if not den > 16.0 * delta * delta:
-                st = 2
-                break
-            # Step (3), eq. (37): (f, ξ*).
-            num = (xh * a1 + yh * a2 + f0 * a3
-                   + xt * a1 + yt * a2 + xpt * b1 + ypt * b2)
-            lam = num / den
-            # Step (4), eqs. (38)–(39): (x̃, ỹ) from the rows of F, (x̃', ỹ') from its columns.
-            xt, yt = lam * a1, lam * a2
-            xpt, ypt = lam * b1, lam * b2
-            # ... followed by x̂ ← x − x̃ etc. (missing in the printed appendix, errata 5).
-            xh, yh = x - xt, y - yt
-            xph, yph = xp - xpt, yp - ypt
-            # Step (5), eq. (40) as corrected: E = x̃² + ỹ² + x̃'² + ỹ'².
-            E = xt * xt + yt * yt + xpt * xpt + ypt * ypt
-            if abs(E - E0) <= tol * E + 2.0 * np.sqrt(E) * delta + delta * delta:
-                st = 0
-                break
-            E0 = E
-        out1[a, 0], out1[a, 1] = xh, yh
-        out2[a, 0], out2[a, 1] = xph, yph
-        n_iter[a] = k
-        status[a] = st
-        err[a] = E
-    return out1, out2, n_iter, status, err
-
-
 @dataclass(frozen=True, eq=False)
 class CorrectionResult:
     """Result of :func:`optimal_correction_result`.
@@ -414,8 +343,13 @@ def optimal_correction_result(F, x1, x2, *, f0=None, max_iter=DEFAULT_MAX_ITER,
     Never warns; inspect ``converged`` and ``message``.
     """
     F, x1, x2, f0, max_iter, tol = _check_correction_args(F, x1, x2, f0, max_iter, tol)
-    Fp = _paper_F(F, f0)
-    h1, h2, n_iter, status, E = _optimal_correction_kernel(
+    # The iteration of eqs. (35)–(40) runs per point in the compiled core
+    # (cpp/include/sim3fit/stereo.hpp). It takes the paper's F, row-major; it returns the
+    # corrected points, iteration counts, a status per point (0 converged, 1 iteration cap,
+    # 2 on an epipole: no constraint gradient) and E of eq. (40). 16·eps is the relative
+    # rounding level of the coordinates in its stopping and epipole tests.
+    Fp = np.ascontiguousarray(_paper_F(F, f0))
+    h1, h2, n_iter, status, E = _core.optimal_correction(
         Fp, x1, x2, f0, max_iter, tol, 16.0 * np.finfo(float).eps)
     converged = status == 0
     msg = ""
@@ -439,7 +373,7 @@ def optimal_correction(F, x1, x2, *, f0=None, max_iter=DEFAULT_MAX_ITER, tol=DEF
     Finds, per point pair, ``(x̂1, x̂2)`` minimising ``‖x̂1 − x1‖² + ‖x̂2 − x2‖²`` subject to
     ``x̂2ᵀ F x̂1 = 0`` — the Hartley–Sturm optimum — by the iteration of the paper's appendix
     (eqs. (35)–(40), with the corrections of NOTES.md errata 5; Kanatani, Sugaya & Niitsuma,
-    BMVC 2008). The loop over points runs in a numba kernel.
+    BMVC 2008). The loop over points runs in the compiled core (``sim3fit._core``).
 
     Parameters
     ----------
