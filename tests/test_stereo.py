@@ -3,8 +3,9 @@
 Independent references used here:
 * the Hartley–Sturm optimum by a 1-D global search over the pencil of epipolar lines, and by
   SLSQP on the constrained least-squares problem;
-* a slow numpy twin of the numba kernel that forms the 9-vectors and V0[ξ̂] of eqs. (35)–(40)
-  literally (with NOTES.md errata 5);
+* a slow numpy twin of the compiled kernel that forms the 9-vectors and V0[ξ̂] of eqs. (35)–(40)
+  literally (with NOTES.md errata 5), and a plain per-point loop of the kernel's own iteration
+  (same contraction, stopping rule and status codes) for its flags and iteration counts;
 * Monte-Carlo and central-difference checks of the predicted covariance.
 """
 
@@ -14,6 +15,7 @@ import pytest
 from scipy.optimize import brentq, least_squares, minimize
 from scipy.spatial.transform import Rotation
 
+from sim3fit import _core
 from sim3fit.simulation import (
     StereoScene,
     default_scene,
@@ -23,6 +25,8 @@ from sim3fit.simulation import (
     true_points,
 )
 from sim3fit.stereo import (
+    DEFAULT_MAX_ITER,
+    DEFAULT_TOL,
     Camera,
     CorrectionWarning,
     fundamental_matrix,
@@ -30,6 +34,7 @@ from sim3fit.stereo import (
     optimal_correction_result,
     projection_jacobian,
     triangulate,
+    _paper_F,
 )
 
 
@@ -159,6 +164,69 @@ def correction_twin(F_hz, x1, x2, f0, max_iter=100, tol=1e-12):
     return out1, out2
 
 
+EPS_FLOOR = 16.0 * np.finfo(float).eps                 # what optimal_correction_result passes
+
+
+def correction_loop_twin(Fp, x1, x2, f0, max_iter, tol, eps_floor):
+    """Plain per-point Python loop of the compiled kernel's iteration, for its flags and counts.
+
+    The same steps as cpp/include/sim3fit/stereo.hpp: (F x̂', Fᵀ x̂) with vectors ending in f0,
+    (f, V0[ξ̂] f) as the squared gradient (36), (f, ξ*) as the linearised constraint (37), the
+    updates (38)–(39) from the rows and the columns of F, x̂ ← x − x̃, E of (40) and the stop
+    |E − E0| ≤ tol·E + 2·sqrt(E)·δ + δ². Status 0 converged, 1 iteration cap, 2 on an epipole.
+    """
+    n = len(x1)
+    out1, out2 = np.empty((n, 2)), np.empty((n, 2))
+    n_iter, status, err = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64), np.zeros(n)
+    for a in range(n):
+        x, y = float(x1[a, 0]), float(x1[a, 1])
+        xp, yp = float(x2[a, 0]), float(x2[a, 1])
+        xh, yh, xph, yph = x, y, xp, yp
+        xt = yt = xpt = ypt = 0.0
+        E0, E = np.inf, 0.0
+        delta = eps_floor * max(abs(x), abs(y), abs(xp), abs(yp), f0)
+        st, k = 1, 0
+        while k < max_iter:
+            k += 1
+            a1, a2, a3 = Fp @ np.array([xph, yph, f0])
+            b1, b2, _ = Fp.T @ np.array([xh, yh, f0])
+            den = a1 * a1 + a2 * a2 + b1 * b1 + b2 * b2
+            if not den > 16.0 * delta * delta:
+                st = 2
+                break
+            lam = (xh * a1 + yh * a2 + f0 * a3 + xt * a1 + yt * a2 + xpt * b1 + ypt * b2) / den
+            xt, yt, xpt, ypt = lam * a1, lam * a2, lam * b1, lam * b2
+            xh, yh, xph, yph = x - xt, y - yt, xp - xpt, yp - ypt
+            E = xt * xt + yt * yt + xpt * xpt + ypt * ypt
+            if abs(E - E0) <= tol * E + 2.0 * np.sqrt(E) * delta + delta * delta:
+                st = 0
+                break
+            E0 = E
+        out1[a], out2[a] = (xh, yh), (xph, yph)
+        n_iter[a], status[a], err[a] = k, st, E
+    return out1, out2, n_iter, status, err
+
+
+def compiled_correction(F_hz, x1, x2, f0, max_iter=DEFAULT_MAX_ITER, tol=DEFAULT_TOL):
+    """sim3fit._core.optimal_correction and its loop twin on the same paper's F."""
+    Fp = np.ascontiguousarray(_paper_F(F_hz, f0))
+    x1, x2 = np.ascontiguousarray(x1, dtype=float), np.ascontiguousarray(x2, dtype=float)
+    got = _core.optimal_correction(Fp, x1, x2, f0, max_iter, tol, EPS_FLOOR)
+    ref = correction_loop_twin(Fp, x1, x2, f0, max_iter, tol, EPS_FLOOR)
+    return got, ref
+
+
+def assert_same_correction(got, ref):
+    h1, h2, n_iter, status, E = got
+    r1, r2, rn, rs, rE = ref
+    np.testing.assert_allclose(h1, r1, rtol=0, atol=1e-9)     # measured: 1.1e-13 px (numpy's
+    # 3×3 products round differently from the kernel's written-out sums)
+    np.testing.assert_allclose(h2, r2, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(status, rs)
+    np.testing.assert_array_equal(n_iter, rn)
+    np.testing.assert_allclose(E, rE, rtol=1e-9, atol=1e-18)
+
+
 # ---------------------------------------------------------------------------------------------
 # Camera
 # ---------------------------------------------------------------------------------------------
@@ -284,6 +352,71 @@ def test_kernel_matches_literal_numpy_twin(noisy_scene_points):
         t1, t2 = correction_twin(F, x1[:40], x2[:40], f0)
         np.testing.assert_allclose(h1[:40], t1, rtol=0, atol=1e-9)
         np.testing.assert_allclose(h2[:40], t2, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("sigma", [0.5, 3.0])
+def test_compiled_kernel_matches_loop_twin_on_default_scene(sigma):
+    """Corrected points, E, iteration counts and flags of the compiled kernel, per point, at
+    grid points of both epochs and random points of the scene's volume."""
+    sc, c1, c2, F = scene_setup()
+    src, dst = true_points(sc)
+    rng = np.random.default_rng(11)
+    lo, hi = np.minimum(src.min(0), dst.min(0)), np.maximum(src.max(0), dst.max(0))
+    X = np.vstack([src, dst, rng.uniform(lo, hi, size=(158, 3))])
+    x1 = c1.project(X) + rng.normal(0, sigma, (len(X), 2))
+    x2 = c2.project(X) + rng.normal(0, sigma, (len(X), 2))
+    for f0 in (sc.f0, 1.0):
+        got, ref = compiled_correction(F, x1, x2, f0)
+        assert_same_correction(got, ref)
+        assert np.all(got[3] == 0) and 2 <= got[2].min() and got[2].max() <= 5
+
+
+def test_compiled_kernel_matches_loop_twin_on_capped_and_epipole_pairs():
+    sc, c1, c2, F = scene_setup()
+    rng = np.random.default_rng(12)
+    x1 = c1.project(sc.grid) + rng.normal(0, 2.0, (len(sc.grid), 2))
+    x2 = c2.project(sc.grid) + rng.normal(0, 2.0, (len(sc.grid), 2))
+    for max_iter in (1, 2):                               # 2: some converge, the rest hit the cap
+        got, ref = compiled_correction(F, x1, x2, sc.f0, max_iter=max_iter)
+        assert_same_correction(got, ref)
+        assert np.all(got[2] <= max_iter) and np.any(got[3] == 1)
+    e1 = c1.project(c2.center[None, :])
+    e2 = c2.project(c1.center[None, :])
+    got, ref = compiled_correction(F, np.vstack([x1[:2], e1]), np.vstack([x2[:2], e2]), sc.f0)
+    assert_same_correction(got, ref)
+    assert list(got[3]) == [0, 0, 2] and got[2][2] == 1
+    got, ref = compiled_correction(F, c1.project(sc.grid), c2.project(sc.grid), sc.f0, tol=0.0)
+    assert_same_correction(got, ref)                      # consistent data: E at rounding level
+    assert np.all(got[3] == 0)
+
+
+def test_compiled_kernel_arrays_and_argument_checks():
+    sc, c1, c2, F = scene_setup()
+    Fp = np.ascontiguousarray(_paper_F(F, sc.f0))
+    x = c1.project(sc.grid[:5])
+    out = _core.optimal_correction(Fp, x, x, sc.f0, 5, 1e-12, EPS_FLOOR)
+    assert [a.shape for a in out] == [(5, 2), (5, 2), (5,), (5,), (5,)]
+    assert [a.dtype for a in out] == [np.float64, np.float64, np.int64, np.int64, np.float64]
+    empty = _core.optimal_correction(Fp, np.zeros((0, 2)), np.zeros((0, 2)), sc.f0, 5, 1e-12,
+                                     EPS_FLOOR)
+    assert [a.shape for a in empty] == [(0, 2), (0, 2), (0,), (0,), (0,)]
+    with pytest.raises(ValueError, match="same number of points"):
+        _core.optimal_correction(Fp, x, x[:4], sc.f0, 5, 1e-12, EPS_FLOOR)
+    with pytest.raises(TypeError):
+        _core.optimal_correction(Fp, np.zeros((5, 3)), x, sc.f0, 5, 1e-12, EPS_FLOOR)
+    with pytest.raises(TypeError):
+        _core.optimal_correction(np.eye(4), x, x, sc.f0, 5, 1e-12, EPS_FLOOR)
+
+
+def test_optimal_correction_result_flags_are_read_only_copies_of_the_kernel(noisy_scene_points):
+    F, x1, x2 = noisy_scene_points
+    res = optimal_correction_result(F, x1, x2, f0=600.0, max_iter=2)
+    got, _ = compiled_correction(F, x1, x2, 600.0, max_iter=2)
+    np.testing.assert_array_equal(res.n_iter, got[2])
+    np.testing.assert_array_equal(res.converged, got[3] == 0)
+    np.testing.assert_array_equal(res.x1, got[0])
+    for a in (res.x1, res.x2, res.reprojection_error, res.n_iter, res.converged):
+        assert not a.flags.writeable
 
 
 def test_correction_is_independent_of_f0(noisy_scene_points):
