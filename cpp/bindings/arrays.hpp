@@ -23,6 +23,26 @@ inline NumpyArray new_array(std::initializer_list<size_t> shape, const double* d
   return NumpyArray(buf, shape.size(), shape.begin(), owner);
 }
 
+using ReadOnlyArray = nb::ndarray<nb::numpy, const double>;
+
+// A new read-only numpy array of `shape` holding a copy of `data` (results are immutable).
+inline ReadOnlyArray new_readonly(std::initializer_list<size_t> shape, const double* data) {
+  size_t size = 1;
+  for (size_t d : shape) size *= d;
+  double* buf = new double[std::max<size_t>(size, 1)];
+  std::copy(data, data + size, buf);
+  nb::capsule owner(buf, [](void* p) noexcept { delete[] static_cast<double*>(p); });
+  return ReadOnlyArray(buf, shape.size(), shape.begin(), owner);
+}
+
+// The leading n×n block of a 7×7 row-major matrix, read-only.
+inline ReadOnlyArray leading_block(const double* M7, size_t n) {
+  double block[49];
+  for (size_t i = 0; i < n; ++i)
+    for (size_t j = 0; j < n; ++j) block[i * n + j] = M7[i * 7 + j];
+  return new_readonly({n, n}, block);
+}
+
 // The stride in doubles between the (3, 3) matrices of covariances of shape (m, 3, 3): 0 when one
 // matrix serves every point.
 inline int64_t matrix_stride(const CArray& V) { return V.ndim() == 3 && V.shape(0) > 1 ? 9 : 0; }

@@ -5,6 +5,9 @@
 
 #include <nanobind/stl/tuple.h>
 
+#include <cmath>
+#include <limits>
+
 #include "arrays.hpp"
 
 using namespace sim3fit;
@@ -32,9 +35,25 @@ void as_mat3(const CArray& a, double out[3][3]) {
     for (int c = 0; c < 3; ++c) out[r][c] = a.data()[3 * r + c];
 }
 
-nb::tuple ml_result(const FitResult& r) {
-  return nb::make_tuple(r.info, new_array({3, 3}, &r.R[0][0]), new_array({3}, r.t), r.s, r.cost,
-                        new_array({7, 7}, r.cov), new_array({7}, r.grad));
+// The fields of a SimilarityFit, read-only: (info, R, t, s, cost, covariance_apriori,
+// covariance, gradient), the matrices npar × npar. The a-posteriori covariance is ε̂²·H⁻¹ with
+// ε̂² = 2J/dof, dof = 3N − npar; where J or H⁻¹ is not finite both covariances are inf and J is
+// inf (the status says why: never a bare NaN).
+nb::tuple fit_fields(FitResult& r, int64_t n, int npar, bool with_gradient) {
+  const size_t k = static_cast<size_t>(npar);
+  bool finite = std::isfinite(r.cost);
+  if (!finite) r.cost = std::numeric_limits<double>::infinity();
+  double post[49];
+  for (int i = 0; i < npar; ++i)
+    for (int j = 0; j < npar; ++j) finite = finite && std::isfinite(r.cov[7 * i + j]);
+  const double eps2 = 2.0 * r.cost / static_cast<double>(3 * n - npar);
+  for (int i = 0; i < 49; ++i) {
+    if (!finite) r.cov[i] = std::numeric_limits<double>::infinity();
+    post[i] = finite ? eps2 * r.cov[i] : std::numeric_limits<double>::infinity();
+  }
+  nb::object grad = with_gradient ? nb::cast(new_readonly({k}, r.grad)) : nb::none();
+  return nb::make_tuple(r.info, new_readonly({3, 3}, &r.R[0][0]), new_readonly({3}, r.t), r.s, r.cost,
+                        leading_block(r.cov, k), leading_block(post, k), grad);
 }
 
 }  // namespace
@@ -97,11 +116,12 @@ void bind_fit(nb::module_& m) {
           nb::gil_scoped_release release;
           fit_ml(p, npar, max_iter, gtol, threads, r);
         }
-        return ml_result(r);
+        return fit_fields(r, p.n, npar, true);
       },
       nb::arg("src"), nb::arg("dst"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("npar"), nb::arg("max_iter"),
       nb::arg("gtol"), nb::arg("threads"),
-      "Method 3 for one problem: (info, R, t, s, cost, cov_apriori (7, 7), gradient (7)).");
+      "Method 3 for one problem: (info, R, t, s, cost, covariance_apriori, covariance, gradient), "
+      "read-only, the matrices npar x npar.");
 
   m.def(
       "fit_isotropic",
@@ -112,11 +132,10 @@ void bind_fit(nb::module_& m) {
           nb::gil_scoped_release release;
           fit_isotropic(p, npar, threads, r);
         }
-        return nb::make_tuple(r.info, new_array({3, 3}, &r.R[0][0]), new_array({3}, r.t), r.s, r.cost,
-                              new_array({7, 7}, r.cov));
+        return fit_fields(r, p.n, npar, false);
       },
       nb::arg("src"), nb::arg("dst"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("npar"), nb::arg("threads"),
-      "Method 1 for one problem: (info, R, t, s, cost, cov_apriori (7, 7)).");
+      "Method 1 for one problem: (info, R, t, s, cost, covariance_apriori, covariance, None), read-only.");
 
   m.def(
       "evaluate",

@@ -446,48 +446,40 @@ def _raise_problem(info, Vs, Vd):
 def _fit_isotropic_compiled(src, dst, src_cov, dst_cov, fix_scale, threads):
     """Method 1 through the core (sim3fit._core.fit_isotropic); the stepwise numpy path is its reference."""
     src, dst, Vs, Vd = _compiled_inputs(src, dst, src_cov, dst_cov)
-    n = src.shape[0]
     npar = 6 if fix_scale else 7
-    info, R, t, s, J, cov = _core.fit_isotropic(src, dst, Vs, Vd, npar, threads)
-    _raise_problem(info, Vs, Vd)
-    geometry_warnings = pipeline_warnings(info)
-    for w in geometry_warnings:
-        _warnings.warn(w, GeometryWarning, stacklevel=3)
-    cov_ap = np.ascontiguousarray(cov[:npar, :npar])
-    dof = 3 * n - npar
-    return SimilarityFit._trusted(
-        R=R, t=t, s=float(s), cost=float(J), dof=dof, covariance=(2.0 * J / dof) * cov_ap,
-        covariance_apriori=cov_ap, iterations=0, converged=True, message="closed form (Method 1)",
-        method="isotropic", n_points=n, fix_scale=fix_scale, gradient=None,
-        warnings=geometry_warnings)
+    info, R, t, s, J, cov_ap, cov, _ = _core.fit_isotropic(src, dst, Vs, Vd, npar, threads)
+    return _compiled_result(info, Vs, Vd, R, t, s, J, cov_ap, cov, None, "isotropic", 0, fix_scale, npar,
+                            src.shape[0])
 
 
 def _fit_ml_compiled(src, dst, src_cov, dst_cov, fix_scale, max_iter, gtol, threads):
     src, dst, Vs, Vd = _compiled_inputs(src, dst, src_cov, dst_cov)
-    n = src.shape[0]
     npar = 6 if fix_scale else 7
-    info, R, t, s, J, cov, grad = _core.fit_ml(src, dst, Vs, Vd, npar, int(max_iter), float(gtol), threads)
-    _raise_problem(info, Vs, Vd)
-    geometry_warnings = pipeline_warnings(info)
-    for w in geometry_warnings:
-        _warnings.warn(w, GeometryWarning, stacklevel=3)
-    converged, message = pipeline_status(info, max_iter)
-    cov_ap = cov if npar == 7 else np.ascontiguousarray(cov[:npar, :npar])
-    dof = 3 * n - npar
-    if not math.isfinite(J):  # reported by status and message, never as a bare NaN
-        J = np.inf
-        cov_ap[:] = np.inf
+    info, R, t, s, J, cov_ap, cov, grad = _core.fit_ml(src, dst, Vs, Vd, npar, int(max_iter), float(gtol), threads)
+    return _compiled_result(info, Vs, Vd, R, t, s, J, cov_ap, cov, grad, "ml", max_iter, fix_scale, npar,
+                            src.shape[0])
+
+
+def _compiled_result(info, Vs, Vd, R, t, s, J, cov_ap, cov, grad, method, max_iter, fix_scale, npar, n):
+    """The SimilarityFit of a core result (its arrays are fresh and read-only), or the error."""
+    if info.code != ProblemCode.OK:
+        _raise_problem(info, Vs, Vd)
+    geometry_warnings = ()
+    if info.reflection or info.collinearity < NEAR_COLLINEAR_RATIO:
+        geometry_warnings = pipeline_warnings(info)
+        for w in geometry_warnings:
+            _warnings.warn(w, GeometryWarning, stacklevel=4)
+    if method == "isotropic":
+        converged, message = True, "closed form (Method 1)"
+    elif info.status == LmStatus.CONVERGED and not info.singular_h:
+        converged, message = True, "converged"
+    else:
+        converged, message = pipeline_status(info, max_iter)
     return SimilarityFit._trusted(
-        R=R, t=t, s=float(s), cost=float(J), dof=dof,
-        covariance=(2.0 * J / dof) * cov_ap if _all_finite(cov_ap) else cov_ap.copy(),
-        covariance_apriori=cov_ap, iterations=info.iterations, converged=converged,
-        message=message, method="ml", n_points=n, fix_scale=fix_scale,
-        gradient=grad if npar == 7 else grad[:npar].copy(), warnings=geometry_warnings)
-
-
-def _all_finite(a):
-    """np.isfinite(a).all(), with a cheap test first (a finite sum has only finite terms)."""
-    return math.isfinite(float(a.sum())) or bool(np.isfinite(a).all())
+        R=R, t=t, s=s, cost=J, dof=3 * n - npar,
+        covariance=cov, covariance_apriori=cov_ap, iterations=info.iterations, converged=converged,
+        message=message, method=method, n_points=n, fix_scale=fix_scale, gradient=grad,
+        warnings=geometry_warnings)
 
 
 def _per_point(V, n):

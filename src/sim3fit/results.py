@@ -97,13 +97,8 @@ class SimilarityFit(_FitStatistics):
 
     @classmethod
     def _trusted(cls, **fields):
-        """Build from arrays the caller owns and will not touch again (the compiled pipeline's
-        fresh outputs): marks them read-only instead of copying them."""
+        """Build from the core's fresh, read-only float64 arrays without copying them."""
         obj = cls.__new__(cls)
-        for name in _ARRAY_FIELDS:
-            value = fields.get(name)
-            if value is not None:
-                value.flags.writeable = False
         obj.__dict__.update(fields)  # what the frozen dataclass's __init__ would store
         return obj
 

@@ -69,10 +69,11 @@ inline bool covariance_ok(const double* C) {
   const double a10 = std::abs(C[3]), a11 = std::abs(C[4]), a12 = std::abs(C[5]);
   const double a20 = std::abs(C[6]), a21 = std::abs(C[7]), a22 = std::abs(C[8]);
   const bool finite = (a00 + a01 + a02 + a10 + a11 + a12 + a20 + a21 + a22) < INFINITY;
-  const double scale = std::fmax(std::fmax(std::fmax(a00, a01), std::fmax(a02, a10)),
-                                 std::fmax(std::fmax(a11, a12), std::fmax(std::fmax(a20, a21), a22)));
+  // (a > b ? a : b, not std::fmax: the comparison inlines and vectorises, fmax is a libm call)
+  auto mx = [](double a, double b) { return a > b ? a : b; };
+  const double scale = mx(mx(mx(a00, a01), mx(a02, a10)), mx(mx(a11, a12), mx(mx(a20, a21), a22)));
   const bool in_range = (scale == 0.0) | ((kRangeMin <= scale) & (scale <= kRangeMax));
-  const double inv = 1.0 / std::fmax(scale, kRangeMin);
+  const double inv = 1.0 / mx(scale, kRangeMin);
   const bool symmetric = (std::abs(C[1] - C[3]) * inv <= kSymTol) & (std::abs(C[2] - C[6]) * inv <= kSymTol) &
                          (std::abs(C[5] - C[7]) * inv <= kSymTol);
   const double d0 = C[0] * inv, d1 = C[4] * inv, d2 = C[8] * inv;

@@ -14,6 +14,9 @@ namespace sim3fit {
 
 // Perpendicular RMS spread below this fraction of the largest one: the points lie on a line.
 constexpr double kCollinearTol = 1e-9;
+// Middle eigenvalue of a scatter above this fraction of the largest: the spreads from the
+// eigenvalues are accurate (their error is ~eps of the largest), no pass along the axes needed.
+constexpr double kResolvedSpread = 1e-8;
 
 // Diagnostics of one fit: what was wrong (code, index, defect, ratio), how the LM went, and the
 // flags behind the geometry warnings.
@@ -162,12 +165,24 @@ inline bool prepare(const Problem& p, Passes& passes, FitInfo& info, Prepared& p
     for (int q = 0; q < 3; ++q) pr.K[r][q] = sc[12 + 3 * r + q];
   const double a = std::sqrt((pr.Ssrc[0][0] + pr.Ssrc[1][1] + pr.Ssrc[2][2]) / n);
   const double b = std::sqrt((pr.Sdst[0][0] + pr.Sdst[1][1] + pr.Sdst[2][2]) / n);
-  double w[3], Es[3][3], Ed[3][3];
-  eigh3(pr.Ssrc, w, Es);
-  eigh3(pr.Sdst, w, Ed);
-  double al[6];
-  passes.sum(6, [&](int64_t s, int64_t e, double* row) { along_range(p, pr.c, pr.cp, Es, Ed, s, e, row); }, al);
-  for (int which = 0; which < 2; ++which) {  // eigh3 is ascending: axes descending
+  // Principal spreads, for the collinearity test. The eigenvalues of the scatter resolve a spread
+  // down to ~sqrt(eps) of the largest; only when the middle one is near that limit are the spreads
+  // measured along the eigenvectors in a pass of their own (as a QR of the centred points would).
+  double ws[3], wd[3], al[6];
+  eigvalsh3(pr.Ssrc, ws);
+  eigvalsh3(pr.Sdst, wd);
+  if (ws[1] > kResolvedSpread * ws[2] && wd[1] > kResolvedSpread * wd[2]) {
+    for (int k = 0; k < 3; ++k) {
+      al[k] = ws[k];
+      al[3 + k] = wd[k];
+    }
+  } else {
+    double Es[3][3], Ed[3][3];
+    eigh3(pr.Ssrc, ws, Es);
+    eigh3(pr.Sdst, wd, Ed);
+    passes.sum(6, [&](int64_t s, int64_t e, double* row) { along_range(p, pr.c, pr.cp, Es, Ed, s, e, row); }, al);
+  }
+  for (int which = 0; which < 2; ++which) {  // ascending: axes descending
     const double rms = which == 0 ? a : b;
     const double* cc = which == 0 ? pr.c : pr.cp;
     const double axis0 = std::sqrt(al[3 * which + 2] / n), axis1 = std::sqrt(al[3 * which + 1] / n);
@@ -206,6 +221,8 @@ inline bool prepare(const Problem& p, Passes& passes, FitInfo& info, Prepared& p
     for (int q = 0; q < 3; ++q) Vm[r][q] += T2[r][q] / (ss * ss);
   for (int r = 0; r < 3; ++r)
     for (int q = 0; q < r; ++q) Vm[r][q] = Vm[q][r] = 0.5 * (Vm[r][q] + Vm[q][r]);
+  // the spreads of the data whitened by Vm: eigenvalues of Vm^(-1/2)·Ssrc·Vm^(-1/2) (the raw
+  // scatter when Vm is singular)
   double wv[3], E[3][3], Sw[3][3];
   eigh3(Vm, wv, E);
   mat3_copy(pr.Ssrc, Sw);
@@ -216,8 +233,12 @@ inline bool prepare(const Problem& p, Passes& passes, FitInfo& info, Prepared& p
     matmul3(T, pr.Ssrc, TS, true, false);
     matmul3(TS, T, Sw);
   }
-  double ew[3], Ew[3][3];
-  eigh3(Sw, ew, Ew);
+  double ew[3];
+  eigvalsh3(Sw, ew);
+  if (!(ew[1] > 1e-4 * ew[2])) {  // a warning will quote the ratio: resolve it precisely
+    double Ew[3][3];
+    eigh3(Sw, ew, Ew);
+  }
   info.collinearity = ew[2] > 0 ? std::sqrt(std::max(ew[1], 0.0) / ew[2]) : 0.0;
   return true;
 }

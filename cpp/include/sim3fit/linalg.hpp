@@ -124,6 +124,30 @@ inline void eigh3(const Mat3 S, Vec3 w, Mat3 Eo) {
   }
 }
 
+// Eigenvalues of a symmetric 3×3 S, ascending, in closed form (the trigonometric solution of
+// the characteristic cubic). Each is accurate to a few eps of ‖S‖ — not relative to itself —
+// which is what the cheap tests of the frame need; eigh3 resolves small eigenvalues better.
+inline void eigvalsh3(const Mat3 S, Vec3 w) {
+  const double p1 = S[0][1] * S[0][1] + S[0][2] * S[0][2] + S[1][2] * S[1][2];
+  const double q = (S[0][0] + S[1][1] + S[2][2]) / 3.0;
+  const double d0 = S[0][0] - q, d1 = S[1][1] - q, d2 = S[2][2] - q;
+  const double p2 = d0 * d0 + d1 * d1 + d2 * d2 + 2.0 * p1;
+  if (!(p2 > 0.0)) {  // a multiple of the identity
+    w[0] = w[1] = w[2] = q;
+    return;
+  }
+  const double p = std::sqrt(p2 / 6.0), ip = 1.0 / p;
+  const double b00 = d0 * ip, b11 = d1 * ip, b22 = d2 * ip;
+  const double b01 = S[0][1] * ip, b02 = S[0][2] * ip, b12 = S[1][2] * ip;
+  const double r = 0.5 * (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02));
+  const double phi = std::acos(std::min(1.0, std::max(-1.0, r))) / 3.0;
+  const double hi = q + 2.0 * p * std::cos(phi);
+  const double lo = q + 2.0 * p * std::cos(phi + 2.0943951023931953);  // + 2π/3
+  w[0] = lo;
+  w[1] = 3.0 * q - hi - lo;
+  w[2] = hi;
+}
+
 // A = U·diag(sv)·Vᵀ for a 3×3 A, sv descending, U and V orthogonal (Vt holds Vᵀ).
 // One-sided Jacobi (Hestenes): rotations V make the columns of B = A·V orthogonal; sv_k = ‖B_k‖,
 // U_k = B_k / sv_k. The last column of U is ±U₀ × U₁ (the sign of B₂), so U stays orthogonal to
@@ -194,8 +218,12 @@ inline void svd3(const Mat3 A, Mat3 U, Vec3 sv, Mat3 Vt) {
 }
 
 // Solve A x = b for the leading n×n block of a symmetric positive-definite A (row stride ld);
-// false if A is not positive definite. L (n×n, stride ld) is workspace.
-inline bool cholesky_solve(const double* A, const double* b, int n, int ld, double* x, double* L) {
+// false if A is not positive definite. L (n×n, stride ld) is workspace. N > 0 fixes n at compile
+// time (the LM's 7, 6 and 3 parameters), so that the loops unroll; N = 0 takes n at run time.
+template <int N>
+inline bool cholesky_solve_n(const double* A, const double* b, int n_rt, int ld, double* x, double* L) {
+  const int n = N > 0 ? N : n_rt;
+  double inv_diag[8];  // 1/L_jj: one division per pivot instead of one per entry
   for (int i = 0; i < n; ++i)
     for (int j = 0; j <= i; ++j) {
       double acc = A[i * ld + j];
@@ -203,21 +231,31 @@ inline bool cholesky_solve(const double* A, const double* b, int n, int ld, doub
       if (i == j) {
         if (!(acc > 1e-300)) return false;
         L[i * ld + i] = std::sqrt(acc);
+        inv_diag[i] = 1.0 / L[i * ld + i];
       } else {
-        L[i * ld + j] = acc / L[j * ld + j];
+        L[i * ld + j] = acc * inv_diag[j];
       }
     }
   for (int i = 0; i < n; ++i) {  // L y = b, y kept in x
     double acc = b[i];
     for (int k = 0; k < i; ++k) acc -= L[i * ld + k] * x[k];
-    x[i] = acc / L[i * ld + i];
+    x[i] = acc * inv_diag[i];
   }
   for (int i = n - 1; i >= 0; --i) {  // Lᵀ x = y, in place
     double acc = x[i];
     for (int k = i + 1; k < n; ++k) acc -= L[k * ld + i] * x[k];
-    x[i] = acc / L[i * ld + i];
+    x[i] = acc * inv_diag[i];
   }
   return true;
+}
+
+inline bool cholesky_solve(const double* A, const double* b, int n, int ld, double* x, double* L) {
+  switch (n) {
+    case 7: return cholesky_solve_n<7>(A, b, n, ld, x, L);
+    case 6: return cholesky_solve_n<6>(A, b, n, ld, x, L);
+    case 3: return cholesky_solve_n<3>(A, b, n, ld, x, L);
+    default: return cholesky_solve_n<0>(A, b, n, ld, x, L);
+  }
 }
 
 // Pivot of the unit-diagonal (Jacobi-scaled) Cholesky factor below which H counts as singular.

@@ -62,12 +62,14 @@ inline double jtol(double J, double jscale) {
   return kJRound * J + 8.0 * kEps * std::sqrt(std::max(J, 0.0) * jscale) + kFloorFactor * jscale;
 }
 
-// Newton decrement gᵀHs⁻¹g; −1 if Hs (stride 7) is not positive definite.
-inline double decrement(const double* Hs, const double* g, int n) {
-  double x[7], L[49];
-  if (!cholesky_solve(Hs, g, n, 7, x, L)) return -1.0;
+// Newton decrement gᵀHs⁻¹g; −1 if Hs (stride 7) is not positive definite. x receives Hs⁻¹g
+// (minus the Newton step), when given.
+inline double decrement(const double* Hs, const double* g, int n, double* x = nullptr) {
+  double xs[7], L[49];
+  double* xv = x ? x : xs;
+  if (!cholesky_solve(Hs, g, n, 7, xv, L)) return -1.0;
   double d = 0.0;
-  for (int i = 0; i < n; ++i) d += g[i] * x[i];
+  for (int i = 0; i < n; ++i) d += g[i] * xv[i];
   return d;
 }
 
@@ -267,17 +269,17 @@ void lm_minimise(Eval&& eval, const double R0[3][3], const double tau0[3], doubl
       fd_hessian(eval, st.R, st.tau, sigma, nfree, Hs);
     else
       model_hessian(acc_row, S, Hs);
-    dec = decrement(Hs, g, nfree);
+    double newton[7];  // Hs⁻¹g of the last decrement: the undamped step is its negative
+    dec = decrement(Hs, g, nfree, newton);
     if (dec < 0.0 && !exact) {
       std::fill(S, S + 49, 0.0);
       std::copy(acc_row + acc::H, acc_row + acc::H + 49, Hs);
-      dec = decrement(Hs, g, nfree);
+      dec = decrement(Hs, g, nfree, newton);
     }
     for (int k = 0; k < kPolishSteps; ++k) {
       if (dec < 0.0 || dec <= opt.gtol * acc_row[acc::J] + floor || it >= opt.max_iter) break;
       J = acc_row[acc::J];
-      for (int i = 0; i < nfree; ++i) rhs[i] = -g[i];
-      if (!cholesky_solve(Hs, rhs, nfree, 7, delta, Lw)) break;
+      for (int i = 0; i < 7; ++i) delta[i] = i < nfree ? -newton[i] : 0.0;
       const double sp = move(st.R, st.tau, sigma, delta, Rt, taut);
       if (!(sp > 0.0)) break;
       eval(Rt, taut, sp, trial);
@@ -286,7 +288,8 @@ void lm_minimise(Eval&& eval, const double R0[3][3], const double tau0[3], doubl
         fd_hessian(eval, Rt, taut, sp, nfree, Hd);
       else
         model_hessian(trial, S, Hd);
-      const double dec_t = decrement(Hd, trial + acc::G, nfree);
+      double newton_t[7];
+      const double dec_t = decrement(Hd, trial + acc::G, nfree, newton_t);
       if (!(0.0 <= dec_t && dec_t < 0.5 * dec)) break;
       ++it;
       mat3_copy(Rt, st.R);
@@ -296,6 +299,7 @@ void lm_minimise(Eval&& eval, const double R0[3][3], const double tau0[3], doubl
       std::copy(Hd, Hd + 49, Hs);
       g = acc_row + acc::G;
       dec = dec_t;
+      std::copy(newton_t, newton_t + 7, newton);
     }
     // At the precision limit: converged when the gradient is negligible by a looser standard
     // (measured with Gauss–Newton where the exact Hessian is not positive definite).
