@@ -1,4 +1,99 @@
-// Bindings of Method 2's FNS (cpp/include/sim3fit/fns.hpp).
+// Bindings of Method 2's FNS (cpp/include/sim3fit/fns.hpp): the whole iteration, the pass that
+// builds the FNS matrices (for fns_cost / fns_matrices), and R(q). Quaternions are scalar first.
 #include "bindings.hpp"
 
-void bind_fns(nb::module_&) {}
+#include <nanobind/ndarray.h>
+
+#include <algorithm>
+#include <climits>
+#include <cstddef>
+#include <cstdint>
+#include <initializer_list>
+
+#include <sim3fit/fns.hpp>
+
+namespace {
+
+using Points = nb::ndarray<const double, nb::shape<-1, 3>, nb::c_contig, nb::device::cpu>;
+using Covariances = nb::ndarray<const double, nb::shape<-1, 3, 3>, nb::c_contig, nb::device::cpu>;
+using Quaternion = nb::ndarray<const double, nb::shape<4>, nb::c_contig, nb::device::cpu>;
+using NumpyArray = nb::ndarray<nb::numpy, double>;
+
+// A new numpy array holding a copy of `values`, owned by a capsule.
+NumpyArray to_numpy(const double* values, std::initializer_list<size_t> shape) {
+  size_t size = 1;
+  for (size_t extent : shape) size *= extent;
+  double* buffer = new double[size];
+  std::copy(values, values + size, buffer);
+  nb::capsule owner(buffer, [](void* p) noexcept { delete[] static_cast<double*>(p); });
+  return NumpyArray(buffer, shape, owner);
+}
+
+sim3fit::FnsData fns_data(const Points& u, const Points& up, const Covariances& V, const Covariances& Vp) {
+  const size_t n = u.shape(0);
+  if (up.shape(0) != n || V.shape(0) != n || Vp.shape(0) != n)
+    throw nb::value_error("u, up, V and Vp must have the same number of points");
+  return {u.data(), up.data(), V.data(), Vp.data(), static_cast<int64_t>(n)};
+}
+
+nb::tuple fns_kernel(const Points& u, const Points& up, const Covariances& V, const Covariances& Vp,
+                     const Quaternion& q_init, bool use_init, int64_t max_iter, double tol, double rw_tol,
+                     int64_t rw_max) {
+  const sim3fit::FnsData data = fns_data(u, up, V, Vp);
+  const double start[4] = {q_init(0), q_init(1), q_init(2), q_init(3)};
+  sim3fit::FnsOptions options;
+  // counts beyond INT_MAX cannot be reached anyway
+  options.max_iter = static_cast<int>(std::clamp<int64_t>(max_iter, INT_MIN, INT_MAX));
+  options.tol = tol;
+  options.reweight_tol = rw_tol;
+  options.reweight_max = static_cast<int>(std::clamp<int64_t>(rw_max, INT_MIN, INT_MAX));
+  sim3fit::FnsResult r;
+  {
+    nb::gil_scoped_release release;
+    r = sim3fit::fns_solve(data, use_init ? start : nullptr, options);
+  }
+  return nb::make_tuple(to_numpy(r.q, {4}), r.iterations, r.reweighting, static_cast<int>(r.status), r.dq,
+                        r.J, to_numpy(r.best_q, {4}), r.best_J, r.floor, r.mu);
+}
+
+nb::tuple fns_accumulate(const Points& u, const Points& up, const Covariances& V, const Covariances& Vp,
+                         const Quaternion& q) {
+  const sim3fit::FnsData data = fns_data(u, up, V, Vp);
+  const double unit_q[4] = {q(0), q(1), q(2), q(3)};
+  double M[4][4], L[4][4], J = 0.0;
+  sim3fit::FnsStatus status;
+  {
+    nb::gil_scoped_release release;
+    status = sim3fit::fns_accumulate(data, unit_q, M, L, J);
+  }
+  return nb::make_tuple(to_numpy(&M[0][0], {4, 4}), to_numpy(&L[0][0], {4, 4}), J, static_cast<int>(status));
+}
+
+NumpyArray fns_quat_to_matrix(const Quaternion& q) {
+  const double unit_q[4] = {q(0), q(1), q(2), q(3)};
+  double R[3][3];
+  sim3fit::quat_to_matrix(unit_q, R);
+  return to_numpy(&R[0][0], {3, 3});
+}
+
+}  // namespace
+
+void bind_fns(nb::module_& m) {
+  m.attr("FNS_OK") = static_cast<int>(sim3fit::kFnsOk);
+  m.attr("FNS_MAXITER") = static_cast<int>(sim3fit::kFnsMaxIter);
+  m.attr("FNS_SINGULAR") = static_cast<int>(sim3fit::kFnsSingular);
+  m.attr("FNS_NONFINITE") = static_cast<int>(sim3fit::kFnsNonfinite);
+  m.attr("FNS_DEGENERATE") = static_cast<int>(sim3fit::kFnsDegenerate);
+
+  m.def("fns_kernel", &fns_kernel, nb::arg("u"), nb::arg("up"), nb::arg("V"), nb::arg("Vp"), nb::arg("q_init"),
+        nb::arg("use_init"), nb::arg("max_iter"), nb::arg("tol"), nb::arg("rw_tol"), nb::arg("rw_max"),
+        "The whole FNS run (D7)-(D10) on O(1)-scaled data; q_init is used only if use_init.\n"
+        "Returns (q, iterations, reweighting iterations, status, last |qe - q|, J(q), best q, best J,\n"
+        "rounding floor of |qe - q|, final step factor mu).");
+  m.def("fns_accumulate", &fns_accumulate, nb::arg("u"), nb::arg("up"), nb::arg("V"), nb::arg("Vp"),
+        nb::arg("q"),
+        "(M, L, J, status) of (D6) and (D4) at the unit quaternion q (scalar first). When status is\n"
+        "FNS_SINGULAR, M, L and J are partial sums.");
+  m.def("fns_quat_to_matrix", &fns_quat_to_matrix, nb::arg("q"),
+        "R(q) for a unit quaternion q (scalar first, Hamilton).");
+}
