@@ -475,3 +475,147 @@ def test_scale_invariance():
         R2, _, ok2, msg = fns_rotation(k * u, k * up, k * k * V, k * k * Vp)
         assert ok1 and ok2, msg
         assert angle_between(R1, R2) < 1e-12
+
+
+# ---------------------------------------------------------------------------------------------
+# the compiled core (sim3fit._core, cpp/include/sim3fit/fns.hpp) called directly
+# ---------------------------------------------------------------------------------------------
+
+# 20 seeded problems over the regimes of docs/method2.md: (n, angle, cond, exact, sigma)
+CORE_CASES = [
+    (3, None, 10.0, "none", 0.01), (4, 1e-3, 10.0, "none", 0.01), (12, np.pi - 1e-6, 10.0, "none", 0.01),
+    (30, None, 1e4, "none", 0.01), (60, None, 1e4, "none", 0.1), (25, None, 1e3, "src", 0.01),
+    (25, None, 1e3, "dst", 0.01), (40, None, 1e3, "none", 1e-9), (3, None, 1e2, "none", 0.01),
+    (8, None, 1e2, "none", 0.2), (100, 0.3, 1e2, "none", 0.05), (200, None, 10.0, "none", 0.02),
+    (5, np.pi - 1e-3, 1e4, "src", 0.02), (15, 1e-6, 1e3, "dst", 0.05), (50, 2.5, 1.0, "none", 0.1),
+    (7, None, 1e4, "none", 0.05), (20, np.pi - 1e-6, 1e2, "src", 1e-8), (80, None, 1e4, "dst", 0.03),
+    (10, 1.0, 1e3, "none", 0.3), (150, None, 1e2, "none", 0.01),
+]
+
+
+def _core_arrays(u, up, V, Vp):
+    return tuple(np.ascontiguousarray(a, dtype=np.float64) for a in (u, up, V, Vp))
+
+
+@pytest.mark.parametrize("k", range(len(CORE_CASES)))
+def test_core_fns_matrices_match_numpy_twin(k):
+    """_core.fns_accumulate's M, L, J (D6) against the slow numpy twin, at the true rotation, at
+    random q and near q0 = 0, on 20 problems from N = 3 to 200 and condition 1 to 1e4."""
+    from sim3fit import _core
+
+    n, angle, cond, exact, sigma = CORE_CASES[k]
+    rng = np.random.default_rng(500 + k)
+    u, up, V, Vp, R = make_problem(rng, n, angle=angle, cond=cond, sigma=sigma, exact=exact)
+    arrays = _core_arrays(u, up, V, Vp)
+    qs = [rng.normal(size=4), np.array([1e-9, -0.5, 2.0, 1.0])]
+    # at the true rotation of nearly exact data c = Xi q is ~sigma and carries rounding errors of
+    # eps |u|, relative 1e-7 for sigma = 1e-9: no 1e-10 agreement is possible there
+    if sigma >= 1e-6:
+        qs.append(matrix_to_quat(R))
+    for q in qs:
+        q = q / np.linalg.norm(q)
+        M, L, J, status = _core.fns_accumulate(*arrays, q)
+        assert status == _core.FNS_OK
+        assert M.shape == L.shape == (4, 4) and isinstance(J, float)
+        Mt, Lt, Jt = twin_matrices(u, up, V, Vp, q)
+        assert J == pytest.approx(Jt, rel=1e-10)
+        np.testing.assert_allclose(M, Mt, rtol=0, atol=1e-10 * np.abs(Mt).max())
+        np.testing.assert_allclose(L, Lt, rtol=0, atol=1e-10 * np.abs(Lt).max())
+        # the identity (q, Xq) = 0 of (D6), and J through (D4) equal to J(R) from the definition
+        X = M - L
+        assert abs(q @ X @ q) <= 1e-11 * np.abs(X).max()
+        assert J == pytest.approx(J_direct(u, up, V, Vp, scipy_quat_matrix(q)), rel=1e-10)
+
+
+def test_core_fns_accumulate_reports_singular_weights():
+    from sim3fit import _core
+
+    rng = np.random.default_rng(31)
+    u, up, V, Vp, _ = make_problem(rng, 6)
+    V[4], Vp[4] = 0.0, 0.0
+    *_, status = _core.fns_accumulate(*_core_arrays(u, up, V, Vp), np.array([1.0, 0, 0, 0]))
+    assert status == _core.FNS_SINGULAR
+    with pytest.raises(np.linalg.LinAlgError):
+        fns_matrices(u, up, V, Vp, np.array([1.0, 0, 0, 0]))
+    assert fns_cost(u, up, V, Vp, np.array([1.0, 0, 0, 0])) == float("inf")
+
+
+def test_core_fns_argument_checks():
+    from sim3fit import _core
+
+    rng = np.random.default_rng(32)
+    u, up, V, Vp = _core_arrays(*make_problem(rng, 6)[:4])
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    with pytest.raises(ValueError, match="same number of points"):
+        _core.fns_accumulate(u, up[:5], V, Vp, q)
+    with pytest.raises(ValueError, match="same number of points"):
+        _core.fns_kernel(u, up, V[:5], Vp, q, False, 10, 1e-12, 1e-2, 20)
+    with pytest.raises(TypeError):  # wrong shapes are rejected by the binding's signature
+        _core.fns_accumulate(u[:, :2], up, V, Vp, q)
+    with pytest.raises(TypeError):
+        _core.fns_accumulate(u, up, V, Vp, q[:3])
+
+
+def test_fns_module_does_not_use_numba():
+    import ast
+    import inspect
+
+    import sim3fit._fns as fns_module
+
+    tree = ast.parse(inspect.getsource(fns_module))
+    imported = {alias.name.split(".")[0] for node in ast.walk(tree) if isinstance(node, ast.Import)
+                for alias in node.names}
+    imported |= {(node.module or "").split(".")[0] for node in ast.walk(tree)
+                 if isinstance(node, ast.ImportFrom)}
+    assert "numba" not in imported
+
+
+@pytest.mark.parametrize("k", range(len(CORE_CASES)))
+def test_core_fns_rotation_agrees_with_lm(k):
+    """The compiled FNS rotation against the rotation-only LM of Method 3
+    (sim3fit.fit_rotation(solver="lm")), an independent solver, on the 20 problems: where both
+    converge they reach the same minimum of J (docs/method2.md: ≤ 3e-11 rad)."""
+    import sim3fit
+
+    n, angle, cond, exact, sigma = CORE_CASES[k]
+    rng = np.random.default_rng(500 + k)
+    u, up, V, Vp, _ = make_problem(rng, n, angle=angle, cond=cond, sigma=sigma, exact=exact)
+    lm = sim3fit.fit_rotation(u, up, V, Vp, solver="lm")
+    assert lm.converged, lm.message
+    for q0 in (None, (1.0, 0.0, 0.0, 0.0)):
+        R, it, ok, msg = fns_rotation(u, up, V, Vp, q0=q0)
+        assert ok, msg
+        assert 1 <= it <= 40
+        assert angle_between(R, lm.R) <= 1e-10, (angle_between(R, lm.R), msg, lm.message)
+        floor = J_rounding(u, up, V, Vp, R) + J_rounding(u, up, V, Vp, lm.R)
+        assert J_direct(u, up, V, Vp, R) <= J_direct(u, up, V, Vp, lm.R) * (1 + 1e-10) + floor
+    # the public FNS solver is the same computation
+    fit = sim3fit.fit_rotation(u, up, V, Vp, solver="fns")
+    assert fit.converged, fit.message
+    assert angle_between(fit.R, lm.R) <= 1e-10
+
+
+def test_core_fns_kernel_counts_and_statuses():
+    """The raw kernel's tuple: iteration counts split into warm-up and FNS, the status codes that
+    fns_rotation turns into messages, and J at the returned iterate."""
+    from sim3fit import _core
+
+    rng = np.random.default_rng(33)
+    u, up, V, Vp, _ = make_problem(rng, 30, cond=1e3, sigma=0.05)
+    arrays = _core_arrays(u, up, V, Vp)
+    start = np.array([1.0, 0.0, 0.0, 0.0])
+    q, it, n_rw, st, dq, J, best_q, best_J, floor, mu = _core.fns_kernel(*arrays, start, True, 100, 1e-12,
+                                                                        1e-2, 20)
+    assert st == _core.FNS_OK and 0 < n_rw < it and dq < 1e-12 and mu == 1.0
+    assert q.shape == best_q.shape == (4,) and abs(np.linalg.norm(q) - 1.0) < 1e-15
+    assert J == pytest.approx(fns_cost(u, up, V, Vp, q), rel=1e-13) and best_J <= J * (1 + 1e-14)
+    # pure FNS (no warm-up; from the unweighted start (D10), since pure FNS from the identity
+    # may not converge) and a cap on the iterations
+    r = _core.fns_kernel(*arrays, start, False, 100, 1e-12, 0.0, 20)
+    assert r[3] == _core.FNS_OK and r[2] == 0
+    r = _core.fns_kernel(*arrays, start, True, 2, 1e-12, 1e-2, 20)
+    assert r[3] == _core.FNS_MAXITER and r[1] == 2
+    # zero covariances: singular at the first pass, nothing evaluated
+    Z = np.zeros_like(arrays[2])
+    r = _core.fns_kernel(arrays[0], arrays[1], Z, Z, start, False, 100, 1e-12, 1e-2, 20)
+    assert r[3] == _core.FNS_SINGULAR and r[1] == 0 and r[7] == float("inf")
