@@ -333,7 +333,6 @@ inline FnsResult fns_solve(const FnsData& d, const double* q_init, const FnsOpti
   res.iterations = 0;
   res.reweighting = 0;
   res.mu = 1.0;
-  res.status = kFnsMaxIter;
   double dq_prev = kInf;
   bool fns = opt.reweight_tol <= 0.0 || opt.reweight_max <= 0;
 
