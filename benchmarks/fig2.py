@@ -2,7 +2,7 @@
 
     python benchmarks/fig2.py --out benchmarks/results      # writes fig2_timing.md / .json
 
-The target of the issue is under 30 s on a 2-core machine. The run is repeated (default twice)
+The target (issue 11) is 8 s on a 2-core machine. The run is repeated (default twice)
 after a warm-up and the median wall time is reported, with the machine's load average, since
 these machines are shared.
 """
@@ -15,7 +15,6 @@ import statistics
 import time
 from pathlib import Path
 
-import numba
 import numpy as np
 
 from sim3fit import montecarlo
@@ -29,13 +28,13 @@ def main():
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    montecarlo.run_fig2(sigmas=(0.5,), trials=20, workers=1)  # warm-up: compile / load the caches
+    montecarlo.run_fig2(sigmas=(0.5,), trials=20, workers=1)  # warm-up (imports, page cache)
     times, loads = [], []
     result = None
     for k in range(args.repeats):
         loads.append(os.getloadavg()[0])
         t0 = time.perf_counter()
-        result = montecarlo.run_fig2(trials=args.trials, progress=montecarlo.print_progress)
+        result = montecarlo.run_fig2(trials=args.trials, progress=montecarlo.TqdmProgress())
         times.append(time.perf_counter() - t0)
         print(f"\nrun {k + 1}: {times[-1]:.1f} s", flush=True)
     n_trials = len(result.sigmas) * result.trials
@@ -44,9 +43,9 @@ def main():
         "wall_seconds": times, "median_seconds": statistics.median(times),
         "trials_per_second": n_trials / statistics.median(times),
         "workers": result.workers, "backend": result.backend, "load_average_1min": loads,
-        "target_seconds": 30.0, "met": statistics.median(times) < 30.0,
+        "target_seconds": 8.0, "met": statistics.median(times) <= 8.0,
         "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(),
-                    "python": platform.python_version(), "numpy": np.__version__, "numba": numba.__version__},
+                    "python": platform.python_version(), "numpy": np.__version__},
         "max_ratio_to_kcr_method3_sigma_le_1": float(np.max(result.method_ratios("ml")[result.sigmas <= 1.0])),
     }
     (out / "fig2_timing.json").write_text(json.dumps(record, indent=2) + "\n")
@@ -54,7 +53,7 @@ def main():
           + "".join(f"| {i + 1} | {t:.1f} s | {result.workers} ({result.backend}) | {l:.2f} |\n"
                     for i, (t, l) in enumerate(zip(times, loads)))
           + f"\nMedian {record['median_seconds']:.1f} s for {record['what']} "
-          f"({record['trials_per_second']:.0f} trials/s); target < 30 s: "
+          f"({record['trials_per_second']:.0f} trials/s); target ≤ 8 s: "
           f"{'met' if record['met'] else 'missed'}.\n")
     (out / "fig2_timing.md").write_text(md)
     print(md)

@@ -21,10 +21,17 @@ P = random_problem(3, n=6, noise=0.01)
     (dict(src=P.src[:2], dst=P.dst[:2]), r"src has 2 points; at least 3"),
     (dict(src=np.where(np.arange(18).reshape(6, 3) == 4, np.nan, P.src), dst=P.dst), r"src contains NaN or Inf \(first at point 1\)"),
     (dict(src=P.src, dst=np.where(np.arange(18).reshape(6, 3) == 0, np.inf, P.dst)), r"dst contains NaN or Inf"),
-    (dict(src=P.src, dst=P.dst, src_cov=np.ones((6, 3))), r"src_cov must have shape \(6, 3, 3\) or \(3, 3\)"),
-    (dict(src=P.src, dst=P.dst, src_cov=np.ones((5, 3, 3))), r"src_cov must have shape"),
-    (dict(src=P.src, dst=P.dst, dst_cov=np.array([[1, 0.5, 0], [0, 1, 0], [0, 0, 1.0]])), r"dst_cov\[0\] is not symmetric"),
-    (dict(src=P.src, dst=P.dst, src_cov=np.diag([1.0, -1e-3, 1.0])), r"src_cov\[0\] is not positive semi-definite"),
+    (dict(src=P.src, dst=P.dst, src_cov=np.ones((6, 2)), dst_cov=1.0),
+     r"src_cov must be a scalar variance, \(N,\) variances, \(N, 3\) per-axis variances, \(3, 3\) or "
+     r"\(6, 3, 3\) for 6 points, got shape \(6, 2\)$"),
+    (dict(src=P.src, dst=P.dst, src_cov=np.ones((5, 3, 3)), dst_cov=1.0), r"src_cov must be .* got shape \(5, 3, 3\)"),
+    (dict(src=P.src, dst=P.dst, src_cov=np.ones((3, 6)), dst_cov=1.0), r"got shape \(3, 6\); did you mean src_cov\.T\?"),
+    (dict(src=P.src, dst=P.dst, src_cov=-1.0, dst_cov=1.0), r"src_cov as a scalar is a variance and must be finite and >= 0, got -1\.0"),
+    (dict(src=P.src, dst=P.dst, src_cov=1.0), r"dst_cov is None but src_cov is given: .* pass dst_cov=0 if these points are exact"),
+    (dict(src=P.src, dst=P.dst, dst_cov=np.eye(3)), r"src_cov is None but dst_cov is given"),
+    (dict(src=P.src, dst=P.dst, src_cov=1.0, dst_cov=np.array([[1, 0.5, 0], [0, 1, 0], [0, 0, 1.0]])), r"dst_cov\[0\] is not symmetric"),
+    (dict(src=P.src, dst=P.dst, src_cov=np.diag([1.0, -1e-3, 1.0]), dst_cov=1.0), r"src_cov\[0\] is not positive semi-definite"),
+    (dict(src=P.src, dst=P.dst, src_cov=np.ones(6), dst_cov=-np.ones((6, 3))), r"dst_cov\[0\] is not positive semi-definite"),
     (dict(src=P.src, dst=P.dst, src_cov=np.zeros((3, 3)), dst_cov=np.diag([1.0, 0.0, 1.0])), r"singular"),
     (dict(src=np.ones((6, 3)), dst=P.dst), r"src: all points coincide"),
     (dict(src=np.outer(np.arange(6.0), [1, 2, 3]) + 4e6, dst=P.dst), r"src: the points lie on a line"),
@@ -47,7 +54,7 @@ def test_bad_options():
 
 
 def test_lists_and_integers_are_promoted():
-    f = sim3fit.fit_similarity(P.src.tolist(), P.dst.astype(np.float32), np.eye(3, dtype=int), None)
+    f = sim3fit.fit_similarity(P.src.tolist(), P.dst.astype(np.float32), np.eye(3, dtype=int), [[1, 0, 0], [0, 1, 0], [0, 0, 1]])
     g = sim3fit.fit_similarity(P.src, P.dst.astype(np.float32).astype(float))
     assert f.cost == pytest.approx(g.cost, rel=1e-12)
 

@@ -51,16 +51,19 @@ def test_one_bad_problem_does_not_stop_the_others():
         assert np.all(np.isfinite(r.R[b])) and not np.isnan(r.cost[b]) and not np.isnan(r.covariance[b]).any()
     with pytest.raises(ValueError, match=r"src must have shape \(B, N, 3\)"):
         sim3fit.fit_similarity_batch(src[0], dst[0])
-    with pytest.raises(ValueError, match="src_cov must have shape"):
-        sim3fit.fit_similarity_batch(src, dst, np.ones((5, 8, 3, 3)))
+    with pytest.raises(ValueError, match=r"src_cov must be a form of a single problem's covariances .* "
+                       r"or per problem \(6, 8\), \(6, 8, 3\), \(6, 1, 3, 3\) or \(6, 8, 3, 3\), got shape \(5, 8, 3, 3\)"):
+        sim3fit.fit_similarity_batch(src, dst, np.ones((5, 8, 3, 3)), 1.0)
+    with pytest.raises(ValueError, match="dst_cov is None but src_cov is given"):
+        sim3fit.fit_similarity_batch(src, dst, 1.0)
 
 
 def test_shared_covariances_broadcast():
     ps = [random_problem(i, n=10, noise=0.02) for i in range(5)]
     src, dst, Vs, Vd = stack(ps)
     shared = Vd[0]
-    r = sim3fit.fit_similarity_batch(src, dst, None, shared)
-    f = sim3fit.fit_similarity(src[2], dst[2], None, shared)
+    r = sim3fit.fit_similarity_batch(src, dst, np.eye(3), shared)
+    f = sim3fit.fit_similarity(src[2], dst[2], np.eye(3), shared)
     assert r[2].cost == pytest.approx(f.cost, rel=1e-10)
     r = sim3fit.fit_similarity_batch(src, dst, np.eye(3), Vd[:, :1])
     f = sim3fit.fit_similarity(src[3], dst[3], np.eye(3), Vd[3, 0])

@@ -220,7 +220,7 @@ def twin_matrices(u, up, V, Vp, q):
 
 
 @pytest.mark.parametrize("exact", ["none", "src"])
-def test_numba_accumulation_matches_numpy_twin(exact):
+def test_compiled_accumulation_matches_numpy_twin(exact):
     rng = np.random.default_rng(7)
     u, up, V, Vp, R = make_problem(rng, 12, cond=1e3, sigma=0.2, exact=exact)
     for q in [matrix_to_quat(R), rng.normal(size=4), np.array([1e-8, 1.0, 2.0, -1.0])]:

@@ -370,7 +370,7 @@ def test_large_non_psd_covariance_is_rejected():
         for method in ("ml", "isotropic"):
             with pytest.raises(ValueError, match=r"src_cov\[0\] is not positive semi-definite"):
                 sim3fit.fit_similarity(np.eye(3) * 5 + np.arange(9).reshape(3, 3), np.eye(3), C * 1e140,
-                                       None, method=method)
+                                       np.eye(3), method=method)
 
 
 @pytest.mark.parametrize("method", ["ml", "isotropic", "ml-rotation"])
@@ -390,7 +390,7 @@ def test_huge_coordinates_are_rejected(method):
 
     p = random_problem(0, n=3, noise=0.01)
     with pytest.raises(ValueError, match=r"src has coordinates of magnitude .* > 1e\+150"):
-        sim3fit.fit_similarity(p.src * 1e154, p.dst * 1e154, None, np.zeros((3, 3)), method=method)
+        sim3fit.fit_similarity(p.src * 1e154, p.dst * 1e154, np.eye(3), np.zeros((3, 3)), method=method)
 
 
 def test_batch_overflow_is_reported_per_problem():

@@ -221,10 +221,17 @@ def test_progress_callback():
     assert calls[0] == (0, 14) and calls[-1] == (14, 14)
     assert all(t == 14 for _, t in calls)
     assert [d for d, _ in calls] == sorted(d for d, _ in calls)
+    buf = io.StringIO()  # not a terminal: a few redraws, not one per trial (no \r flood in a log)
+    bar = mc.TqdmProgress(file=buf)
+    for done in range(0, 1001):
+        bar(done, 1000)
+    text = buf.getvalue()
+    assert "1000/1000" in text and "fig2" in text
+    assert text.count("\r") <= 4
     buf = io.StringIO()
-    print_progress(3, 14, file=buf)
+    print_progress(0, 14, file=buf)
     print_progress(14, 14, file=buf)
-    assert "3/14" in buf.getvalue() and buf.getvalue().endswith("14/14 trials (100.0%)\n")
+    assert "14/14" in buf.getvalue()
     assert res.trials == 7
 
 

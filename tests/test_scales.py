@@ -42,7 +42,44 @@ def forms(n, sigma=SIGMA):
     """The covariance forms of one isotropic σ² per point, each as (src_cov, dst_cov)."""
     V = sigma**2 * np.eye(3)
     per_point = np.broadcast_to(V, (n, 3, 3)).copy()
-    return {"per-point": (per_point, per_point.copy()), "shared": (V, V)}
+    return {"per-point": (per_point, per_point.copy()), "shared": (V, V), "scalar": (sigma**2, sigma**2),
+            "per-point variances (N,)": (np.full(n, sigma**2), np.full(n, sigma**2)),
+            "per-axis variances (N, 3)": (np.full((n, 3), sigma**2), np.full((n, 3), sigma**2))}
+
+
+@pytest.mark.parametrize("radius", [6371e3, 100e3])
+def test_anisotropic_per_axis_variances_equal_their_matrices(radius):
+    """(N, 3) per-axis and (N,) variances at ECEF scale are the diagonal matrices they stand for."""
+    src, dst, _ = geodetic_problem(5, radius)
+    rng = np.random.default_rng(2)
+    axes_s = (1e-3 * rng.uniform(1, 5, size=(len(src), 3))) ** 2
+    axes_d = (1e-3 * rng.uniform(1, 5, size=(len(src), 3))) ** 2
+    a = sim3fit.fit_similarity(src, dst, axes_s, axes_d)
+    b = sim3fit.fit_similarity(src, dst, np.einsum("ni,ij->nij", axes_s, np.eye(3)),
+                               np.einsum("ni,ij->nij", axes_d, np.eye(3)))
+    assert a.cost == pytest.approx(b.cost, rel=1e-12)
+    np.testing.assert_allclose(a.covariance, b.covariance, rtol=1e-10)
+    var_s, var_d = axes_s[:, 0], axes_d[:, 1]
+    a = sim3fit.fit_similarity(src, dst, var_s, var_d)
+    b = sim3fit.fit_similarity(src, dst, var_s[:, None, None] * np.eye(3), var_d[:, None, None] * np.eye(3))
+    assert a.cost == pytest.approx(b.cost, rel=1e-12)
+    np.testing.assert_allclose(a.covariance, b.covariance, rtol=1e-10)
+
+
+def test_exact_points_by_a_scalar_zero():
+    """src_cov = 0: the source points are exact; the same as zero matrices."""
+    src, dst, _ = geodetic_problem(6, 6371e3)
+    a = sim3fit.fit_similarity(src, dst, 0.0, SIGMA**2)
+    b = sim3fit.fit_similarity(src, dst, np.zeros((len(src), 3, 3)), np.full(len(src), SIGMA**2))
+    assert a.converged and a.cost == pytest.approx(b.cost, rel=1e-12)
+
+
+def test_a_3x3_array_is_one_matrix_also_for_three_points():
+    src, dst, _ = geodetic_problem(7, 1e3, n=3)
+    V = np.diag([1.0, 2.0, 3.0]) * SIGMA**2  # not three per-axis rows
+    a = sim3fit.fit_similarity(src, dst, V, V, method="isotropic")
+    b = sim3fit.fit_similarity(src, dst, np.stack([V] * 3), np.stack([V] * 3), method="isotropic")
+    assert a.cost == pytest.approx(b.cost, rel=1e-12)
 
 
 @pytest.mark.parametrize("radius", [6371e3, 100e3, 1e3])
@@ -118,6 +155,13 @@ def test_batch_shared_covariance_equals_per_point(radius):
     shared = sim3fit.fit_similarity_batch(src, dst, V, V)
     full = np.broadcast_to(V, src.shape[:2] + (3, 3)).copy()
     per_point = sim3fit.fit_similarity_batch(src, dst, full, full)
+    B, N = src.shape[:2]
+    for form in (SIGMA**2, np.full(N, SIGMA**2), np.full((N, 3), SIGMA**2), np.full((B, N), SIGMA**2),
+                 np.full((B, N, 3), SIGMA**2), np.broadcast_to(V, (B, 1, 3, 3))):
+        other = sim3fit.fit_similarity_batch(src, dst, form, form)
+        np.testing.assert_allclose(other.cost, per_point.cost, rtol=1e-12, err_msg=str(np.shape(form)))
+        np.testing.assert_allclose(other.covariance, per_point.covariance, rtol=1e-10,
+                                   atol=1e-14 * np.abs(per_point.covariance).max())
     assert shared.converged.all() and per_point.converged.all()
     np.testing.assert_allclose(shared.cost, per_point.cost, rtol=1e-12)
     np.testing.assert_allclose(shared.covariance, per_point.covariance, rtol=1e-10,

@@ -140,17 +140,63 @@ def covariance_defects(a):
     return codes
 
 
-def as_covariances(c, name, n) -> np.ndarray:
-    """(n, 3, 3) or shared (1, 3, 3) C-contiguous float64 symmetric PSD matrices.
+COVARIANCE_FORMS = ("a scalar variance", "(N,) variances", "(N, 3) per-axis variances", "(3, 3)",
+                    "(N, 3, 3)")
 
-    None means the identity for every point (isotropic, equal noise)."""
+
+def _missing_message(name, other):
+    return (f"{name} is None but {other} is given: a missing covariance next to given ones is "
+            f"ambiguous (the identity, in the other set's units², or exact points?); pass {name}=0 "
+            "if these points are exact, or their covariances (" + ", ".join(COVARIANCE_FORMS) + ")")
+
+
+def covariance_array(c, name, n, other=None, other_given=False):
+    """The covariances of n points as the core reads them, (n, 3, 3) or one shared (1, 3, 3),
+    from the forms users have (no defect checks here):
+
+    * None: the identity for every point (equal isotropic noise of unknown size) — only when the
+      other set's covariance is None too (``other_given`` False), else an error;
+    * a scalar σ²: σ²·I for every point (0: exact points);
+    * (n,): σ_α²·I per point; (n, 3): diag(σ_x², σ_y², σ_z²) per point;
+    * (3, 3): one matrix for every point — also when n = 3 (a (3, 3) array is never read as
+      three per-axis rows); (n, 3, 3): one per point.
+    A (3, n) array gets a hint to transpose it."""
     if c is None:
-        return np.eye(3).reshape(1, 3, 3).copy()
-    a = _as_float_array(c, name)
-    if a.shape == (3, 3):
-        a = a.reshape(1, 3, 3)
-    if a.ndim != 3 or a.shape[1:] != (3, 3) or a.shape[0] not in (1, n):
-        raise ValueError(f"{name} must have shape ({n}, 3, 3) or (3, 3), got {a.shape}")
+        if other_given:
+            raise ValueError(_missing_message(name, other))
+        return np.eye(3).reshape(1, 3, 3)
+    a = c if type(c) is np.ndarray and c.dtype == np.float64 else _as_float_array(c, name)
+    if a.ndim == 3:
+        if a.shape[1:] == (3, 3) and a.shape[0] in (1, n):
+            return a if a.flags.c_contiguous and a.flags.aligned else np.ascontiguousarray(a)
+    elif a.shape == (3, 3):
+        return np.ascontiguousarray(a).reshape(1, 3, 3)
+    elif a.ndim == 0 or a.shape == (1,):
+        v = float(a.reshape(()))
+        if not (v >= 0.0) or not np.isfinite(v):
+            raise ValueError(f"{name} as a scalar is a variance and must be finite and >= 0, got {v!r}")
+        return (v * np.eye(3)).reshape(1, 3, 3)
+    elif a.shape == (n,):
+        out = np.zeros((n, 3, 3))
+        for k in range(3):
+            out[:, k, k] = a
+        return out
+    elif a.shape == (n, 3):
+        out = np.zeros((n, 3, 3))
+        for k in range(3):
+            out[:, k, k] = a[:, k]
+        return out
+    hint = ""
+    if a.shape == (3, n) or a.shape == (3, 3, n):
+        hint = f"; did you mean {name}.T?" if a.ndim == 2 else f"; did you mean {name}.transpose(2, 0, 1)?"
+    raise ValueError(f"{name} must be " + ", ".join(COVARIANCE_FORMS[:-1]) + f" or ({n}, 3, 3) for "
+                     f"{n} points, got shape {a.shape}" + hint)
+
+
+def as_covariances(c, name, n, other=None, other_given=False) -> np.ndarray:
+    """(n, 3, 3) or shared (1, 3, 3) C-contiguous float64 symmetric PSD matrices from any form of
+    :func:`covariance_array`, checked (NaN, range, symmetry, PSD) with the offending index."""
+    a = covariance_array(c, name, n, other, other_given)
     a = np.ascontiguousarray(a)
     codes = covariance_defects(a)
     if codes.any():

@@ -14,7 +14,7 @@ import numpy as np
 
 from . import _core
 from ._core import DefectKind, LmStatus, ProblemCode
-from ._validate import NEAR_COLLINEAR_RATIO, _as_float_array
+from ._validate import COVARIANCE_FORMS, NEAR_COLLINEAR_RATIO, _as_float_array, covariance_array
 from .fit import (_GEOMETRY_CODES, METHODS, _kernel_array, _threads, fit_similarity, pipeline_problem,
                   pipeline_status, pipeline_warnings)
 from .results import PARAMETER_NAMES, SimilarityFit, _frozen
@@ -114,20 +114,24 @@ class SimilarityFitBatch:
                              warnings=self.warnings[i] if self.warnings else ())
 
 
-def _batch_covariances(c, name, B, N):
+def _batch_covariances(c, name, B, N, other, other_given):
     """(Bv, Nv, 3, 3) C-contiguous float64 with Bv in {1, B} and Nv in {1, N} (shared covariances
-    are not copied); their defects are found per problem by the compiled pipeline."""
-    if c is None:
-        return np.eye(3).reshape(1, 1, 3, 3)
-    a = _as_float_array(c, name)
-    if a.shape == (3, 3):
-        a = a.reshape(1, 1, 3, 3)
-    elif a.ndim == 3 and a.shape == (N, 3, 3):
-        a = a.reshape(1, N, 3, 3)
-    elif not (a.ndim == 4 and a.shape[2:] == (3, 3) and a.shape[0] in (1, B) and a.shape[1] in (1, N)):
-        raise ValueError(f"{name} must have shape (3, 3), ({N}, 3, 3), ({B}, {N}, 3, 3) or "
-                         f"({B}, 1, 3, 3), got {a.shape}")
-    return _kernel_array(a)
+    are not copied); their defects are found per problem by the core. The forms of a single fit
+    (None, scalar, (N,), (N, 3), (3, 3), (N, 3, 3)) apply to every problem; per problem:
+    (B, N) variances, (B, N, 3) per-axis variances, (B, 1, 3, 3) or (B, N, 3, 3)."""
+    a = None if c is None else _as_float_array(c, name)
+    if a is None or a.ndim == 0 or a.shape in ((1,), (3, 3), (N,), (N, 3), (N, 3, 3), (1, 3, 3)):
+        return covariance_array(a, name, N, other, other_given)[None]  # one form for all problems
+    if a.ndim == 4 and a.shape[2:] == (3, 3) and a.shape[0] in (1, B) and a.shape[1] in (1, N):
+        return _kernel_array(a)
+    if a.shape in ((B, N), (B, N, 3)):
+        out = np.zeros((B, N, 3, 3))
+        for k in range(3):
+            out[..., k, k] = a if a.ndim == 2 else a[..., k]
+        return out
+    raise ValueError(f"{name} must be a form of a single problem's covariances ({', '.join(COVARIANCE_FORMS)}) "
+                     f"or per problem ({B}, {N}), ({B}, {N}, 3), ({B}, 1, 3, 3) or ({B}, {N}, 3, 3), "
+                     f"got shape {a.shape}")
 
 
 def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_scale=False,
@@ -137,8 +141,9 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
     Parameters
     ----------
     src, dst : (B, N, 3) array_like, N >= 3.
-    src_cov, dst_cov : None (identity), (3, 3) for all, (N, 3, 3) shared by the problems,
-        (B, 1, 3, 3) one per problem, or (B, N, 3, 3).
+    src_cov, dst_cov : any form of :func:`sim3fit.fit_similarity`'s covariances (None, a scalar,
+        (N,), (N, 3), (3, 3), (N, 3, 3)), shared by the problems; or per problem (B, N) variances,
+        (B, N, 3) per-axis variances, (B, 1, 3, 3) one matrix per problem, (B, N, 3, 3).
     method, fix_scale, max_iter, gtol : as in :func:`sim3fit.fit_similarity`. "ml" runs every
         problem's compiled pipeline in parallel in one call; the other methods loop over
         fit_similarity.
@@ -166,8 +171,8 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
     B, N = src.shape[:2]
     if N < 3:
         raise ValueError(f"src has {N} points per problem; at least 3 are needed")
-    Vs = _batch_covariances(src_cov, "src_cov", B, N)
-    Vd = _batch_covariances(dst_cov, "dst_cov", B, N)
+    Vs = _batch_covariances(src_cov, "src_cov", B, N, "dst_cov", dst_cov is not None)
+    Vd = _batch_covariances(dst_cov, "dst_cov", B, N, "src_cov", src_cov is not None)
     npar = 6 if fix_scale else 7
     dof = 3 * N - npar
     if method != "ml":

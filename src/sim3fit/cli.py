@@ -125,6 +125,11 @@ def _cmd_fit(args, out):
     a = read_points_csv(args.src)
     b = read_points_csv(args.dst)
     src, src_cov, dst, dst_cov, ids, unmatched = match_points(a, b, args.allow_unmatched)
+    # A file without covariance columns next to one with them: the identity, as before, until
+    # the command line asks which is meant (the library refuses None beside given covariances).
+    if (src_cov is None) != (dst_cov is None):
+        src_cov = np.eye(3) if src_cov is None else src_cov
+        dst_cov = np.eye(3) if dst_cov is None else dst_cov
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # reported from fit.warnings below, once, on one line each
         fit = fit_similarity(src, dst, src_cov, dst_cov, method=args.method, fix_scale=args.rigid,
@@ -194,7 +199,7 @@ def _cmd_fig2(args, out):
         raise ValueError(f"--seed must be non-negative, got {args.seed}")
     d = _out_dir(args.out)
     result = montecarlo.run_fig2(sigmas=args.sigmas, trials=args.trials, seed=args.seed,
-                                 workers=args.workers, progress=montecarlo.print_progress)
+                                 workers=args.workers, progress=montecarlo.TqdmProgress())
     result.to_csv(d / "fig2.csv")
     result.to_json(d / "fig2.json")
     written = [d / "fig2.csv", d / "fig2.json"]

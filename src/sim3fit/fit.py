@@ -20,7 +20,7 @@ from ._closed_form import (isotropic_covariance, isotropic_fit, ml_rotation_cova
                            reflection_fits_better, skew, svd_rotation)
 from ._fns import fns_rotation
 from ._validate import (DEFECT_MESSAGES, NEAR_COLLINEAR_RATIO, GeometryError, GeometryWarning,
-                        _as_float_array, as_covariances, as_points, check_geometry,
+                        _as_float_array, as_covariances, as_points, check_geometry, covariance_array,
                         coincident_message, collinear_message, not_psd_message, range_message,
                         whitened_collinearity)
 from .results import RotationFit, SimilarityFit
@@ -64,8 +64,8 @@ class _Problem:
                 f"src and dst must have the same shape, got {self.src.shape} and {self.dst.shape}"
             )
         self.n = self.src.shape[0]
-        self.Vs = as_covariances(src_cov, "src_cov", self.n)
-        self.Vd = as_covariances(dst_cov, "dst_cov", self.n)
+        self.Vs = as_covariances(src_cov, "src_cov", self.n, "dst_cov", dst_cov is not None)
+        self.Vd = as_covariances(dst_cov, "dst_cov", self.n, "src_cov", src_cov is not None)
         self.c, self.a, _ = check_geometry(self.src, names[0], centred)
         self.cp, self.b, _ = check_geometry(self.dst, names[1], centred)
         if not centred:
@@ -222,10 +222,13 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
     ----------
     src, dst : (N, 3) array_like, N >= 3
         Corresponding points r_α and r'_α.
-    src_cov, dst_cov : (N, 3, 3) or (3, 3) array_like or None
-        Normalised covariances V0[r_α], V0[r'_α] (the true ones are ε² times these, ε unknown);
-        one (3, 3) matrix applies to every point; None means the identity. Either may be zero
-        (exact points) as long as s²·R·V0[r]·Rᵀ + V0[r'] is invertible for every point.
+    src_cov, dst_cov : array_like or None
+        Normalised covariances V0[r_α], V0[r'_α] (the true ones are ε² times these, ε unknown), in
+        any of these forms: (N, 3, 3) one per point; (3, 3) one for every point (also when N = 3);
+        (N, 3) per-axis variances; (N,) one variance per point; a scalar variance for all (0: exact
+        points). None for both means the identity (equal isotropic noise of unknown size); None
+        for one set only is refused (ambiguous: pass 0 for exact points). Either may be zero as
+        long as s²·R·V0[r]·Rᵀ + V0[r'] is invertible for every point.
     method : {"ml", "isotropic", "ml-rotation"}
         "ml": Method 3, the maximum-likelihood (R, t, s) jointly, minimising J of eq. (9) by
         Levenberg–Marquardt over so(3) × R³ × R (§5), started from Method 1.
@@ -355,18 +358,6 @@ def _kernel_array(a):
     return a if f.c_contiguous and f.aligned else np.array(a, order="C")
 
 
-def _light_covariances(c, name, n):
-    """as_covariances without the defect checks (the compiled pipeline does them)."""
-    if c is None:
-        return np.eye(3).reshape(1, 3, 3)
-    a = c if type(c) is np.ndarray and c.dtype == _F64 else _as_float_array(c, name)
-    if a.shape == (3, 3):
-        a = a.reshape(1, 3, 3)
-    if a.ndim != 3 or a.shape[1:] != (3, 3) or a.shape[0] not in (1, n):
-        raise ValueError(f"{name} must have shape ({n}, 3, 3) or (3, 3), got {a.shape}")
-    return _kernel_array(a)
-
-
 def pipeline_problem(info, Vs, Vd, names=("src", "dst")):
     """The message of the problem code of a sim3fit._core.FitInfo (None when there is none)."""
     code = info.code
@@ -428,7 +419,8 @@ def _compiled_inputs(src, dst, src_cov, dst_cov):
     if src.shape != dst.shape:
         raise ValueError(f"src and dst must have the same shape, got {src.shape} and {dst.shape}")
     n = src.shape[0]
-    return src, dst, _light_covariances(src_cov, "src_cov", n), _light_covariances(dst_cov, "dst_cov", n)
+    return (src, dst, covariance_array(src_cov, "src_cov", n, "dst_cov", dst_cov is not None),
+            covariance_array(dst_cov, "dst_cov", n, "src_cov", src_cov is not None))
 
 
 def _raise_problem(info, Vs, Vd):

@@ -46,6 +46,7 @@ __all__ = [
     "Fig2Result",
     "run_fig2",
     "print_progress",
+    "TqdmProgress",
     "plot_fig1",
     "plot_fig2",
     "fig2_kcr_per_unit_sigma",
@@ -383,15 +384,41 @@ class Fig2Result:
 # ---------------------------------------------------------------------------------------------
 # Running the experiment
 # ---------------------------------------------------------------------------------------------
+class TqdmProgress:
+    """A progress callback for :func:`run_fig2` that draws a tqdm bar (on stderr by default).
+
+    tqdm redraws in place on a terminal and writes sparse whole lines to a file or pipe
+    (``mininterval``), so that a captured log does not fill up with carriage returns."""
+
+    def __init__(self, file=None, desc="fig2", mininterval=None):
+        self._file = sys.stderr if file is None else file
+        self._desc = desc
+        interactive = getattr(self._file, "isatty", lambda: False)()
+        self._mininterval = (0.1 if interactive else 10.0) if mininterval is None else mininterval
+        self._bar = None
+
+    def __call__(self, done: int, total: int) -> None:
+        from tqdm import tqdm
+
+        if self._bar is None:
+            self._bar = tqdm(total=total, desc=self._desc, unit="trial", file=self._file,
+                             mininterval=self._mininterval, dynamic_ncols=True)
+        self._bar.update(done - self._bar.n)
+        if done >= total:
+            self._bar.close()
+
+
 def print_progress(done: int, total: int, file=None) -> None:
-    """A simple progress printer for :func:`run_fig2`: ``fig2: done/total trials`` on stderr,
-    rewritten in place, with a newline when finished."""
-    fh = sys.stderr if file is None else file
-    pct = 100.0 * done / total if total else 100.0
-    fh.write(f"\rfig2: {done}/{total} trials ({pct:5.1f}%)")
+    """Progress of :func:`run_fig2` through one tqdm bar per run (see :class:`TqdmProgress`)."""
+    global _progress_bar
+    if done == 0 or _progress_bar is None:
+        _progress_bar = TqdmProgress(file=file)
+    _progress_bar(done, total)
     if done >= total:
-        fh.write("\n")
-    fh.flush()
+        _progress_bar = None
+
+
+_progress_bar = None
 
 
 def fig2_kcr_per_unit_sigma(scene: StereoScene) -> np.ndarray:
@@ -439,8 +466,8 @@ def _probe_methods(scene, sigmas, seed, methods):
 def _make_executor(backend, workers):
     if backend == "thread":
         return ThreadPoolExecutor(max_workers=workers, thread_name_prefix="sim3fit-fig2")
-    # forkserver, not fork: the children must not inherit a running numba/BLAS thread pool from a
-    # multi-threaded parent. Preloading this module in the server imports numpy/scipy/numba once
+    # forkserver, not fork: the children must not inherit a running OpenMP/BLAS thread pool from
+    # a multi-threaded parent. Preloading this module in the server imports numpy/scipy once
     # instead of once per child.
     if "forkserver" in multiprocessing.get_all_start_methods():
         ctx = multiprocessing.get_context("forkserver")
@@ -472,7 +499,7 @@ def run_fig2(scene=None, sigmas=None, trials=None, seed=0, methods=DEFAULT_METHO
         1 when there are fewer than 1000 trials in all (the pool would cost more than it saves).
     progress : callable(done, total) or None
         Called from the calling thread with the number of finished trials (e.g.
-        :func:`print_progress`).
+        :func:`print_progress`, a tqdm bar).
     backend : {"process", "thread"}, optional
         How several workers run; default processes (started by a forkserver, so a script that
         calls run_fig2 needs the usual ``if __name__ == "__main__":`` guard). Threads share the
@@ -515,7 +542,7 @@ def run_fig2(scene=None, sigmas=None, trials=None, seed=0, methods=DEFAULT_METHO
     if progress is not None and not callable(progress):
         raise ValueError("progress must be a callable(done, total) or None")
 
-    # The probe also compiles/loads every numba kernel in this thread before the pool starts.
+    # The probe runs every method once here, so that a missing one is reported before the pool starts.
     methods, skipped = _probe_methods(scene, sigmas, seed, methods)
     for m, reason in skipped:
         warnings.warn(f"run_fig2: method {m!r} ({METHOD_LABELS[m]}) skipped: {reason}",
