@@ -8,7 +8,7 @@ noisy data (a paired comparison), and the errors of eq. (34) are accumulated:
 * δt = t̂ − t̄, E_t = sqrt(mean ‖δt‖²);
 * δs = ŝ − s̄, E_s = sqrt(mean δs²).
 
-Next to them is the KCR lower bound (NOTES.md): ε²·H̄⁻¹ with H̄ the Gauss–Newton Hessian (30) at
+Next to them is the KCR lower bound (docs/errata.md): ε²·H̄⁻¹ with H̄ the Gauss–Newton Hessian (30) at
 the true points, their covariances and the true similarity. The data covariance is σ²·V0, so
 ε = σ, and to first order E[δΩ²] = tr of the ω block (δΩ = ‖ω‖), E[‖δt‖²] = tr of the t block and
 E[δs²] = the s entry. The bound is therefore σ·sqrt(trace of the block), linear in σ.

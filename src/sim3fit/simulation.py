@@ -73,7 +73,7 @@ class StereoScene:
         True translation t (world units), (10, −5, 20): sideways and away from the cameras.
     scale : float
         True scale s; 0.9, so that the errata on the s-dependence of the paper's derivatives
-        (NOTES.md 1, 2) cannot hide behind s = 1.
+        (docs/errata.md 1, 2) cannot hide behind s = 1.
     f0 : float
         Scale constant of the optimal correction (the appendix's f0), 600 px.
     sigmas : tuple of floats

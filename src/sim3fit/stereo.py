@@ -372,7 +372,7 @@ def optimal_correction(F, x1, x2, *, f0=None, max_iter=DEFAULT_MAX_ITER, tol=DEF
 
     Finds, per point pair, ``(x̂1, x̂2)`` minimising ``‖x̂1 − x1‖² + ‖x̂2 − x2‖²`` subject to
     ``x̂2ᵀ F x̂1 = 0`` — the Hartley–Sturm optimum — by the iteration of the paper's appendix
-    (eqs. (35)–(40), with the corrections of NOTES.md errata 5; Kanatani, Sugaya & Niitsuma,
+    (eqs. (35)–(40), with the corrections of docs/errata.md errata 5; Kanatani, Sugaya & Niitsuma,
     BMVC 2008). The loop over points runs in the compiled core (``sim3fit._core``).
 
     Parameters

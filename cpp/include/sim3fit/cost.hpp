@@ -6,7 +6,7 @@
 // from the caller's arrays: there the model is u' = σ·R·u + τ with σ = s·a/b and
 // τ = (s·R·c + t − c')/b, the covariances become V/a² and V'/b², and J is exactly the number of the
 // user's frame (b² cancels between e and W). The centred, unit-RMS frame keeps J, its gradient and
-// H well conditioned for ECEF-size data (NOTES: numerical pitfalls).
+// H well conditioned for ECEF-size data (docs/errata.md: numerical pitfalls).
 //
 // Parameters are ordered (ω, τ, σ) as in (30); ω is a left perturbation R ← exp([ω]×)R (32).
 #pragma once

@@ -221,17 +221,39 @@ inline bool prepare(const Problem& p, Passes& passes, FitInfo& info, Prepared& p
     for (int q = 0; q < 3; ++q) Vm[r][q] += T2[r][q] / (ss * ss);
   for (int r = 0; r < 3; ++r)
     for (int q = 0; q < r; ++q) Vm[r][q] = Vm[q][r] = 0.5 * (Vm[r][q] + Vm[q][r]);
-  // the spreads of the data whitened by Vm: eigenvalues of Vm^(-1/2)·Ssrc·Vm^(-1/2) (the raw
-  // scatter when Vm is singular)
-  double wv[3], E[3][3], Sw[3][3];
-  eigh3(Vm, wv, E);
+  // the spreads of the data whitened by Vm: the eigenvalues of L⁻¹·Ssrc·L⁻ᵀ with Vm = L·Lᵀ (the
+  // same as those of Vm^(-1/2)·Ssrc·Vm^(-1/2)); the raw scatter when Vm is (nearly) singular
+  double Sw[3][3];
   mat3_copy(pr.Ssrc, Sw);
-  if (wv[0] > 1e-12 * wv[2]) {
-    double T[3][3], TS[3][3];
-    for (int j = 0; j < 3; ++j)
-      for (int k = 0; k < 3; ++k) T[j][k] = E[j][k] / std::sqrt(wv[k]);
-    matmul3(T, pr.Ssrc, TS, true, false);
-    matmul3(TS, T, Sw);
+  double L[3][3] = {}, Li[3][3] = {};
+  const double trace = Vm[0][0] + Vm[1][1] + Vm[2][2];
+  bool whiten = trace > 0.0;
+  for (int i = 0; i < 3 && whiten; ++i)
+    for (int j = 0; j <= i; ++j) {
+      double a = Vm[i][j];
+      for (int k = 0; k < j; ++k) a -= L[i][k] * L[j][k];
+      if (i == j) {
+        if (!(a > 1e-12 * trace)) {  // pivot of a nearly singular Vm
+          whiten = false;
+          break;
+        }
+        L[i][i] = std::sqrt(a);
+      } else {
+        L[i][j] = a / L[j][j];
+      }
+    }
+  if (whiten) {
+    for (int i = 0; i < 3; ++i) {  // L⁻¹, lower triangular
+      Li[i][i] = 1.0 / L[i][i];
+      for (int j = 0; j < i; ++j) {
+        double a = 0.0;
+        for (int k = j; k < i; ++k) a -= L[i][k] * Li[k][j];
+        Li[i][j] = a * Li[i][i];
+      }
+    }
+    double T[3][3];
+    matmul3(Li, pr.Ssrc, T);
+    matmul3(T, Li, Sw, false, true);
   }
   double ew[3];
   eigvalsh3(Sw, ew);

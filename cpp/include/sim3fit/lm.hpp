@@ -165,7 +165,7 @@ void fd_hessian(Eval& eval, const double R[3][3], const double tau[3], double si
 // accepted step and multiplied by 10 after a rejected one; R ← exp([δω]×)R, τ += δτ, σ += δσ.
 // H is the Gauss–Newton Hessian (30) with a secant correction; after kExactAfter iterations
 // without convergence (large residuals) the exact Hessian replaces it. The paper's absolute test
-// |J̃ − J| < 1e-10 is replaced by a relative one that also bounds the gradient (NOTES: numerical
+// |J̃ − J| < 1e-10 is replaced by a relative one that also bounds the gradient (docs/errata.md: numerical
 // pitfalls): stop when the Newton decrement is below gtol·J (J at the rounding floor counting as
 // zero); when J can no longer be lowered measurably, a few undamped steps polish the gradient.
 template <class Eval>

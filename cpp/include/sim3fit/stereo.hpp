@@ -1,6 +1,6 @@
 // Optimal correction of two-view point pairs: the iteration of the paper's appendix, eqs. (35)–(40)
 // (Kanatani, Sugaya & Niitsuma, "Triangulation from two views revisited: Hartley-Sturm vs. optimal
-// correction", BMVC 2008), with the errata of NOTES.md item 5.
+// correction", BMVC 2008), with the errata of docs/errata.md item 5.
 //
 // Each pair (x, y) ↔ (x', y') is moved to the nearest pair (x̂, ŷ) ↔ (x̂', ŷ') — nearest in the sum
 // of squared displacements — that satisfies the epipolar equation (x̂, F x̂') = 0, where
