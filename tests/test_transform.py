@@ -57,3 +57,82 @@ def test_immutable_and_validated():
         T.apply(np.zeros((4, 2)))
     assert T == Similarity(np.eye(3), np.zeros(3), 1.0) and hash(T) == hash(Similarity.identity())
     assert "Similarity(s=1" in repr(T)
+
+
+# --- scipy Rotation ------------------------------------------------------------------------
+
+
+def test_scipy_rotation_in_and_out():
+    rot = Rotation.from_rotvec([0.3, -0.2, 0.9])
+    T = Similarity(rot, [1, 2, 3], 2.0)
+    np.testing.assert_array_equal(T.R, rot.as_matrix())
+    assert isinstance(T.rotation, Rotation)
+    np.testing.assert_allclose(T.rotation.as_rotvec(), rot.as_rotvec(), atol=1e-15)
+    assert Similarity.from_rotation(rot, [1, 2, 3], 2.0) == T
+    assert Similarity(T.rotation, T.t, T.s) == T
+    x = np.random.default_rng(1).normal(size=(5, 3))
+    np.testing.assert_allclose(T.apply(x), 2.0 * rot.apply(x) + [1, 2, 3], atol=1e-14)
+    assert Similarity.identity().rotation.magnitude() == 0.0
+
+
+def test_scipy_rotation_misuse():
+    with pytest.raises(ValueError, match=r"R must be a single rotation, got a stack of rotations of shape \(3,\); pick one, e\.g\. R\[0\]"):
+        Similarity(Rotation.random(3, random_state=0), np.zeros(3))
+    with pytest.raises(ValueError, match=r"R must be a single rotation, got a stack of rotations of shape \(1,\)"):
+        Similarity(Rotation.from_quat([[0, 0, 0, 1]]), np.zeros(3))
+    with pytest.raises(ValueError, match=r"R must be a 3x3 rotation matrix or a scipy Rotation, got the class Rotation \(an instance is needed\)"):
+        Similarity(Rotation, np.zeros(3))
+    rot = Rotation.from_rotvec([0.1, 0, 0])
+    with pytest.raises(ValueError, match=r"t must have 3 elements, got a scipy Rotation; the rotation is the first argument: Similarity\(R, t, s\)"):
+        Similarity(np.eye(3), rot)
+    with pytest.raises(ValueError, match=r"s must be a finite positive number, got a scipy Rotation; the rotation is the first argument"):
+        Similarity(np.eye(3), np.zeros(3), rot)
+    with pytest.raises(ValueError, match=r"rotation must be a scipy Rotation, got ndarray; for a 3x3 matrix use Similarity\(R, t, s\)"):
+        Similarity.from_rotation(np.eye(3), np.zeros(3))
+    with pytest.raises(ValueError, match=r"R must be a single rotation"):
+        Similarity.from_rotation(Rotation.random(2, random_state=0), np.zeros(3))
+
+
+def test_argument_messages():
+    z = np.zeros(3)
+    with pytest.raises(ValueError, match=r"R must be a 3x3 rotation matrix or a scipy Rotation, got shape \(4, 4\); for a 4x4 homogeneous matrix use Similarity\.from_matrix\(M\)"):
+        Similarity(np.eye(4), z)
+    with pytest.raises(ValueError, match=r"R must be a 3x3 rotation matrix or a scipy Rotation, got shape \(9,\)$"):
+        Similarity(np.eye(3).ravel(), z)
+    with pytest.raises(ValueError, match=r"R must be a 3x3 rotation matrix or a scipy Rotation, got int"):
+        Similarity(3, z)
+    with pytest.raises(ValueError, match=r"R must be a 3x3 rotation matrix or a scipy Rotation, got str"):
+        Similarity("identity", z)
+    with pytest.raises(ValueError, match=r"R must be numeric, got dtype <U1"):
+        Similarity(np.full((3, 3), "a"), z)
+    with pytest.raises(ValueError, match=r"R must be real, got a complex array"):
+        Similarity(np.eye(3) + 0j, z)
+    with pytest.raises(ValueError, match=r"R contains NaN or Inf"):
+        Similarity(np.full((3, 3), np.nan), z)
+    with pytest.raises(ValueError, match=r"t must have 3 elements, got shape \(2,\)"):
+        Similarity(np.eye(3), [1, 2])
+    with pytest.raises(ValueError, match=r"t must be numeric, got dtype <U1"):
+        Similarity(np.eye(3), ["a", "b", "c"])
+    with pytest.raises(ValueError, match=r"t cannot be converted to a numeric array"):
+        Similarity(np.eye(3), [1, [2, 3]])
+    with pytest.raises(ValueError, match=r"t contains NaN or Inf"):
+        Similarity(np.eye(3), [1, np.inf, 3])
+    with pytest.raises(ValueError, match=r"s must be a finite positive number, got an array of shape \(2,\)"):
+        Similarity(np.eye(3), z, [1.0, 2.0])
+    with pytest.raises(ValueError, match=r"s must be numeric, got dtype <U1"):
+        Similarity(np.eye(3), z, "2")  # no silent float("2")
+    with pytest.raises(ValueError, match=r"s must be a finite positive number, got 0\.0"):
+        Similarity(np.eye(3), z, 0)
+    with pytest.raises(ValueError, match=r"s must be a finite positive number, got nan"):
+        Similarity(np.eye(3), z, np.nan)
+    # what is accepted: any real numeric input, a column or row t, numpy scalars and 0-d arrays for s
+    T = Similarity(np.eye(3, dtype=int), np.zeros((3, 1), dtype=np.float32), np.array(2))
+    assert T.s == 2.0 and T.t.shape == (3,) and T.R.dtype == np.float64
+    assert Similarity(np.eye(3), [[1, 2, 3]], np.float32(0.5)).s == 0.5
+
+
+def test_constructor_copies_its_inputs():
+    R, t = np.eye(3), np.zeros(3)
+    T = Similarity(R, t)
+    R[0, 0] = t[0] = 5.0  # the caller's arrays stay theirs and writable
+    assert T.R[0, 0] == 1.0 and T.t[0] == 0.0

@@ -16,6 +16,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ._validate import _as_float_array
+
 __all__ = ["Similarity", "rotation_from_rotvec", "rotation_angle"]
 
 _ORTHO_TOL = 1e-9
@@ -31,10 +33,29 @@ def rotation_angle(R) -> float:
     return float(np.linalg.norm(Rotation.from_matrix(np.asarray(R, dtype=float)).as_rotvec()))
 
 
+def _describe(x) -> str:
+    """What x is, for an error message's "got ..."."""
+    if isinstance(x, Rotation):
+        return "a scipy Rotation"
+    if isinstance(x, type):
+        return f"the class {x.__name__} (an instance is needed)"
+    return type(x).__name__
+
+
 def _as_rotation(R, name="R") -> np.ndarray:
-    R = np.array(R, dtype=float)
+    if isinstance(R, Rotation):
+        if not R.single:
+            shape = getattr(R, "shape", (len(R),))  # Rotation.shape is scipy >= 1.15
+            raise ValueError(f"{name} must be a single rotation, got a stack of rotations of "
+                             f"shape {shape}; pick one, e.g. {name}[0]")
+        R = R.as_matrix()
+    elif not isinstance(R, (np.ndarray, list, tuple)) and not hasattr(R, "__array__"):
+        raise ValueError(f"{name} must be a 3x3 rotation matrix or a scipy Rotation, got {_describe(R)}")
+    R = np.array(_as_float_array(R, name))  # a copy: the caller's array stays writable
     if R.shape != (3, 3):
-        raise ValueError(f"{name} must be a 3x3 matrix, got shape {R.shape}")
+        hint = "; for a 4x4 homogeneous matrix use Similarity.from_matrix(M)" if R.shape == (4, 4) else ""
+        raise ValueError(f"{name} must be a 3x3 rotation matrix or a scipy Rotation, got shape "
+                         f"{R.shape}{hint}")
     if not np.all(np.isfinite(R)):
         raise ValueError(f"{name} contains NaN or Inf")
     err = np.abs(R.T @ R - np.eye(3)).max()
@@ -51,8 +72,8 @@ class Similarity:
 
     Parameters
     ----------
-    R : (3, 3) array_like
-        Rotation matrix (orthonormal to 1e-9, det +1).
+    R : (3, 3) array_like or scipy.spatial.transform.Rotation
+        Rotation matrix (orthonormal to 1e-9, det +1), or a single scipy ``Rotation``.
     t : (3,) array_like
         Translation, in the destination's units.
     s : float, optional
@@ -62,12 +83,22 @@ class Similarity:
     __slots__ = ("_R", "_t", "_s")
 
     def __init__(self, R, t, s=1.0):
-        t = np.array(t, dtype=float).reshape(-1)
+        # a Rotation in the wrong place: say where it goes rather than numpy's "sequence" error
+        if isinstance(t, Rotation):
+            raise ValueError("t must have 3 elements, got a scipy Rotation; the rotation is the "
+                             "first argument: Similarity(R, t, s)")
+        if isinstance(s, Rotation):
+            raise ValueError("s must be a finite positive number, got a scipy Rotation; the "
+                             "rotation is the first argument: Similarity(R, t, s)")
+        t = np.array(_as_float_array(t, "t")).reshape(-1)
         if t.shape != (3,):
             raise ValueError(f"t must have 3 elements, got shape {np.shape(t)}")
         if not np.all(np.isfinite(t)):
             raise ValueError("t contains NaN or Inf")
-        s = float(s)
+        a = _as_float_array(s, "s")  # (ascontiguousarray makes a scalar 1-d: ask s for its ndim)
+        if np.ndim(s) != 0:
+            raise ValueError(f"s must be a finite positive number, got an array of shape {np.shape(s)}")
+        s = float(a[0])
         if not (np.isfinite(s) and s > 0):
             raise ValueError(f"s must be a finite positive number, got {s}")
         t.setflags(write=False)
@@ -96,6 +127,11 @@ class Similarity:
         return self._s
 
     @property
+    def rotation(self) -> Rotation:
+        """R as a scipy ``Rotation``."""
+        return Rotation.from_matrix(self._R)
+
+    @property
     def rotvec(self) -> np.ndarray:
         """Rotation vector (axis × angle, radians) of R."""
         return Rotation.from_matrix(self._R).as_rotvec()
@@ -112,6 +148,14 @@ class Similarity:
     @classmethod
     def identity(cls) -> "Similarity":
         return cls(np.eye(3), np.zeros(3), 1.0)
+
+    @classmethod
+    def from_rotation(cls, rotation, t, s=1.0) -> "Similarity":
+        """From a single scipy ``Rotation``: x -> s·rotation.apply(x) + t."""
+        if not isinstance(rotation, Rotation):
+            raise ValueError(f"rotation must be a scipy Rotation, got {_describe(rotation)}; "
+                             "for a 3x3 matrix use Similarity(R, t, s)")
+        return cls(rotation, t, s)
 
     @classmethod
     def from_rotvec(cls, rotvec, t, s=1.0) -> "Similarity":
