@@ -136,3 +136,63 @@ def test_constructor_copies_its_inputs():
     T = Similarity(R, t)
     R[0, 0] = t[0] = 5.0  # the caller's arrays stay theirs and writable
     assert T.R[0, 0] == 1.0 and T.t[0] == 0.0
+
+
+# --- orthonormalize ------------------------------------------------------------------------
+
+
+def test_rounded_and_float32_rotations_need_orthonormalize():
+    rot = Rotation.from_rotvec([0.3, -0.2, 0.9])
+    R = rot.as_matrix()
+    for bad in (R.astype(np.float32), np.round(R, 6)):
+        with pytest.raises(ValueError, match=r"R is not orthonormal \(max \|RᵀR - I\| = \d\.\d\de-0[78], expected <= 1e-09\); pass orthonormalize=True to project it onto the nearest rotation"):
+            Similarity(bad, np.zeros(3))
+        T = Similarity(bad, np.zeros(3), orthonormalize=True)
+        assert np.abs(T.R.T @ T.R - np.eye(3)).max() < 1e-15 and np.linalg.det(T.R) > 0
+        # the projection moves R by the size of the rounding, not more
+        assert np.abs(T.R - R).max() < 2 * np.abs(bad - R).max()
+        # the polar factor is the nearest orthogonal matrix: U·Vᵀ of the SVD
+        U, _, Vt = np.linalg.svd(np.asarray(bad, dtype=float))
+        np.testing.assert_allclose(T.R, U @ Vt, atol=1e-15)
+    # an orthonormal R is projected onto itself (to rounding)
+    np.testing.assert_allclose(Similarity(R, np.zeros(3), orthonormalize=True).R, R, atol=1e-15)
+    np.testing.assert_allclose(Similarity(rot, np.zeros(3), orthonormalize=True).R, R, atol=1e-15)
+
+
+def test_orthonormalize_refuses_what_is_not_a_rounded_rotation():
+    R = Rotation.from_rotvec([0.3, -0.2, 0.9]).as_matrix()
+    z = np.zeros(3)
+    far = r"R is not orthonormal \(max \|RᵀR - I\| = .*, expected <= 1e-09\), and too far from any rotation for rounding \(orthonormalize=True projects only up to 0\.01\)"
+    for ortho in (False, True):
+        with pytest.raises(ValueError, match=far + "$"):
+            Similarity(np.ones((3, 3)), z, orthonormalize=ortho)
+        with pytest.raises(ValueError, match=far + "$"):
+            Similarity(R + 0.02 * np.eye(3)[[1, 2, 0]], z, orthonormalize=ortho)
+        with pytest.raises(ValueError, match=far + "; it looks like s·R with s = 2: pass the scale as s"):
+            Similarity(2 * R, z, orthonormalize=ortho)
+        with pytest.raises(ValueError, match=r"R is a reflection \(det = -1\), not a rotation: expected det = \+1"):
+            Similarity(np.round(-R, 6), z, orthonormalize=ortho)
+        with pytest.raises(ValueError, match=r"R is a reflection \(det = -1\), not a rotation"):
+            Similarity(np.diag([1.0, 1.0, -1.0]), z, orthonormalize=ortho)
+    # just inside the limit is still projected
+    Similarity(R + 0.004 * np.eye(3)[[1, 2, 0]], z, orthonormalize=True)
+
+
+def test_from_matrix_orthonormalize():
+    T = Similarity.from_rotvec([1e-3, -2e-3, 0.5], [6378137.0, -12.5, 0.25], 1 + 3e-6)
+    M = np.round(T.as_matrix(), 6)  # a 4x4 written to a file with 6 decimals
+    with pytest.raises(ValueError, match=r"M\[:3, :3\] / s is not orthonormal \(max \|RᵀR - I\| = .*, expected <= 1e-09\); pass orthonormalize=True"):
+        Similarity.from_matrix(M)
+    back = Similarity.from_matrix(M, orthonormalize=True)
+    assert np.abs(back.R.T @ back.R - np.eye(3)).max() < 1e-15
+    np.testing.assert_allclose(back.R, T.R, atol=2e-6)
+    np.testing.assert_array_equal(back.t, M[:3, 3])
+    assert back.s == pytest.approx(T.s, abs=2e-6)
+    back32 = Similarity.from_matrix(T.as_matrix().astype(np.float32), orthonormalize=True)
+    np.testing.assert_allclose(back32.R, T.R, atol=1e-7)
+    with pytest.raises(ValueError, match=r"M must be 4x4, got a scipy Rotation; use Similarity\(rotation, t, s\)"):
+        Similarity.from_matrix(Rotation.identity())
+    with pytest.raises(ValueError, match=r"M must be 4x4, got shape \(3, 3\)"):
+        Similarity.from_matrix(np.eye(3))
+    with pytest.raises(ValueError, match=r"M must be numeric, got dtype <U1"):
+        Similarity.from_matrix(np.full((4, 4), "a"))

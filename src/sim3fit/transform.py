@@ -20,7 +20,11 @@ from ._validate import _as_float_array
 
 __all__ = ["Similarity", "rotation_from_rotvec", "rotation_angle"]
 
+# A rotation matrix is accepted as is when RᵀR = I to 1e-9 (products of float64 rotations);
+# orthonormalize=True projects matrices up to 1e-2 away (float32 data, digits rounded in a file):
+# beyond that the matrix is not a rounded rotation but something else, and is refused.
 _ORTHO_TOL = 1e-9
+_PROJECT_TOL = 1e-2
 
 
 def rotation_from_rotvec(omega) -> np.ndarray:
@@ -42,7 +46,7 @@ def _describe(x) -> str:
     return type(x).__name__
 
 
-def _as_rotation(R, name="R") -> np.ndarray:
+def _as_rotation(R, name="R", orthonormalize=False) -> np.ndarray:
     if isinstance(R, Rotation):
         if not R.single:
             shape = getattr(R, "shape", (len(R),))  # Rotation.shape is scipy >= 1.15
@@ -58,13 +62,37 @@ def _as_rotation(R, name="R") -> np.ndarray:
                          f"{R.shape}{hint}")
     if not np.all(np.isfinite(R)):
         raise ValueError(f"{name} contains NaN or Inf")
-    err = np.abs(R.T @ R - np.eye(3)).max()
-    if err > _ORTHO_TOL:
-        raise ValueError(f"{name} is not orthonormal (max |RᵀR - I| = {err:.2e})")
-    if np.linalg.det(R) < 0:
-        raise ValueError(f"{name} is a reflection (det = -1), not a rotation")
+    err = _orthonormality_error(R)
+    det = np.linalg.det(R)
+    if err > _PROJECT_TOL:
+        hint = ""
+        c = np.cbrt(det)
+        if name == "R" and c > 0 and _orthonormality_error(R / c) <= _PROJECT_TOL:
+            hint = f"; it looks like s·R with s = {c:.6g}: pass the scale as s"
+        raise ValueError(f"{name} is not orthonormal (max |RᵀR - I| = {err:.2e}, expected <= "
+                         f"{_ORTHO_TOL:g}), and too far from any rotation for rounding "
+                         f"(orthonormalize=True projects only up to {_PROJECT_TOL:g}){hint}")
+    if det < 0:
+        raise ValueError(f"{name} is a reflection (det = {det:.6g}), not a rotation: expected det = +1")
+    if orthonormalize:
+        R = _nearest_rotation(R)
+    elif err > _ORTHO_TOL:
+        raise ValueError(f"{name} is not orthonormal (max |RᵀR - I| = {err:.2e}, expected <= "
+                         f"{_ORTHO_TOL:g}); pass orthonormalize=True to project it onto the "
+                         "nearest rotation")
     R.setflags(write=False)
     return R
+
+
+def _orthonormality_error(R) -> float:
+    return float(np.abs(R.T @ R - np.eye(3)).max())
+
+
+def _nearest_rotation(R) -> np.ndarray:
+    """The orthogonal polar factor U·Vᵀ of R = U·Σ·Vᵀ: the rotation nearest to R in the Frobenius
+    norm. Only called within _PROJECT_TOL of a rotation with det R > 0, where det U·Vᵀ = +1."""
+    U, _, Vt = np.linalg.svd(R)
+    return U @ Vt
 
 
 class Similarity:
@@ -78,11 +106,15 @@ class Similarity:
         Translation, in the destination's units.
     s : float, optional
         Scale factor, > 0 (default 1: a rigid motion).
+    orthonormalize : bool, optional
+        Project R onto the nearest rotation (polar decomposition, det +1) instead of requiring it
+        orthonormal to 1e-9: for matrices rounded in a file or computed in float32. Matrices
+        farther than 1e-2 (max |RᵀR - I|) from a rotation, and reflections, are still refused.
     """
 
     __slots__ = ("_R", "_t", "_s")
 
-    def __init__(self, R, t, s=1.0):
+    def __init__(self, R, t, s=1.0, *, orthonormalize=False):
         # a Rotation in the wrong place: say where it goes rather than numpy's "sequence" error
         if isinstance(t, Rotation):
             raise ValueError("t must have 3 elements, got a scipy Rotation; the rotation is the "
@@ -102,7 +134,7 @@ class Similarity:
         if not (np.isfinite(s) and s > 0):
             raise ValueError(f"s must be a finite positive number, got {s}")
         t.setflags(write=False)
-        object.__setattr__(self, "_R", _as_rotation(R))
+        object.__setattr__(self, "_R", _as_rotation(R, orthonormalize=orthonormalize))
         object.__setattr__(self, "_t", t)
         object.__setattr__(self, "_s", s)
 
@@ -162,9 +194,14 @@ class Similarity:
         return cls(rotation_from_rotvec(rotvec), t, s)
 
     @classmethod
-    def from_matrix(cls, M) -> "Similarity":
-        """From a 4×4 homogeneous matrix [[s·R, t], [0, 0, 0, 1]]."""
-        M = np.asarray(M, dtype=float)
+    def from_matrix(cls, M, *, orthonormalize=False) -> "Similarity":
+        """From a 4×4 homogeneous matrix [[s·R, t], [0, 0, 0, 1]]; s = det(s·R)^(1/3).
+
+        orthonormalize=True projects the block divided by s onto the nearest rotation (see the
+        class); otherwise it must be orthonormal to 1e-9."""
+        if isinstance(M, Rotation):
+            raise ValueError("M must be 4x4, got a scipy Rotation; use Similarity(rotation, t, s)")
+        M = _as_float_array(M, "M")
         if M.shape != (4, 4):
             raise ValueError(f"M must be 4x4, got shape {M.shape}")
         if not np.all(np.isfinite(M)):
@@ -176,7 +213,8 @@ class Similarity:
         if det <= 0:
             raise ValueError("M's 3x3 block has det <= 0: not a scaled rotation (reflection or singular)")
         s = det ** (1.0 / 3.0)
-        return cls(A / s, M[:3, 3], s)
+        R = _as_rotation(A / s, "M[:3, :3] / s", orthonormalize)
+        return cls(R, M[:3, 3], s)
 
     # --- operations ------------------------------------------------------
     def apply(self, points) -> np.ndarray:
