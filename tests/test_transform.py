@@ -196,3 +196,59 @@ def test_from_matrix_orthonormalize():
         Similarity.from_matrix(np.eye(3))
     with pytest.raises(ValueError, match=r"M must be numeric, got dtype <U1"):
         Similarity.from_matrix(np.full((4, 4), "a"))
+
+
+# --- operators -----------------------------------------------------------------------------
+
+
+def test_matmul_composes_similarities_only():
+    T = Similarity.from_rotvec([0.1, 0.2, 0.3], [1, 2, 3], 2.0)
+    x = np.ones((4, 3))
+    apply_hint = r"; to map points x use T\.apply\(x\)$"
+    with pytest.raises(TypeError, match=r"^Similarity @ ndarray is not defined: @ composes two Similarity objects \(expected a Similarity, got ndarray\)" + apply_hint):
+        T @ x
+    with pytest.raises(TypeError, match=r"^ndarray @ Similarity is not defined: @ composes two Similarity objects \(expected a Similarity, got ndarray\)" + apply_hint):
+        x @ T
+    with pytest.raises(TypeError, match=r"^Similarity @ list is not defined: .*got list\)" + apply_hint):
+        T @ [1.0, 2.0, 3.0]
+    with pytest.raises(TypeError, match=r"^Similarity @ int is not defined: @ composes two Similarity objects \(expected a Similarity, got int\); to scale, compose with Similarity\(np\.eye\(3\), np\.zeros\(3\), s\)" + apply_hint):
+        T @ 3
+    with pytest.raises(TypeError, match=r"^int @ Similarity is not defined: .*got int\)"):
+        3 @ T
+    with pytest.raises(TypeError, match=r"^float64 @ Similarity is not defined: .*got float64\)"):
+        np.float64(2.0) @ T
+    rotation_hint = r"wrap the rotation as Similarity\(rotation, np\.zeros\(3\)\)$"
+    with pytest.raises(TypeError, match=r"^Similarity @ Rotation is not defined: .*got a scipy Rotation\); " + rotation_hint):
+        T @ Rotation.identity()
+    with pytest.raises(TypeError, match=r"^Rotation @ Similarity is not defined: .*got a scipy Rotation\); " + rotation_hint):
+        Rotation.identity() @ T
+    with pytest.raises(TypeError, match=r"unsupported operand type\(s\) for @: 'Similarity' and 'str'"):
+        T @ "x"  # other types keep Python's own message (and their chance to define __rmatmul__)
+    # numpy does not broadcast over a Similarity as an object
+    with pytest.raises(TypeError, match=r"unsupported operand type\(s\) for \*"):
+        x * T
+    assert (x == T) is False
+    assert (T @ Similarity(Rotation.identity(), np.zeros(3))) == T
+
+
+def test_apply_and_from_rotvec_messages():
+    T = Similarity.identity()
+    with pytest.raises(ValueError, match=r"points must be an array of shape \(\.\.\., 3\), got Similarity; compose transformations with a @ b"):
+        T.apply(T)
+    with pytest.raises(ValueError, match=r"points must be an array of shape \(\.\.\., 3\), got a scipy Rotation"):
+        T.apply(Rotation.identity())
+    with pytest.raises(ValueError, match=r"points must have a last dimension of 3, got shape \(\)"):
+        T.apply(5.0)
+    with pytest.raises(ValueError, match=r"points is required, got None"):
+        T.apply(None)
+    with pytest.raises(ValueError, match=r"points must be numeric, got dtype <U1"):
+        T.apply(["a", "b", "c"])
+    np.testing.assert_array_equal(T([[1, 2, 3]]), [[1.0, 2.0, 3.0]])
+    with pytest.raises(ValueError, match=r"rotvec must have 3 elements, got shape \(2,\)"):
+        Similarity.from_rotvec([1.0, 2.0], np.zeros(3))
+    with pytest.raises(ValueError, match=r"rotvec must have 3 elements, got shape \(2, 3\)"):
+        Similarity.from_rotvec(np.zeros((2, 3)), np.zeros(3))
+    with pytest.raises(ValueError, match=r"rotvec must have 3 elements, got a scipy Rotation; use Similarity\(rotation, t, s\)"):
+        Similarity.from_rotvec(Rotation.identity(), np.zeros(3))
+    with pytest.raises(ValueError, match=r"rotvec contains NaN or Inf"):
+        Similarity.from_rotvec([np.nan, 0, 0], np.zeros(3))

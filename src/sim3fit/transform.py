@@ -95,6 +95,21 @@ def _nearest_rotation(R) -> np.ndarray:
     return U @ Vt
 
 
+# Operands of @ that are a mistake rather than another type's business: numbers, arrays, rotations.
+_NOT_COMPOSABLE = (int, float, complex, np.number, np.ndarray, list, tuple, Rotation)
+
+
+def _matmul_message(expr, other) -> str:
+    if isinstance(other, Rotation):
+        hint = "wrap the rotation as Similarity(rotation, np.zeros(3))"
+    elif isinstance(other, (np.ndarray, list, tuple)):
+        hint = "to map points x use T.apply(x)"
+    else:
+        hint = "to scale, compose with Similarity(np.eye(3), np.zeros(3), s); to map points x use T.apply(x)"
+    return (f"{expr} is not defined: @ composes two Similarity objects (expected a Similarity, "
+            f"got {_describe(other)}); {hint}")
+
+
 class Similarity:
     """An immutable 3-D similarity ``x -> s·R·x + t`` (R proper rotation, s > 0).
 
@@ -191,7 +206,16 @@ class Similarity:
 
     @classmethod
     def from_rotvec(cls, rotvec, t, s=1.0) -> "Similarity":
-        return cls(rotation_from_rotvec(rotvec), t, s)
+        """From a rotation vector (axis × angle, radians): R = exp([rotvec]×), eq. (33)."""
+        if isinstance(rotvec, Rotation):
+            raise ValueError("rotvec must have 3 elements, got a scipy Rotation; use "
+                             "Similarity(rotation, t, s)")
+        w = _as_float_array(rotvec, "rotvec")
+        if np.shape(rotvec) != (3,):
+            raise ValueError(f"rotvec must have 3 elements, got shape {np.shape(rotvec)}")
+        if not np.all(np.isfinite(w)):
+            raise ValueError("rotvec contains NaN or Inf")
+        return cls(rotation_from_rotvec(w), t, s)
 
     @classmethod
     def from_matrix(cls, M, *, orthonormalize=False) -> "Similarity":
@@ -219,9 +243,12 @@ class Similarity:
     # --- operations ------------------------------------------------------
     def apply(self, points) -> np.ndarray:
         """Map points (..., 3) to s·R·x + t."""
-        p = np.asarray(points, dtype=float)
-        if p.shape[-1:] != (3,):
-            raise ValueError(f"points must have a last dimension of 3, got shape {p.shape}")
+        if isinstance(points, (Similarity, Rotation)):
+            raise ValueError(f"points must be an array of shape (..., 3), got {_describe(points)}; "
+                             "compose transformations with a @ b")
+        p = _as_float_array(points, "points")
+        if p.shape[-1:] != (3,) or np.ndim(points) == 0:
+            raise ValueError(f"points must have a last dimension of 3, got shape {np.shape(points)}")
         return self._s * p @ self._R.T + self._t
 
     __call__ = apply
@@ -231,12 +258,22 @@ class Similarity:
         Rt = self._R.T
         return Similarity(Rt, -(Rt @ self._t) / self._s, 1.0 / self._s)
 
+    # numpy defers its operators to ours (ndarray @ T would otherwise fail inside matmul)
+    __array_ufunc__ = None
+
     def __matmul__(self, other: "Similarity") -> "Similarity":
         if not isinstance(other, Similarity):
-            return NotImplemented
+            if isinstance(other, _NOT_COMPOSABLE):
+                raise TypeError(_matmul_message(f"Similarity @ {type(other).__name__}", other))
+            return NotImplemented  # leave the door open to other types' __rmatmul__
         return Similarity(
             self._R @ other._R, self._s * (self._R @ other._t) + self._t, self._s * other._s
         )
+
+    def __rmatmul__(self, other):
+        if isinstance(other, _NOT_COMPOSABLE):
+            raise TypeError(_matmul_message(f"{type(other).__name__} @ Similarity", other))
+        return NotImplemented
 
     def as_matrix(self) -> np.ndarray:
         """4×4 homogeneous matrix [[s·R, t], [0, 0, 0, 1]]."""
