@@ -103,6 +103,31 @@ class SimilarityFitBatch:
     def parameter_names(self):
         return PARAMETER_NAMES[:6] if self.fix_scale else PARAMETER_NAMES
 
+    def __repr__(self):
+        """A summary: B, the converged count, the status codes' counts and, over the converged
+        problems, the range of s and of the rotation angle, printed as SimilarityFit prints them."""
+        from .transform import _angle_unit, _fmt_angle, _fmt_scale, _rotation_angles, rotation_angle
+
+        def span(fmt, lo, hi):
+            return fmt(lo) if lo == hi else f"{fmt(lo)} .. {fmt(hi)}"
+
+        B = len(self)
+        ok = np.asarray(self.converged, dtype=bool)
+        codes, counts = np.unique(np.asarray(self.status), return_counts=True)
+        status = ", ".join(f"{int(c)}: {int(n)}" for c, n in zip(codes, counts))
+        text = (f"SimilarityFitBatch(B={B}, method={self.method!r}, n_points={self.n_points}, "
+                f"fix_scale={self.fix_scale}, converged={int(ok.sum())}/{B}, status={{{status}}}")
+        if ok.any():
+            idx = np.flatnonzero(ok)
+            s = self.s[idx]
+            text += f", s={span(_fmt_scale, s.min(), s.max())}"
+            # the vectorised angles pick the extremes; scipy's (as in batch[i]) prints them
+            a = _rotation_angles(self.R[idx])
+            lo, hi = (rotation_angle(self.R[idx[j]]) for j in (np.argmin(a), np.argmax(a)))
+            unit, size = _angle_unit(hi)
+            text += f", angle={span(lambda x: _fmt_angle(x, size), lo, hi)} {unit}"
+        return text + ")"
+
     def __getitem__(self, i) -> SimilarityFit:
         i = range(len(self))[i]
         return SimilarityFit(R=self.R[i], t=self.t[i], s=float(self.s[i]), cost=float(self.cost[i]),

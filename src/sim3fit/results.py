@@ -126,10 +126,14 @@ class SimilarityFit(_FitStatistics):
         return d
 
     def __repr__(self):
-        axis, angle = self.axis_angle
+        # s, t and the angle read back as the same float64 (ppb, mas, mm at 6e6 m); see transform
+        from .transform import _angle_unit, _fmt_angle, _fmt_scale, _fmt_vector, rotation_angle
+
+        angle = rotation_angle(self.R)
+        unit, size = _angle_unit(angle)
         return (
-            f"SimilarityFit(method={self.method!r}, s={self.s:.10g}, "
-            f"t={np.array2string(self.t, precision=6)}, angle={np.degrees(angle):.6g} deg, "
+            f"SimilarityFit(method={self.method!r}, s={_fmt_scale(self.s)}, "
+            f"t={_fmt_vector(self.t)}, angle={_fmt_angle(angle, size)} {unit}, "
             f"cost={self.cost:.6g}, dof={self.dof}, converged={self.converged}, "
             f"message={self.message!r})"
         )
@@ -167,3 +171,15 @@ class RotationFit(_FitStatistics):
         keys = ("R", "cost", "dof", "noise_level", "covariance", "covariance_apriori", "std_errors",
                 "p_value", "iterations", "converged", "message", "solver", "n_points", "warnings")
         return {k: _jsonable(getattr(self, k)) for k in keys}
+
+    def __repr__(self):
+        # the dataclass's would print every array; the angle as in SimilarityFit's
+        from .transform import _angle_unit, _fmt_angle, rotation_angle
+
+        angle = rotation_angle(self.R)
+        unit, size = _angle_unit(angle)
+        return (
+            f"RotationFit(solver={self.solver!r}, angle={_fmt_angle(angle, size)} {unit}, "
+            f"cost={self.cost:.6g}, dof={self.dof}, converged={self.converged}, "
+            f"message={self.message!r})"
+        )

@@ -295,8 +295,76 @@ class Similarity:
         return hash((self._R.tobytes(), self._t.tobytes(), self._s))
 
     def __repr__(self):
-        axis, angle = self.axis_angle
-        return (
-            f"Similarity(s={self._s:.10g}, t={np.array2string(self._t, precision=6)}, "
-            f"axis={np.array2string(axis, precision=6)}, angle={np.degrees(angle):.6g} deg)"
-        )
+        # every number reads back as the same float64 (see _fmt); the rotation as its vector
+        w = self.rotvec
+        unit, size = _angle_unit(float(np.linalg.norm(w)))
+        return (f"Similarity(s={_fmt_scale(self._s)}, t={_fmt_vector(self._t)}, "
+                f"rotvec={_fmt_vector(w, size)} {unit})")
+
+
+# --- numbers in reprs ------------------------------------------------------------------------
+# Geodetic similarities have s = 1 + a few ppb, rotations of milli-arcseconds and t at 6e6 m with
+# mm: fixed precisions (s to 10 digits, degrees to 6) print them as 1, 0 and a rounded t. The
+# reprs print each number with the fewest digits that read back as the same float64 instead.
+
+
+def _shortest(x, value, back) -> str:
+    """The shortest %g text of `value` whose reading v gives back(v) == x exactly."""
+    if not np.isfinite(value):
+        return repr(float(value))
+    for p in range(1, 18):
+        text = f"{value:.{p}g}"
+        if back(float(text)) == x:
+            return text
+    return f"{value:.17g}"  # back() rounds: the nearest there is
+
+
+def _fmt(x) -> str:
+    """x with repr's round-trip digits, without its '.0' (t = [6378137, 0.5, -2])."""
+    x = float(x)
+    return _shortest(x, x, lambda v: v)
+
+
+def _fmt_scale(s) -> str:
+    """s, written 1 + d or 1 - d when |s - 1| < 1e-3, so that the ppm and ppb show."""
+    s = float(s)
+    d = s - 1.0  # exact for s in [0.5, 2] (Sterbenz)
+    if d == 0.0 or not abs(d) < 1e-3:
+        return _fmt(s)
+    sign = 1.0 if d > 0 else -1.0
+    return f"1 {'+' if d > 0 else '-'} {_shortest(s, abs(d), lambda v: 1.0 + sign * v)}"
+
+
+# Angles are printed in degrees from 1°, in arc-seconds from 1″, below in milli-arc-seconds
+# (the unit of the rotations of geodetic datum transformations).
+_ANGLE_UNITS = (("deg", np.pi / 180.0), ("arcsec", np.pi / 648000.0), ("mas", np.pi / 648000000.0))
+
+
+def _angle_unit(angle) -> tuple[str, float]:
+    """(name, size in radians) of the unit to print an angle (radians) in."""
+    if angle == 0.0 or not np.isfinite(angle):
+        return _ANGLE_UNITS[0]
+    for unit in _ANGLE_UNITS:
+        if abs(angle) >= unit[1]:
+            return unit
+    return _ANGLE_UNITS[-1]
+
+
+def _fmt_angle(x, size) -> str:
+    """x radians in the unit of `size` radians: v such that v * size == x."""
+    x = float(x)
+    return _shortest(x, x / size, lambda v: v * size)
+
+
+def _fmt_vector(v, size=None) -> str:
+    fmt = _fmt if size is None else (lambda x: _fmt_angle(x, size))
+    return "[" + ", ".join(fmt(x) for x in v) + "]"
+
+
+def _rotation_angles(R) -> np.ndarray:
+    """Angles (radians) of rotation matrices (..., 3, 3): atan2(2 sin θ, 2 cos θ), accurate to
+    rounding at every angle (unlike acos of the trace near 0), vectorised for batches."""
+    R = np.asarray(R, dtype=float)
+    v = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
+                  R[..., 1, 0] - R[..., 0, 1]], axis=-1)
+    return np.arctan2(np.linalg.norm(v, axis=-1), np.trace(R, axis1=-2, axis2=-1) - 1.0)
