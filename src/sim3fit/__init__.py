@@ -11,7 +11,8 @@ Conventions, used everywhere in the package:
 """
 
 from .batch import SimilarityFitBatch, fit_similarity_batch
-from .fit import METHODS, fit_rotation, fit_similarity, get_num_threads, kcr_bound, set_num_threads
+from .fit import (METHODS, THREADS_MIN_POINTS, fit_rotation, fit_similarity, get_num_threads, kcr_bound,
+                  set_num_threads)
 from .results import PARAMETER_NAMES, RotationFit, SimilarityFit
 from .transform import Similarity, rotation_angle, rotation_from_rotvec
 from ._validate import GeometryError, GeometryWarning
@@ -37,4 +38,5 @@ __all__ = [
     "problems",
     "set_num_threads",
     "get_num_threads",
+    "THREADS_MIN_POINTS",
 ]
