@@ -53,6 +53,12 @@ def test_bad_options():
         sim3fit.fit_similarity(P.src, P.dst, init=np.eye(4))
 
 
+@pytest.mark.parametrize("method", ["isotropic", "ml-rotation"])
+def test_init_is_refused_where_it_would_be_ignored(method):
+    with pytest.raises(ValueError, match=rf"init is a starting value for the iterative method 'ml'; method '{method}'"):
+        sim3fit.fit_similarity(P.src, P.dst, method=method, init=sim3fit.Similarity(np.eye(3), np.zeros(3)))
+
+
 def test_lists_and_integers_are_promoted():
     f = sim3fit.fit_similarity(P.src.tolist(), P.dst.astype(np.float32), np.eye(3, dtype=int), [[1, 0, 0], [0, 1, 0], [0, 0, 1]])
     g = sim3fit.fit_similarity(P.src, P.dst.astype(np.float32).astype(float))

@@ -237,7 +237,8 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
     fix_scale : bool
         Fit a rigid motion (s = 1).
     init : Similarity, optional
-        Starting value for "ml" instead of Method 1.
+        Starting value for "ml" instead of Method 1 (refused for the other methods, which have
+        none).
     max_iter : int
         Iteration limit of the LM.
     gtol : float
@@ -267,6 +268,9 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
     the core computes.
     """
     _check_options(method, max_iter)
+    if init is not None and method != "ml":
+        raise ValueError(f"init is a starting value for the iterative method 'ml'; method {method!r} is a "
+                         "closed form (or starts from Method 1 by definition) and takes none")
     nthreads = _threads(threads)
     if method == "ml" and init is None:
         return _fit_ml_compiled(src, dst, src_cov, dst_cov, fix_scale, max_iter, gtol, nthreads)
