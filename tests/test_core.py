@@ -336,9 +336,9 @@ def test_isotropic_equal_covariances_make_method_2_method_1():
 
 @pytest.mark.parametrize("case", ["per-point", "shared", "shared-small", "rigid", "ecef", "src-exact"])
 def test_compiled_pipeline_equals_stepwise_reference(case):
-    """sim3fit._core.fit_ml (one compiled call) against the step-by-step numpy path of fit.py,
+    """sim3fit._core.fit_ml (one compiled call) against the step-by-step numpy reference (tests/reference.py),
     shared covariances included."""
-    from sim3fit.fit import _fit_stepwise
+    from reference import fit_stepwise as _fit_stepwise
 
     n = 9 if case == "shared-small" else 40
     p = random_problem(41, n=n, noise=0.05, condition=100.0, offset=4e6 if case == "ecef" else 0.0,
@@ -363,7 +363,7 @@ def test_compiled_pipeline_equals_stepwise_reference(case):
 @pytest.mark.parametrize("case", ["per-point", "shared", "rigid", "ecef", "src-exact"])
 def test_compiled_method_1_equals_stepwise_reference(case):
     """sim3fit._core.fit_isotropic against the numpy path (closed form, J, first-order covariance)."""
-    from sim3fit.fit import _fit_stepwise
+    from reference import fit_stepwise as _fit_stepwise
 
     p = random_problem(43, n=30, noise=0.05, condition=100.0, offset=4e6 if case == "ecef" else 0.0,
                        extent=300.0 if case == "ecef" else 1.0, exact_src=case == "src-exact")
@@ -444,3 +444,65 @@ def test_svd3_against_lapack():
         U, s, Vt = _core.svd3(A)     # rank < 2 and repeated values: still a valid factorisation
         np.testing.assert_allclose(U @ U.T, np.eye(3), atol=1e-15)
         np.testing.assert_allclose((U * s) @ Vt, A, atol=1e-15)
+
+
+@pytest.mark.parametrize("case", ["per-point", "shared", "rigid", "ecef", "src-exact"])
+def test_compiled_method_2_equals_stepwise_reference(case):
+    """Method 2 in the core (checks, frame, FNS, J, first-order covariance) against the numpy
+    reference (the same FNS on the normalised data, the numpy covariance formulas)."""
+    from reference import fit_stepwise
+
+    p = random_problem(47, n=25, noise=0.05, condition=100.0, offset=4e6 if case == "ecef" else 0.0,
+                       extent=300.0 if case == "ecef" else 1.0, exact_src=case == "src-exact")
+    Vs, Vd = (p.src_cov[0], p.dst_cov[0]) if case == "shared" else (p.src_cov, p.dst_cov)
+    fix_scale = case == "rigid"
+    a = sim3fit.fit_similarity(p.src, p.dst, Vs, Vd, method="ml-rotation", fix_scale=fix_scale)
+    b = fit_stepwise(p.src, p.dst, Vs, Vd, "ml-rotation", fix_scale, None, 100, 0.0)
+    assert a.converged and b.converged and a.iterations == b.iterations
+    assert rotation_angle(a.R @ b.R.T) < 1e-11
+    assert a.s == pytest.approx(b.s, rel=1e-13)
+    scale = max(1.0, np.abs(p.dst).max())
+    np.testing.assert_allclose(a.t, b.t, rtol=0, atol=1e-11 * scale)
+    assert a.cost == pytest.approx(b.cost, rel=1e-9)
+    np.testing.assert_allclose(a.covariance_apriori, b.covariance_apriori, rtol=1e-8,
+                               atol=1e-11 * np.abs(b.covariance_apriori).max())
+    assert a.warnings == b.warnings and a.message == b.message
+
+
+@pytest.mark.parametrize("solver", ["lm", "fns"])
+@pytest.mark.parametrize("exact_src", [False, True])
+def test_compiled_rotation_fit_equals_stepwise_reference(solver, exact_src):
+    from reference import fit_rotation_reference
+
+    p = random_problem(49, n=20, noise=0.05, condition=100.0, scale=1.0, exact_src=exact_src)
+    dst = p.dst - p.truth.t  # a pure rotation about the origin
+    a = sim3fit.fit_rotation(p.src, dst, p.src_cov, p.dst_cov, solver=solver)
+    b = fit_rotation_reference(p.src, dst, p.src_cov, p.dst_cov, solver=solver)
+    assert a.converged and b.converged and a.iterations == b.iterations
+    assert rotation_angle(a.R @ b.R.T) < 1e-12
+    assert a.cost == pytest.approx(b.cost, rel=1e-10)
+    np.testing.assert_allclose(a.covariance, b.covariance, rtol=1e-8)
+    assert a.warnings == b.warnings and a.message == b.message
+
+
+@pytest.mark.parametrize("fix_scale", [False, True])
+def test_compiled_kcr_bound_equals_reference(fix_scale):
+    from reference import kcr_bound_reference
+
+    p = random_problem(51, n=30, noise=0.0, condition=100.0, offset=4e6, extent=300.0)
+    a = sim3fit.kcr_bound(p.src_true, p.src_cov, p.dst_cov, p.truth, fix_scale=fix_scale)
+    b = kcr_bound_reference(p.src_true, p.src_cov, p.dst_cov, p.truth, fix_scale=fix_scale)
+    np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-12 * np.abs(b).max())
+
+
+def test_compiled_fit_from_init_equals_stepwise_reference():
+    from reference import fit_stepwise
+
+    p = random_problem(53, n=30, noise=0.05, condition=100.0)
+    init = sim3fit.Similarity(p.truth.R, p.truth.t + 0.05, p.truth.s * 1.01)
+    a = sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov, init=init)
+    b = fit_stepwise(p.src, p.dst, p.src_cov, p.dst_cov, "ml", False, init, 100, 0.0)
+    assert a.converged and b.converged and a.iterations == b.iterations
+    assert rotation_angle(a.R @ b.R.T) < 1e-12
+    assert a.cost == pytest.approx(b.cost, rel=1e-11)
+    np.testing.assert_allclose(a.covariance_apriori, b.covariance_apriori, rtol=1e-9)

@@ -56,6 +56,12 @@ nb::tuple fit_fields(FitResult& r, int64_t n, int npar, bool with_gradient) {
                         leading_block(r.cov, k), leading_block(post, k), grad);
 }
 
+// An FNS run as sim3fit._core.fns_kernel returns it (sim3fit._fns builds its message).
+nb::tuple fns_tuple(const FnsResult& f) {
+  return nb::make_tuple(new_array({4}, f.q), f.iterations, f.reweighting, static_cast<int>(f.status), f.dq, f.J,
+                        new_array({4}, f.best_q), f.best_J, f.floor, f.mu);
+}
+
 }  // namespace
 
 void bind_fit_parts(nb::module_& m);
@@ -122,6 +128,79 @@ void bind_fit(nb::module_& m) {
       nb::arg("gtol"), nb::arg("threads"),
       "Method 3 for one problem: (info, R, t, s, cost, covariance_apriori, covariance, gradient), "
       "read-only, the matrices npar x npar.");
+
+  m.def(
+      "fit_ml_from",
+      [](const CArray& src, const CArray& dst, const CArray& Vs, const CArray& Vd, int npar, int max_iter,
+         double gtol, int threads, const CArray& R0, const CArray& t0, double s0) {
+        const Problem p = as_problem(src, dst, Vs, Vd);
+        Start start;
+        as_mat3(R0, start.R);
+        std::copy(t0.data(), t0.data() + 3, start.t);
+        start.s = s0;
+        FitResult r;
+        {
+          nb::gil_scoped_release release;
+          fit_ml(p, npar, max_iter, gtol, threads, r, &start);
+        }
+        return fit_fields(r, p.n, npar, true);
+      },
+      nb::arg("src"), nb::arg("dst"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("npar"), nb::arg("max_iter"),
+      nb::arg("gtol"), nb::arg("threads"), nb::arg("R0"), nb::arg("t0"), nb::arg("s0"),
+      "fit_ml started at (R0, t0, s0) instead of Method 1.");
+
+  m.def(
+      "fit_ml_rotation",
+      [](const CArray& src, const CArray& dst, const CArray& Vs, const CArray& Vd, int npar, int max_iter,
+         int threads) {
+        const Problem p = as_problem(src, dst, Vs, Vd);
+        FitResult r;
+        FnsResult f{};
+        {
+          nb::gil_scoped_release release;
+          fit_ml_rotation(p, npar, max_iter, threads, r, f);
+        }
+        return nb::make_tuple(fit_fields(r, p.n, npar, false), fns_tuple(f));
+      },
+      nb::arg("src"), nb::arg("dst"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("npar"), nb::arg("max_iter"),
+      nb::arg("threads"),
+      "Method 2 for one problem: (fields as fit_isotropic, the FNS run as fns_kernel returns it).");
+
+  m.def(
+      "fit_rotation",
+      [](const CArray& src, const CArray& dst, const CArray& Vs, const CArray& Vd, int solver, int max_iter,
+         double gtol, int threads) {
+        const Problem p = as_problem(src, dst, Vs, Vd);
+        FitResult r;
+        FnsResult f{};
+        {
+          nb::gil_scoped_release release;
+          fit_rotation(p, solver, max_iter, gtol, threads, r, f);
+        }
+        return nb::make_tuple(fit_fields(r, p.n, 3, false), fns_tuple(f));
+      },
+      nb::arg("src"), nb::arg("dst"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("solver"), nb::arg("max_iter"),
+      nb::arg("gtol"), nb::arg("threads"),
+      "dst ~ R src: solver 0 the LM, 1 FNS. (fields with 3x3 covariances over omega, the FNS run).");
+
+  m.def(
+      "kcr_bound",
+      [](const CArray& src, const CArray& dst, const CArray& Vs, const CArray& Vd, int npar, const CArray& R,
+         const CArray& t, double s) {
+        const Problem p = as_problem(src, dst, Vs, Vd);
+        Start truth;
+        as_mat3(R, truth.R);
+        std::copy(t.data(), t.data() + 3, truth.t);
+        truth.s = s;
+        FitResult r;
+        {
+          nb::gil_scoped_release release;
+          kcr_bound(p, truth, npar, r);
+        }
+        return nb::make_tuple(r.info, leading_block(r.cov, static_cast<size_t>(npar)));
+      },
+      nb::arg("src_true"), nb::arg("dst_true"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("npar"), nb::arg("R"),
+      nb::arg("t"), nb::arg("s"), "(info, the KCR bound H^-1 over (omega, t, s), npar x npar).");
 
   m.def(
       "fit_isotropic",

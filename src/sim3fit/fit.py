@@ -16,13 +16,10 @@ import numpy as np
 from . import _core
 from ._core import LmStatus, ProblemCode
 
-from ._closed_form import (isotropic_covariance, isotropic_fit, ml_rotation_covariance,
-                           reflection_fits_better, skew, svd_rotation)
-from ._fns import fns_rotation
+from ._fns import fns_outcome
 from ._validate import (DEFECT_MESSAGES, NEAR_COLLINEAR_RATIO, GeometryError, GeometryWarning,
-                        _as_float_array, as_covariances, as_points, check_geometry, covariance_array,
-                        coincident_message, collinear_message, not_psd_message, range_message,
-                        whitened_collinearity)
+                        _as_float_array, as_points, covariance_array, coincident_message, collinear_message,
+                        not_psd_message, range_message)
 from .results import RotationFit, SimilarityFit
 from .transform import Similarity
 
@@ -53,50 +50,6 @@ def unpack(row):
             np.array(row[_ACC_H:_ACC_H + 49]).reshape(7, 7))
 
 
-class _Problem:
-    """Validated arrays and the normalising frame u = (r - c)/a, u' = (r' - c')/b."""
-
-    def __init__(self, src, dst, src_cov, dst_cov, centred=True, names=("src", "dst")):
-        self.src = as_points(src, names[0])
-        self.dst = as_points(dst, names[1])
-        if self.src.shape != self.dst.shape:
-            raise ValueError(
-                f"src and dst must have the same shape, got {self.src.shape} and {self.dst.shape}"
-            )
-        self.n = self.src.shape[0]
-        self.Vs = as_covariances(src_cov, "src_cov", self.n, "dst_cov", dst_cov is not None)
-        self.Vd = as_covariances(dst_cov, "dst_cov", self.n, "src_cov", src_cov is not None)
-        self.c, self.a, _ = check_geometry(self.src, names[0], centred)
-        self.cp, self.b, _ = check_geometry(self.dst, names[1], centred)
-        if not centred:
-            # rotation only: one common scale keeps σ = 1
-            self.a = self.b = float(np.sqrt(0.5 * (self.a**2 + self.b**2)))
-
-    def args(self):
-        return (self.src, self.dst, self.Vs, self.Vd, self.c, 1.0 / self.a, self.cp, 1.0 / self.b)
-
-    def to_normalised(self, R, t, s):
-        """(τ, σ) of the normalised frame for the user-frame (R, t, s)."""
-        return (s * (R @ self.c) + t - self.cp) / self.b, s * self.a / self.b
-
-    def from_normalised(self, R, tau, sigma):
-        s = sigma * self.b / self.a
-        return self.b * tau - s * (R @ self.c) + self.cp, s
-
-    def jacobian(self, R, s, npar):
-        """∂(ω, t, s)/∂(ω, τ, σ): covariances map as Jm Σ Jmᵀ."""
-        return frame_jacobians(R[None], np.array([s]), self.c[None], np.array([self.a]),
-                               np.array([self.b]), npar)[0]
-
-    def evaluate(self, R, tau, sigma):
-        return unpack(_core.evaluate(*self.args(), np.ascontiguousarray(R, dtype=float),
-                                     np.ascontiguousarray(tau, dtype=float), float(sigma)))
-
-    @staticmethod
-    def singular_point(nbad):
-        return _singular_start_message(nbad)
-
-
 _REFLECTION_WARNING = (
     "dst looks like a mirror image of src: a reflection fits far better than any rotation "
     "(handedness mismatch, e.g. left- vs right-handed frames); the result is the best proper rotation")
@@ -108,74 +61,10 @@ def _collinear_warning(ratio):
             "determined — see std_errors")
 
 
-def _geometry_warnings(P, R, s, centred=True):
-    """Warnings (strings) about a configuration that determines the transformation only poorly."""
-    out = []
-    u = P.src - P.c
-    up = P.dst - P.cp
-    if reflection_fits_better(u, up):
-        out.append(_REFLECTION_WARNING)
-    if centred:
-        mean_cov = P.Vs.mean(axis=0) + R.T @ P.Vd.mean(axis=0) @ R / s**2
-        ratio = whitened_collinearity(P.src, mean_cov)
-        if ratio < NEAR_COLLINEAR_RATIO:
-            out.append(_collinear_warning(ratio))
-    for w in out:
-        _warnings.warn(w, GeometryWarning, stacklevel=3)
-    return tuple(out)
-
-
-def frame_jacobians(R, s, c, a, b, npar):
-    """Stacked ∂(ω, t, s)/∂(ω, τ, σ) for the frames u = (r - c)/a, u' = (r' - c')/b (B problems).
-
-    From t = b·τ - s·R·c + c' and s = σ·b/a, with R <- exp([ω]×)R:
-    δt = b·δτ + s·[Rc]×·δω - (b/a)·Rc·δσ,  δs = (b/a)·δσ."""
-    B = R.shape[0]
-    Jm = np.zeros((B, npar, npar))
-    Jm[:, 0:3, 0:3] = np.eye(3)
-    if npar >= 6:
-        Rc = np.einsum("bij,bj->bi", R, c)
-        Jm[:, 3:6, 0:3] = s[:, None, None] * skew(Rc)
-        Jm[:, 3:6, 3:6] = b[:, None, None] * np.eye(3)
-        if npar == 7:
-            Jm[:, 3:6, 6] = -(b / a)[:, None] * Rc
-            Jm[:, 6, 6] = b / a
-    return Jm
-
-
-def inverse_hessians(H):
-    """Stacked H⁻¹ of symmetric (B, n, n) H, via the Jacobi-scaled (correlation) form; the
-    second value flags the problems whose H is numerically singular (their inverse is inf)."""
-    H = 0.5 * (H + np.swapaxes(H, -1, -2))
-    diag = np.diagonal(H, axis1=-2, axis2=-1)
-    ok = np.all(diag > 0, axis=-1)
-    scale = np.sqrt(np.where(diag > 0, diag, 1.0))
-    Hn = H / (scale[..., :, None] * scale[..., None, :])
-    w, U = np.linalg.eigh(np.where(ok[:, None, None], Hn, np.eye(H.shape[-1])))
-    ok &= w[:, 0] > 1e-13 * w[:, -1]
-    w = np.where(ok[:, None], w, 1.0)
-    inv = np.einsum("bik,bk,bjk->bij", U, 1.0 / w, U) / (scale[..., :, None] * scale[..., None, :])
-    inv = 0.5 * (inv + np.swapaxes(inv, -1, -2))
-    inv[~ok] = np.inf
-    return inv, ~ok
-
-
 def _singular_start_message(nbad):
     return (f"src_cov/dst_cov: s²·R·V0[r]·Rᵀ + V0[r'] is singular for {nbad} point(s) at the "
             "initial estimate (both covariances vanish in a common direction); give at least "
             "one of them a positive variance there")
-
-
-def _inverse_hessian(H):
-    """H⁻¹ for one symmetric H; None when H is numerically singular."""
-    inv, singular = inverse_hessians(H[None])
-    return None if singular[0] else inv[0]
-
-
-def orthonormalise(R):
-    """Nearest rotation(s) to R (..., 3, 3): removes the drift of repeated products."""
-    U, _, Vt = np.linalg.svd(R)
-    return U @ Vt
 
 
 # Single fits of at least this many points spread their passes over the core's threads (the
@@ -271,76 +160,27 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
     if init is not None and method != "ml":
         raise ValueError(f"init is a starting value for the iterative method 'ml'; method {method!r} is a "
                          "closed form (or starts from Method 1 by definition) and takes none")
+    if init is not None and not isinstance(init, Similarity):
+        raise ValueError(f"init must be a sim3fit.Similarity, got {type(init).__name__}")
     nthreads = _threads(threads)
-    if method == "ml" and init is None:
-        return _fit_ml_compiled(src, dst, src_cov, dst_cov, fix_scale, max_iter, gtol, nthreads)
-    if method == "isotropic":
-        return _fit_isotropic_compiled(src, dst, src_cov, dst_cov, fix_scale, nthreads)
-    return _fit_stepwise(src, dst, src_cov, dst_cov, method, fix_scale, init, max_iter, gtol)
-
-
-def _fit_stepwise(src, dst, src_cov, dst_cov, method, fix_scale, init, max_iter, gtol):
-    """Every method step by step in numpy around the compiled LM: the reference for the
-    compiled Method-3 pipeline (sim3fit._kernels), and the path of Methods 1 and 2 and of "ml"
-    with an initial value."""
-    P = _Problem(src, dst, src_cov, dst_cov)
+    src, dst, Vs, Vd = _compiled_inputs(src, dst, src_cov, dst_cov)
+    n = src.shape[0]
     npar = 6 if fix_scale else 7
-    dof = 3 * P.n - npar
-    u = (P.src - P.c) / P.a
-    up = (P.dst - P.cp) / P.b
-    R1, _, _ = isotropic_fit(u, up, fix_scale=True)  # R only; s follows from the frame
-    s1 = 1.0 if fix_scale else P.b / P.a
-    tau1, sigma1 = P.to_normalised(R1, P.cp - s1 * (R1 @ P.c), s1)  # t = r'_c - sRr_c
-    geometry_warnings = _geometry_warnings(P, R1, P.b / P.a)
-
+    if method == "ml":
+        if init is None:
+            fields = _core.fit_ml(src, dst, Vs, Vd, npar, int(max_iter), float(gtol), nthreads)
+        else:
+            fields = _core.fit_ml_from(src, dst, Vs, Vd, npar, int(max_iter), float(gtol), nthreads,
+                                       np.ascontiguousarray(init.R), np.ascontiguousarray(init.t), init.s)
+        return _compiled_result(*fields, Vs, Vd, method, max_iter, fix_scale, npar, n)
     if method == "isotropic":
-        return _closed_form_result(P, R1, s1, method, fix_scale, isotropic_covariance, 0, True,
-                                   "closed form (Method 1)", geometry_warnings)
-    if method == "ml-rotation":
-        # Method 2 (§6): the ML rotation of {r̃_α} and {r̃'_α/s} with V0[r_α] and V0[r'_α]/s², by
-        # FNS (Method 1's t and s). Lengths divided by a keep the data O(1).
-        sa = s1 * P.a
-        R2, iters, ok, msg = fns_rotation(u, np.ascontiguousarray((P.dst - P.cp) / sa),
-                                          _per_point(P.Vs, P.n) / P.a**2, _per_point(P.Vd, P.n) / sa**2,
-                                          max_iter=max(int(max_iter), 1))
-        return _closed_form_result(P, R2, s1, method, fix_scale, ml_rotation_covariance, iters, ok,
-                                   f"FNS rotation (Method 2): {msg}", geometry_warnings)
-
-    if init is not None:
-        if not isinstance(init, Similarity):
-            raise ValueError(f"init must be a sim3fit.Similarity, got {type(init).__name__}")
-        R0 = np.array(init.R)
-        s0 = 1.0 if fix_scale else init.s
-        tau0, sigma0 = P.to_normalised(R0, init.t, s0)
-    else:
-        R0, tau0, sigma0 = R1, tau1, sigma1
-    R, tau, sigma, acc, iters, status = _core.lm_fit(
-        *P.args(), np.ascontiguousarray(R0, dtype=float), np.ascontiguousarray(tau0, dtype=float),
-        float(sigma0), npar, int(max_iter), float(gtol))
-    J, _, nbad, g, H = unpack(acc)
-    if status == LmStatus.SINGULAR_WEIGHT and iters == 0:
-        raise ValueError(P.singular_point(nbad))
-    R = orthonormalise(R)
-    t, s = P.from_normalised(R, tau, sigma)
-    if fix_scale:
-        s = 1.0
-    Jm = P.jacobian(R, s, npar)
-    Hinv = _inverse_hessian(H[:npar, :npar])
-    message = _STATUS_MESSAGES[status].format(max_iter=max_iter, nbad=nbad)
-    converged = status == LmStatus.CONVERGED
-    if Hinv is None:
-        cov_ap = np.full((npar, npar), np.inf)
-        if converged:
-            converged = False
-            message = _STATUS_MESSAGES[LmStatus.SINGULAR_HESSIAN]
-    else:
-        cov_ap = Jm @ Hinv @ Jm.T
-    gradient = np.linalg.solve(Jm.T, g[:npar])
-    eps2 = 2.0 * J / dof
-    return SimilarityFit(R=R, t=t, s=s, cost=J, dof=dof, covariance=eps2 * cov_ap,
-                         covariance_apriori=cov_ap, iterations=int(iters), converged=converged,
-                         message=message, method=method, n_points=P.n, fix_scale=fix_scale,
-                         gradient=gradient, warnings=geometry_warnings)
+        fields = _core.fit_isotropic(src, dst, Vs, Vd, npar, nthreads)
+        return _compiled_result(*fields, Vs, Vd, method, 0, fix_scale, npar, n)
+    # Method 2 (§6): the ML rotation of {r̃_α} and {r̃'_α/s} with V0[r_α] and V0[r'_α]/s², by FNS
+    fields, run = _core.fit_ml_rotation(src, dst, Vs, Vd, npar, max(int(max_iter), 1), nthreads)
+    converged, message = fns_outcome(run, max_iter=max_iter)
+    return _compiled_result(*fields, Vs, Vd, method, max_iter, fix_scale, npar, n,
+                            fns=(converged, f"FNS rotation (Method 2): {message}"))
 
 
 def _light_points(x, name):
@@ -362,7 +202,7 @@ def _kernel_array(a):
     return a if f.c_contiguous and f.aligned else np.array(a, order="C")
 
 
-def pipeline_problem(info, Vs, Vd, names=("src", "dst")):
+def pipeline_problem(info, Vs, Vd, names=("src", "dst"), centred=True):
     """The message of the problem code of a sim3fit._core.FitInfo (None when there is none)."""
     code = info.code
     i = int(info.index)
@@ -382,23 +222,22 @@ def pipeline_problem(info, Vs, Vd, names=("src", "dst")):
             return f"{name} contains NaN or Inf (first at point {i})"
         return f"{name}[{i}] {DEFECT_MESSAGES[kind]}"
     if code in (ProblemCode.SRC_COINCIDENT, ProblemCode.DST_COINCIDENT):
-        return coincident_message(names[0] if code == ProblemCode.SRC_COINCIDENT else names[1])
+        return coincident_message(names[0] if code == ProblemCode.SRC_COINCIDENT else names[1], centred)
     if code in (ProblemCode.SRC_COLLINEAR, ProblemCode.DST_COLLINEAR):
-        return collinear_message(names[0] if code == ProblemCode.SRC_COLLINEAR else names[1], info.ratio)
+        return collinear_message(names[0] if code == ProblemCode.SRC_COLLINEAR else names[1], info.ratio, centred)
     if code == ProblemCode.SINGULAR_START:
         return _singular_start_message(int(info.nbad))
     return f"unknown problem code {code}"
 
 
-def pipeline_warnings(info):
-    """GeometryWarning texts from the flags of a sim3fit._core.FitInfo."""
-    if not info.reflection and info.collinearity >= NEAR_COLLINEAR_RATIO:
-        return ()
+def pipeline_warnings(info, centred=True):
+    """GeometryWarning texts from the flags of a sim3fit._core.FitInfo (the collinearity warning
+    is about the centred configuration, so not for a rotation-only fit)."""
     out = []
     if info.reflection:
         out.append(_REFLECTION_WARNING)
     ratio = info.collinearity
-    if ratio < NEAR_COLLINEAR_RATIO:
+    if centred and ratio < NEAR_COLLINEAR_RATIO:
         out.append(_collinear_warning(ratio))
     return tuple(out)
 
@@ -427,11 +266,11 @@ def _compiled_inputs(src, dst, src_cov, dst_cov):
             covariance_array(dst_cov, "dst_cov", n, "src_cov", src_cov is not None))
 
 
-def _raise_problem(info, Vs, Vd):
+def _raise_problem(info, Vs, Vd, names=("src", "dst"), centred=True):
     """Raise the ValueError (GeometryError for geometry) of a problem code, if there is one."""
     if info.code == ProblemCode.OK:
         return
-    problem = pipeline_problem(info, Vs, Vd)
+    problem = pipeline_problem(info, Vs, Vd, names, centred)
     if info.code in _GEOMETRY_CODES:
         raise GeometryError(problem)
     err = ValueError(problem)
@@ -439,70 +278,38 @@ def _raise_problem(info, Vs, Vd):
     raise err
 
 
-def _fit_isotropic_compiled(src, dst, src_cov, dst_cov, fix_scale, threads):
-    """Method 1 through the core (sim3fit._core.fit_isotropic); the stepwise numpy path is its reference."""
-    src, dst, Vs, Vd = _compiled_inputs(src, dst, src_cov, dst_cov)
-    npar = 6 if fix_scale else 7
-    info, R, t, s, J, cov_ap, cov, _ = _core.fit_isotropic(src, dst, Vs, Vd, npar, threads)
-    return _compiled_result(info, Vs, Vd, R, t, s, J, cov_ap, cov, None, "isotropic", 0, fix_scale, npar,
-                            src.shape[0])
-
-
-def _fit_ml_compiled(src, dst, src_cov, dst_cov, fix_scale, max_iter, gtol, threads):
-    src, dst, Vs, Vd = _compiled_inputs(src, dst, src_cov, dst_cov)
-    npar = 6 if fix_scale else 7
-    info, R, t, s, J, cov_ap, cov, grad = _core.fit_ml(src, dst, Vs, Vd, npar, int(max_iter), float(gtol), threads)
-    return _compiled_result(info, Vs, Vd, R, t, s, J, cov_ap, cov, grad, "ml", max_iter, fix_scale, npar,
-                            src.shape[0])
-
-
-def _compiled_result(info, Vs, Vd, R, t, s, J, cov_ap, cov, grad, method, max_iter, fix_scale, npar, n):
+def _compiled_result(info, R, t, s, J, cov_ap, cov, grad, Vs, Vd, method, max_iter, fix_scale, npar, n,
+                     fns=None, names=("src", "dst")):
     """The SimilarityFit of a core result (its arrays are fresh and read-only), or the error."""
     if info.code != ProblemCode.OK:
-        _raise_problem(info, Vs, Vd)
-    geometry_warnings = ()
-    if info.reflection or info.collinearity < NEAR_COLLINEAR_RATIO:
-        geometry_warnings = pipeline_warnings(info)
-        for w in geometry_warnings:
-            _warnings.warn(w, GeometryWarning, stacklevel=4)
+        _raise_problem(info, Vs, Vd, names)
+    geometry_warnings = _issue_warnings(info)
     if method == "isotropic":
         converged, message = True, "closed form (Method 1)"
+    elif fns is not None:
+        converged, message = fns
     elif info.status == LmStatus.CONVERGED and not info.singular_h:
         converged, message = True, "converged"
     else:
         converged, message = pipeline_status(info, max_iter)
     return SimilarityFit._trusted(
-        R=R, t=t, s=s, cost=J, dof=3 * n - npar,
-        covariance=cov, covariance_apriori=cov_ap, iterations=info.iterations, converged=converged,
-        message=message, method=method, n_points=n, fix_scale=fix_scale, gradient=grad,
-        warnings=geometry_warnings)
+        R=R, t=t, s=s, cost=J, dof=3 * n - npar, covariance=cov, covariance_apriori=cov_ap,
+        iterations=info.iterations, converged=converged, message=message, method=method, n_points=n,
+        fix_scale=fix_scale, gradient=grad, warnings=geometry_warnings)
 
 
-def _per_point(V, n):
-    """(n, 3, 3) C-contiguous, broadcasting a shared (1, 3, 3) covariance."""
-    return np.ascontiguousarray(np.broadcast_to(V, (n, 3, 3)))
-
-
-def _closed_form_result(P, R, s, method, fix_scale, covariance_of, iterations, converged, message,
-                        geometry_warnings):
-    """SimilarityFit of the methods that take the centroids and RMS scale (Methods 1 and 2):
-    t = r'_c - sRr_c, J (9) at the estimate, first-order covariance by `covariance_of`."""
-    npar = 6 if fix_scale else 7
-    dof = 3 * P.n - npar
-    t = P.cp - s * (R @ P.c)
-    tau, sigma = P.to_normalised(R, t, s)
-    J, _, nbad, _, _ = P.evaluate(R, tau, sigma)
-    if nbad:
-        raise ValueError(P.singular_point(nbad))
-    cov_ap = covariance_of(P.src - P.c, P.dst - P.cp, P.Vs, P.Vd, R, s, P.c, fix_scale)
-    return SimilarityFit(R=R, t=t, s=s, cost=J, dof=dof, covariance=2.0 * J / dof * cov_ap,
-                         covariance_apriori=cov_ap, iterations=int(iterations),
-                         converged=bool(converged), message=message, method=method, n_points=P.n,
-                         fix_scale=fix_scale, gradient=None, warnings=geometry_warnings)
+def _issue_warnings(info, centred=True):
+    """The GeometryWarning texts of a core result, each also issued."""
+    if not info.reflection and (not centred or info.collinearity >= NEAR_COLLINEAR_RATIO):
+        return ()
+    texts = pipeline_warnings(info, centred)
+    for w in texts:
+        _warnings.warn(w, GeometryWarning, stacklevel=4)
+    return texts
 
 
 def fit_rotation(src, dst, src_cov=None, dst_cov=None, *, solver="lm", max_iter=100,
-                 gtol=_DEFAULT_GTOL) -> RotationFit:
+                 gtol=_DEFAULT_GTOL, threads=None) -> RotationFit:
     """Maximum-likelihood rotation dst ≈ R·src (no translation, no scale) with covariances.
 
     Minimises J(R) = ½ Σ (r'_α - R r_α)ᵀ (R V0[r_α] Rᵀ + V0[r'_α])⁻¹ (r'_α - R r_α).
@@ -513,40 +320,32 @@ def fit_rotation(src, dst, src_cov=None, dst_cov=None, *, solver="lm", max_iter=
     to rounding. FNS can fail to converge on few points with very anisotropic covariances —
     about a third of the problems at condition 1e8 with 1 % noise, and at condition 1e4 with
     noise near 30 % of the spread: it then returns converged=False and its lowest-J iterate,
-    which may be above the LM's minimum. Returns a RotationFit; its covariance is
-    over ω (radians), H⁻¹ of the Gauss–Newton Hessian at the estimate (scaled by ε̂² = 2J/dof).
+    which may be above the LM's minimum. Covariances take the forms of :func:`fit_similarity`.
+    Returns a RotationFit; its covariance is over ω (radians), H⁻¹ of the Gauss–Newton Hessian
+    at the estimate (scaled by ε̂² = 2J/dof).
     """
     if solver not in ("lm", "fns"):
         raise ValueError(f"solver must be 'lm' or 'fns', got {solver!r}")
     if not (isinstance(max_iter, (int, np.integer)) and max_iter >= 1):
         raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
-    P = _Problem(src, dst, src_cov, dst_cov, centred=False)
-    R0, _ = svd_rotation(P.dst.T @ P.src)
-    geometry_warnings = _geometry_warnings(P, R0, 1.0, centred=False)
+    nthreads = _threads(threads)
+    src, dst, Vs, Vd = _compiled_inputs(src, dst, src_cov, dst_cov)
+    n = src.shape[0]
+    fields, run = _core.fit_rotation(src, dst, Vs, Vd, 0 if solver == "lm" else 1, int(max_iter), float(gtol),
+                                     nthreads)
+    info, R, _, _, J, cov_ap, cov, _ = fields
+    if info.code != ProblemCode.OK:
+        _raise_problem(info, Vs, Vd, centred=False)
+    geometry_warnings = _issue_warnings(info, centred=False)
     if solver == "fns":
-        R, iters, converged, message = fns_rotation(
-            np.ascontiguousarray(P.src / P.a), np.ascontiguousarray(P.dst / P.a),
-            _per_point(P.Vs, P.n) / P.a**2, _per_point(P.Vd, P.n) / P.a**2, max_iter=int(max_iter))
-        J, _, nbad, g, H = P.evaluate(R, np.zeros(3), 1.0)
-        if nbad:
-            raise ValueError(P.singular_point(nbad))
+        converged, message = fns_outcome(run, max_iter=max_iter)
     else:
-        R, tau, sigma, acc, iters, status = _core.lm_fit(
-            *P.args(), np.ascontiguousarray(R0, dtype=float), np.zeros(3), 1.0, 3, int(max_iter), float(gtol))
-        J, _, nbad, g, H = unpack(acc)
-        if status == LmStatus.SINGULAR_WEIGHT and iters == 0:
-            raise ValueError(P.singular_point(nbad))
-        converged = status == LmStatus.CONVERGED
-        message = _STATUS_MESSAGES[status].format(max_iter=max_iter, nbad=nbad)
-    Hinv = _inverse_hessian(H[:3, :3])
-    if Hinv is None:
-        Hinv = np.full((3, 3), np.inf)
-        converged = False
-        message = _STATUS_MESSAGES[LmStatus.SINGULAR_HESSIAN]
-    dof = 3 * P.n - 3
-    return RotationFit(R=orthonormalise(R), cost=J, dof=dof, covariance=2.0 * J / dof * Hinv,
-                       covariance_apriori=Hinv, iterations=int(iters), converged=converged,
-                       message=message, solver=solver, n_points=P.n, warnings=geometry_warnings)
+        converged, message = pipeline_status(info, max_iter)
+    if info.singular_h:
+        converged, message = False, _STATUS_MESSAGES[LmStatus.SINGULAR_HESSIAN]
+    return RotationFit(R=R, cost=J, dof=3 * n - 3, covariance=cov, covariance_apriori=cov_ap,
+                       iterations=info.iterations, converged=converged, message=message, solver=solver,
+                       n_points=n, warnings=geometry_warnings)
 
 
 def kcr_bound(src_true, src_cov, dst_cov, transform, *, fix_scale=False) -> np.ndarray:
@@ -554,19 +353,21 @@ def kcr_bound(src_true, src_cov, dst_cov, transform, *, fix_scale=False) -> np.n
 
     H̄ is the Gauss–Newton Hessian (30) at the true points and the true similarity, where it is
     the Fisher information: no unbiased estimator has covariance smaller than ε²·H̄⁻¹ to first
-    order. Returns (7, 7), or (6, 6) over (ω, t) with fix_scale.
+    order. Covariances take the forms of :func:`fit_similarity`. Returns (7, 7), or (6, 6) over
+    (ω, t) with fix_scale.
     """
     if not isinstance(transform, Similarity):
         raise ValueError(f"transform must be a sim3fit.Similarity, got {type(transform).__name__}")
     src = as_points(src_true, "src_true")
-    P = _Problem(src, transform.apply(src), src_cov, dst_cov, names=("src_true", "transform.apply(src_true)"))
+    dst = np.ascontiguousarray(transform.apply(src))
+    n = src.shape[0]
+    Vs = covariance_array(src_cov, "src_cov", n, "dst_cov", dst_cov is not None)
+    Vd = covariance_array(dst_cov, "dst_cov", n, "src_cov", src_cov is not None)
     npar = 6 if fix_scale else 7
-    tau, sigma = P.to_normalised(transform.R, transform.t, transform.s)
-    _, _, nbad, _, H = P.evaluate(transform.R, tau, sigma)
-    if nbad:
-        raise ValueError(P.singular_point(nbad))
-    Hinv = _inverse_hessian(H[:npar, :npar])
-    if Hinv is None:
+    info, bound = _core.kcr_bound(src, dst, Vs, Vd, npar, np.ascontiguousarray(transform.R),
+                                  np.ascontiguousarray(transform.t), transform.s)
+    if info.code != ProblemCode.OK:
+        _raise_problem(info, Vs, Vd, ("src_true", "transform.apply(src_true)"))
+    if info.singular_h:
         raise ValueError("src_true: the Fisher information is singular; the parameters are not determined")
-    Jm = P.jacobian(transform.R, transform.s, npar)
-    return Jm @ Hinv @ Jm.T
+    return np.array(bound)

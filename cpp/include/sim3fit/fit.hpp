@@ -2,14 +2,17 @@
 // form of §6 with J and its first-order covariance), checks and frame included; and the batch.
 #pragma once
 
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <limits>
+#include <vector>
 
 #include "cost.hpp"
 #include "frame.hpp"
 #include "lm.hpp"
 #include "method1.hpp"
+#include "method2.hpp"
 #include "parallel.hpp"
 
 namespace sim3fit {
@@ -36,15 +39,30 @@ inline void evaluate(const Problem& p, const Frame& frame, const double R[3][3],
              [&](int64_t s, int64_t e, double* out) { accumulate_range(p, frame, R, tau, sigma, s, e, out); }, row);
 }
 
-// Method 3 for one problem; npar 7 (similarity) or 6 (rigid).
-inline void fit_ml(const Problem& p, int npar, int max_iter, double gtol, int threads, FitResult& res) {
+// A starting similarity for the LM instead of Method 1's (user frame).
+struct Start {
+  double R[3][3];
+  double t[3];
+  double s;
+};
+
+// Method 3 for one problem; npar 7 (similarity) or 6 (rigid); from Method 1, or from `start`.
+inline void fit_ml(const Problem& p, int npar, int max_iter, double gtol, int threads, FitResult& res,
+                   const Start* start = nullptr) {
   Passes passes(p.n, threads);
   Prepared pr;
   if (!prepare(p, passes, res.info, pr)) return;
   const double a = pr.a, b = pr.b;
   const Frame frame{{pr.c[0], pr.c[1], pr.c[2]}, {pr.cp[0], pr.cp[1], pr.cp[2]}, 1.0 / a, 1.0 / b};
-  const double s1 = npar == 6 ? 1.0 : b / a;
-  const double tau0[3] = {0, 0, 0};  // t = r'_c − sRr_c
+  double s1 = npar == 6 ? 1.0 : b / a;
+  double tau0[3] = {0, 0, 0};  // Method 1: t = r'_c − sRr_c, τ = 0
+  if (start) {  // τ = (s·R·c + t − c')/b, σ = s·a/b
+    s1 = npar == 6 ? 1.0 : start->s;
+    mat3_copy(start->R, pr.R1);
+    double Rc[3];
+    matvec3(start->R, pr.c, Rc);
+    for (int j = 0; j < 3; ++j) tau0[j] = (s1 * Rc[j] + start->t[j] - pr.cp[j]) / b;
+  }
   LmOptions opt;
   opt.nfree = npar;
   opt.max_iter = max_iter;
@@ -111,6 +129,115 @@ inline void fit_isotropic(const Problem& p, int npar, int threads, FitResult& re
   res.s = s;
   res.cost = row[acc::J];
   method1_covariance(p, pr, res.R, s, npar, passes, res.cov);
+}
+
+// Method 2 for one problem: Method 1's t and s with the FNS rotation, J (9) at the estimate and
+// its first-order covariance. `fns` receives the FNS run (for its message).
+inline void fit_ml_rotation(const Problem& p, int npar, int max_iter, int threads, FitResult& res, FnsResult& fns) {
+  Passes passes(p.n, threads);
+  Prepared pr;
+  if (!prepare(p, passes, res.info, pr)) return;
+  const double a = pr.a, b = pr.b;
+  const double s = npar == 6 ? 1.0 : b / a;
+  const double sa = s * a;  // x = ũ/a, y = ũ'/(s·a), V/a², V'/(s·a)²: O(1) data
+  FnsOptions opt;
+  opt.max_iter = max_iter;
+  fns = fns_normalised(p, pr.c, pr.cp, a, sa, opt);
+  fns_chosen_rotation(fns, res.R);
+  double Rc[3];
+  matvec3(res.R, pr.c, Rc);
+  for (int j = 0; j < 3; ++j) res.t[j] = pr.cp[j] - s * Rc[j];
+  const Frame frame{{pr.c[0], pr.c[1], pr.c[2]}, {pr.cp[0], pr.cp[1], pr.cp[2]}, 1.0 / a, 1.0 / b};
+  const double tau0[3] = {0, 0, 0};
+  double row[acc::SIZE];
+  evaluate(p, frame, res.R, tau0, s * a / b, passes, row);
+  if (row[acc::NBAD] > 0) {
+    res.info.code = kSingularStart;
+    res.info.nbad = row[acc::NBAD];
+    return;
+  }
+  res.s = s;
+  res.cost = row[acc::J];
+  res.info.iterations = fns.iterations;
+  method2_covariance(p, pr, res.R, s, npar, passes, res.cov);
+}
+
+// The rotation only, dst ≈ R·src, by the LM (nfree = 3) from the SVD rotation of the uncentred
+// points (solver 0) or by FNS (solver 1, `fns` receives the run). cov is H⁻¹ over ω (3×3 block).
+inline void fit_rotation(const Problem& p, int solver, int max_iter, double gtol, int threads, FitResult& res,
+                         FnsResult& fns) {
+  Passes passes(p.n, threads);
+  Prepared pr;
+  if (!prepare(p, passes, res.info, pr, false)) return;
+  const double a = std::sqrt(0.5 * (pr.a * pr.a + pr.b * pr.b));  // one scale for both: σ stays 1
+  const Frame frame{{0, 0, 0}, {0, 0, 0}, 1.0 / a, 1.0 / a};
+  const double tau0[3] = {0, 0, 0};
+  double H[49];
+  if (solver == 0) {
+    LmOptions opt;
+    opt.nfree = 3;
+    opt.max_iter = max_iter;
+    opt.gtol = gtol;
+    LmState st;
+    lm_minimise([&](const double R[3][3], const double tau[3], double sigma,
+                    double* row) { evaluate(p, frame, R, tau, sigma, passes, row); },
+                pr.R1, tau0, 1.0, opt, st);
+    res.info.iterations = st.iterations;
+    res.info.status = st.status;
+    res.info.nbad = st.acc[acc::NBAD];
+    if (st.status == kSingularWeight && st.iterations == 0) {
+      res.info.code = kSingularStart;
+      return;
+    }
+    reorthonormalise(st.R, res.R);
+    res.cost = st.acc[acc::J];
+    std::copy(st.acc + acc::H, st.acc + acc::H + 49, H);
+  } else {
+    FnsOptions opt;
+    opt.max_iter = max_iter;
+    const double origin[3] = {0, 0, 0};
+    fns = fns_normalised(p, origin, origin, a, a, opt);
+    fns_chosen_rotation(fns, res.R);
+    double row[acc::SIZE];
+    evaluate(p, frame, res.R, tau0, 1.0, passes, row);
+    if (row[acc::NBAD] > 0) {
+      res.info.code = kSingularStart;
+      res.info.nbad = row[acc::NBAD];
+      return;
+    }
+    res.cost = row[acc::J];
+    res.info.iterations = fns.iterations;
+    std::copy(row + acc::H, row + acc::H + 49, H);
+  }
+  if (!inverse_jacobi(H, 3, res.cov)) res.info.singular_h = true;
+}
+
+// The KCR lower bound H̄⁻¹ over (ω, t, s) (per unit ε²): the Gauss–Newton Hessian (30) at the true
+// points src and dst = T(src) and the true (R, t, s), where it is the Fisher information. Checks
+// as for a fit; info.singular_h when H̄ is singular.
+inline void kcr_bound(const Problem& p, const Start& truth, int npar, FitResult& res) {
+  Passes passes(p.n, 1);
+  Prepared pr;
+  if (!prepare(p, passes, res.info, pr)) return;
+  const double a = pr.a, b = pr.b;
+  const Frame frame{{pr.c[0], pr.c[1], pr.c[2]}, {pr.cp[0], pr.cp[1], pr.cp[2]}, 1.0 / a, 1.0 / b};
+  double Rc[3], tau[3];
+  matvec3(truth.R, pr.c, Rc);
+  for (int j = 0; j < 3; ++j) tau[j] = (truth.s * Rc[j] + truth.t[j] - pr.cp[j]) / b;
+  double row[acc::SIZE];
+  evaluate(p, frame, truth.R, tau, truth.s * a / b, passes, row);
+  if (row[acc::NBAD] > 0) {
+    res.info.code = kSingularStart;
+    res.info.nbad = row[acc::NBAD];
+    return;
+  }
+  mat3_copy(truth.R, res.R);
+  std::copy(truth.t, truth.t + 3, res.t);
+  res.s = truth.s;
+  res.cost = row[acc::J];
+  double Jm[49];
+  frame_jacobian(truth.R, truth.s, pr.c, a, b, npar, Jm);
+  if (!transformed_inverse(row + acc::H, Jm, npar, res.cov)) res.info.singular_h = true;
 }
 
 // Many problems, one per thread: src, dst (B, N, 3); covariances (Bv, Nv, 3, 3) with Bv, Nv in

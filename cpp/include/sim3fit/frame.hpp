@@ -111,7 +111,10 @@ inline void sym3(const double* v, double out[3][3]) {
 }  // namespace frame_detail
 
 // Checks, frame, geometry and Method 1's rotation. False (with info.code set) on a problem.
-inline bool prepare(const Problem& p, Passes& passes, FitInfo& info, Prepared& pr) {
+// centred = false (rotation only, dst ≈ R·src): the frame is about the origin (c = c' = 0), the
+// geometry tests are of the points as they are (all at the origin; on a line through it), and
+// R1 is the SVD rotation of the uncentred cross moment.
+inline bool prepare(const Problem& p, Passes& passes, FitInfo& info, Prepared& pr, bool centred = true) {
   using namespace frame_detail;
   const int64_t n = p.n;
   // --- checks: points first, then src_cov, then dst_cov, each in index order -----------------
@@ -149,8 +152,8 @@ inline bool prepare(const Problem& p, Passes& passes, FitInfo& info, Prepared& p
     for (int j = chk::SUM_SRC; j < chk::SIZE; ++j) sums[j] += rows[k * chk::SIZE + j];
   double Vm[3][3], Vdm[3][3];
   for (int r = 0; r < 3; ++r) {
-    pr.c[r] = p.src[r] + sums[chk::SUM_SRC + r] / n;
-    pr.cp[r] = p.dst[r] + sums[chk::SUM_DST + r] / n;
+    pr.c[r] = centred ? p.src[r] + sums[chk::SUM_SRC + r] / n : 0.0;
+    pr.cp[r] = centred ? p.dst[r] + sums[chk::SUM_DST + r] / n : 0.0;
     for (int q = 0; q < 3; ++q) {
       Vm[r][q] = p.vs_stride ? sums[chk::SUM_VS + 3 * r + q] / n : p.Vs[3 * r + q];
       Vdm[r][q] = p.vd_stride ? sums[chk::SUM_VD + 3 * r + q] / n : p.Vd[3 * r + q];
@@ -212,6 +215,7 @@ inline bool prepare(const Problem& p, Passes& passes, FitInfo& info, Prepared& p
     if (1.0 - ref * ref < 0.5 * (1.0 - rot * rot)) info.reflection = true;
   }
   matmul3(U, Vt, pr.R1);
+  if (!centred) return true;  // the collinearity warning is about the centred configuration
   // near-collinear on the data whitened by the mean covariance V + RᵀV'R/s²
   const double ss = b / a;
   double T1[3][3], T2[3][3];

@@ -18,18 +18,38 @@
 
 namespace sim3fit {
 
-namespace method1_detail {
-
-struct CovSetup {
+// What the first-order propagation of Methods 1 and 2 shares: the estimate (R, s), the frame
+// (centroids c, c'), S = Σ‖ũ_α‖² and the number of points.
+struct PropagationSetup {
   double c[3], cp[3], Rc[3];
-  double R[3][3], Gi[3][3];
+  double R[3][3];
   double s, S;
   int npar;
   int64_t n;
 };
 
-// Σ over [start, stop) of the per-point terms, upper triangle into out[7r + q] (49 wide).
-inline void cov_range(const Problem& p, const CovSetup& cs, int64_t start, int64_t stop, double* out) {
+inline PropagationSetup propagation_setup(const Prepared& pr, const double R[3][3], double s, int npar, int64_t n) {
+  PropagationSetup cs;
+  for (int k = 0; k < 3; ++k) {
+    cs.c[k] = pr.c[k];
+    cs.cp[k] = pr.cp[k];
+  }
+  mat3_copy(R, cs.R);
+  matvec3(R, pr.c, cs.Rc);
+  cs.s = s;
+  cs.S = pr.Ssrc[0][0] + pr.Ssrc[1][1] + pr.Ssrc[2][2];
+  cs.npar = npar;
+  cs.n = n;
+  return cs;
+}
+
+// Σ over points [start, stop) of J_α V0[r_α] J_αᵀ + J'_α V0[r'_α] J'_αᵀ (upper triangle into
+// out[7r + q], 49 wide) for an estimator that takes the centroids, the RMS scale and some rotation:
+// rotation(i, ũ, ũ', Ws, Wd) gives ∂ω/∂r_α (Ws) and ∂ω/∂r'_α (Wd); the rest is common:
+//   ∂s/∂r_α = −s ũ_αᵀ/S, ∂s/∂r'_α = ũ'_αᵀ/(sS);  δt = δr'_c − δs·Rc − s·R δc + s[Rc]×δω.
+template <class RotationJacobians>
+void propagate_range(const Problem& p, const PropagationSetup& cs, RotationJacobians&& rotation, int64_t start,
+                     int64_t stop, double* out) {
   const int npar = cs.npar;
   const double sr = npar == 6 ? 1.0 : cs.s;  // the scale that multiplies δc in δt
   const double inv_n = 1.0 / static_cast<double>(cs.n);
@@ -38,20 +58,13 @@ inline void cov_range(const Problem& p, const CovSetup& cs, int64_t start, int64
   hat(cs.Rc, cx);
   double Js[7][3] = {}, Jd[7][3] = {};
   for (int64_t i = start; i < stop; ++i) {
-    double u[3], v[3], Ru[3];
+    double u[3], v[3];
     for (int k = 0; k < 3; ++k) {
       u[k] = p.src[3 * i + k] - cs.c[k];
       v[k] = p.dst[3 * i + k] - cs.cp[k];
     }
-    matvec3(cs.R, u, Ru);
-    double vx[3][3], rx[3][3], M1[3][3], Ws[3][3], Wd[3][3], Ts[3][3], Td[3][3];
-    hat(v, vx);
-    hat(Ru, rx);
-    matmul3(vx, cs.R, M1);
-    matmul3(cs.Gi, M1, Ws);  // ∂ω/∂r_α = −G⁻¹[ũ']×R
-    matmul3(cs.Gi, rx, Wd);  // ∂ω/∂r'_α = G⁻¹[Rũ]×
-    for (int r = 0; r < 3; ++r)
-      for (int k = 0; k < 3; ++k) Ws[r][k] = -Ws[r][k];
+    double Ws[3][3], Wd[3][3], Ts[3][3], Td[3][3];
+    rotation(i, u, v, Ws, Wd);
     matmul3(cx, Ws, Ts);
     matmul3(cx, Wd, Td);
     for (int r = 0; r < 3; ++r)
@@ -88,32 +101,36 @@ inline void cov_range(const Problem& p, const CovSetup& cs, int64_t start, int64
   }
 }
 
-}  // namespace method1_detail
+// The summed upper triangle of a propagation into the symmetric cov (7×7, leading npar block).
+inline void symmetric_from_upper(const double* sums, int npar, double* cov) {
+  for (int r = 0; r < npar; ++r)
+    for (int q = r; q < npar; ++q) cov[7 * r + q] = cov[7 * q + r] = sums[7 * r + q];
+}
 
 // The first-order covariance of Method 1 at (R, s), a priori (per unit ε²), into cov (7×7).
 inline void method1_covariance(const Problem& p, const Prepared& pr, const double R[3][3], double s, int npar,
                                Passes& passes, double* cov) {
-  method1_detail::CovSetup cs;
-  for (int k = 0; k < 3; ++k) {
-    cs.c[k] = pr.c[k];
-    cs.cp[k] = pr.cp[k];
-  }
-  mat3_copy(R, cs.R);
-  matvec3(R, pr.c, cs.Rc);
-  cs.s = s;
-  cs.S = pr.Ssrc[0][0] + pr.Ssrc[1][1] + pr.Ssrc[2][2];
-  cs.npar = npar;
-  cs.n = p.n;
-  double B[3][3], G[3][3];
+  const PropagationSetup cs = propagation_setup(pr, R, s, npar, p.n);
+  double B[3][3], G[3][3], Gi[3][3];
   matmul3(pr.K, R, B, false, true);
   const double tr = B[0][0] + B[1][1] + B[2][2];
   for (int r = 0; r < 3; ++r)
     for (int q = 0; q < 3; ++q) G[r][q] = (r == q ? tr : 0.0) - 0.5 * (B[r][q] + B[q][r]);
-  if (!inverse3(G, cs.Gi)) return;  // cov stays inf: the rotation is not determined
+  if (!inverse3(G, Gi)) return;  // cov stays inf: the rotation is not determined
+  auto rotation = [&](int64_t, const double* u, const double* v, double Ws[3][3], double Wd[3][3]) {
+    double vx[3][3], rx[3][3], M1[3][3], Ru[3];
+    matvec3(cs.R, u, Ru);
+    hat(v, vx);
+    hat(Ru, rx);
+    matmul3(vx, cs.R, M1);
+    matmul3(Gi, M1, Ws);  // ∂ω/∂r_α = −G⁻¹[ũ']×R
+    for (int r = 0; r < 3; ++r)
+      for (int k = 0; k < 3; ++k) Ws[r][k] = -Ws[r][k];
+    matmul3(Gi, rx, Wd);  // ∂ω/∂r'_α = G⁻¹[Rũ]×
+  };
   double sums[49];
-  passes.sum(49, [&](int64_t st, int64_t e, double* row) { method1_detail::cov_range(p, cs, st, e, row); }, sums);
-  for (int r = 0; r < npar; ++r)
-    for (int q = r; q < npar; ++q) cov[7 * r + q] = cov[7 * q + r] = sums[7 * r + q];
+  passes.sum(49, [&](int64_t st, int64_t e, double* row) { propagate_range(p, cs, rotation, st, e, row); }, sums);
+  symmetric_from_upper(sums, npar, cov);
 }
 
 }  // namespace sim3fit
