@@ -107,8 +107,13 @@ void bind_fit(nb::module_& m) {
       .def_ro("collinearity", &FitInfo::collinearity)
       .def_ro("singular_h", &FitInfo::singular_h);
 
+  // The tolerances of the checks, defined once in the core (checks.hpp, frame.hpp) and read by
+  // the public layer's own checks (sim3fit._validate).
   m.attr("RANGE_MIN") = kRangeMin;
   m.attr("RANGE_MAX") = kRangeMax;
+  m.attr("SYM_TOL") = kSymTol;
+  m.attr("PSD_TOL") = kPsdTol;
+  m.attr("COLLINEAR_TOL") = kCollinearTol;
   m.attr("ACC_SIZE") = acc::SIZE;
   m.attr("GTOL_LIMIT") = lm_detail::kGtolLimit;
 

@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import _core
+
 __all__ = ["as_points", "as_covariances", "check_geometry", "GeometryError"]
 
 # Relative tolerances for symmetric / PSD tests of covariance matrices (as given, before scaling).
-_SYM_TOL = 1e-9
-_PSD_TOL = 1e-10
+_SYM_TOL = _core.SYM_TOL
+_PSD_TOL = _core.PSD_TOL
 # Perpendicular RMS spread below this fraction of the largest one: the points lie on a line.
-_COLLINEAR_TOL = 1e-9
+_COLLINEAR_TOL = _core.COLLINEAR_TOL
 
 
 class GeometryError(ValueError):
@@ -80,11 +82,13 @@ def as_points(x, name, min_points=3) -> np.ndarray:
     return a
 
 
-NONFINITE, ASYMMETRIC, NOT_PSD, OUT_OF_RANGE = 1, 2, 3, 4
+# the core's defect kinds (one source: sim3fit._core.DefectKind)
+NONFINITE, ASYMMETRIC, NOT_PSD, OUT_OF_RANGE = (int(_core.DefectKind.NONFINITE), int(_core.DefectKind.ASYMMETRIC),
+                                                int(_core.DefectKind.NOT_PSD), int(_core.DefectKind.RANGE))
 # Magnitudes whose squares and inverses stay normal float64 numbers (coordinates up to RANGE_MAX,
 # covariance matrices either zero or with largest entry in [RANGE_MIN, RANGE_MAX]).
-RANGE_MIN = 1e-150
-RANGE_MAX = 1e150
+RANGE_MIN = _core.RANGE_MIN
+RANGE_MAX = _core.RANGE_MAX
 DEFECT_MESSAGES = {NONFINITE: "contains NaN or Inf", ASYMMETRIC: "is not symmetric",
                    NOT_PSD: "is not positive semi-definite",
                    OUT_OF_RANGE: (f"has entries outside [{RANGE_MIN:g}, {RANGE_MAX:g}] in size, where float64 "
