@@ -15,6 +15,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from sim3fit.cli import main
@@ -38,6 +39,15 @@ EXPECTED = [
     ("ok_comments_blank_lines.csv", GOOD_DST, [], OK, None),
     ("ok_uppercase_spaces.csv", GOOD_DST, [], OK, None),  # " X , Y , Z ", padded numbers
     ("ok_columns_reordered_cov.csv", GOOD_DST, [], OK, None),
+    ("ok_semicolons.csv", GOOD_DST, [], OK, None),  # delimiters found from the header line
+    ("ok_tab.csv", GOOD_DST, [], OK, None),
+    ("ok_whitespace.csv", GOOD_DST, [], OK, None),  # runs of blanks, a tab among them, leading blanks
+    ("ok_trailing_comma.csv", GOOD_DST, [], OK, None),  # a delimiter at the end of every line
+    ("ok_trailing_semicolon.csv", GOOD_DST, [], OK, None),
+    ("ok_trailing_comma_rows_only.csv", GOOD_DST, [], OK, None),  # ... or of some rows only
+    ("ok_extra_columns.csv", GOOD_DST, [], OK, None),  # name, sigma, epoch ignored
+    ("ok_unnamed_index_column.csv", GOOD_DST, [], OK, None),  # pandas' to_csv: an unnamed first column
+    ("ok_repeated_ignored_columns.csv", GOOD_DST, [], OK, None),
     (GOOD_SRC, "dst_cov_zero.csv", [], OK, None),  # exact dst points, src noisy
     ("cov_zero_both.csv", GOOD_DST, [], OK, None),  # exact src points, dst identity covariances
     ("good_src_ids.csv", "ids_unmatched_dst.csv", ["--allow-unmatched"], OK, None),
@@ -45,12 +55,18 @@ EXPECTED = [
     # a mirrored destination is fitted (best proper rotation) with one warning line
     (GOOD_SRC, "geometry_mirrored_dst.csv", [], OK, r"^sim3fit: warning: dst looks like a mirror image of src"),
     # --- headers --------------------------------------------------------------------------------
-    ("header_unknown_column.csv", GOOD_DST, [], BAD, ERROR + r"header_unknown_column\.csv: line 1: unknown column\(s\) 'w' \(expected x, y, z"),
+    # unknown columns are ignored, and named when a required one is missing (a typo shows)
+    ("header_unknown_column.csv", GOOD_DST, [], BAD,
+     ERROR + r"header_unknown_column\.csv: line 1: missing column\(s\) z; unknown column\(s\) 'w' are ignored "
+     r"\(expected x, y, z, optional id and cxx, cxy, cxz, cyy, cyz, czz\)$"),
+    ("header_unknown_and_extra_columns.csv", GOOD_DST, [], BAD,
+     ERROR + r"header_unknown_and_extra_columns\.csv: line 1: missing column\(s\) z; unknown column\(s\) 'w', 'name' are ignored"),
+    ("header_duplicate_with_extra.csv", GOOD_DST, [], BAD, ERROR + r"header_duplicate_with_extra\.csv: line 1: duplicate column\(s\) x$"),
+    ("header_absent_trailing_comma.csv", GOOD_DST, [], BAD,
+     ERROR + r"header_absent_trailing_comma\.csv: line 1: no header row \(expected column names x,y,z\)$"),
     ("header_missing_z.csv", GOOD_DST, [], BAD, ERROR + r"header_missing_z\.csv: line 1: missing column\(s\) z$"),
     ("header_duplicate.csv", GOOD_DST, [], BAD, ERROR + r"header_duplicate\.csv: line 1: duplicate column\(s\) x$"),
     ("header_absent.csv", GOOD_DST, [], BAD, ERROR + r"header_absent\.csv: line 1: no header row \(expected column names x,y,z\)$"),
-    ("header_semicolons.csv", GOOD_DST, [], BAD, ERROR + r"header_semicolons\.csv: line 1: unknown column\(s\) 'x;y;z'"),
-    ("header_trailing_comma.csv", GOOD_DST, [], BAD, ERROR + r"header_trailing_comma\.csv: line 1: unknown column\(s\) ''"),
     ("header_partial_covariance.csv", GOOD_DST, [], BAD,
      ERROR + r"header_partial_covariance\.csv: line 1: covariance columns must be all six or none; missing cxy, cxz, cyz$"),
     # --- numbers ----------------------------------------------------------------------------------
@@ -59,12 +75,21 @@ EXPECTED = [
     ("nan.csv", GOOD_DST, [], BAD, ERROR + r"nan\.csv: line 5, column z: 'nan' is not finite$"),
     ("inf.csv", GOOD_DST, [], BAD, ERROR + r"inf\.csv: line 3, column x: '-inf' is not finite$"),
     ("overflow.csv", GOOD_DST, [], BAD, ERROR + r"overflow\.csv: line 7, column z: '1e400' is not finite$"),
-    ("decimal_comma.csv", GOOD_DST, [], BAD, ERROR + r"decimal_comma\.csv: line 7, column x: '3,5' is not a number$"),
+    ("decimal_comma.csv", GOOD_DST, [], BAD,
+     ERROR + r"decimal_comma\.csv: line 7, column x: '3,5' is not a number \(decimal commas are not read; write 3\.5\)$"),
+    ("semicolon_decimal_comma.csv", GOOD_DST, [], BAD,
+     ERROR + r"semicolon_decimal_comma\.csv: line 7, column x: '3,5' is not a number \(decimal commas are not read; write 3\.5\)$"),
+    # quoted fields spanning lines: positions are the file's lines, not the rows' count (was line 7)
+    ("multiline_field_then_bad_number.csv", GOOD_DST, [], BAD,
+     ERROR + r"multiline_field_then_bad_number\.csv: line 10, column z: 'two' is not a number$"),
     # --- rows --------------------------------------------------------------------------------------
     ("row_missing_field.csv", GOOD_DST, [], BAD, ERROR + r"row_missing_field\.csv: line 4: 2 fields, but the header has 3$"),
     ("row_extra_field.csv", GOOD_DST, [], BAD, ERROR + r"row_extra_field\.csv: line 6: 4 fields, but the header has 3$"),
     ("rows_ragged.csv", GOOD_DST, [], BAD, ERROR + r"rows_ragged\.csv: line 2: 1 fields?, but the header has 3$"),
-    ("unterminated_quote.csv", GOOD_DST, [], BAD, ERROR + r"unterminated_quote\.csv: line 7"),
+    ("whitespace_row_missing_field.csv", GOOD_DST, [], BAD,
+     ERROR + r"whitespace_row_missing_field\.csv: line 4: 2 fields, but the header has 3$"),
+    ("unterminated_quote.csv", GOOD_DST, [], BAD,
+     ERROR + r"unterminated_quote\.csv: line 7: a quoted field is not closed \(a \" without its closing \" takes in the rest of the file\)$"),
     ("too_few_points.csv", GOOD_DST, [], BAD, ERROR + r"too_few_points\.csv has 2 points and good_dst\.csv has 6"),
     (GOOD_SRC, "dst_five_rows.csv", [], BAD, ERROR + r"good_src\.csv has 6 points and dst_five_rows\.csv has 5; without an id column"),
     # --- empty or not text --------------------------------------------------------------------------
@@ -81,16 +106,19 @@ EXPECTED = [
     (GOOD_SRC, "no_such_file.csv", [], BAD, ERROR + r"no_such_file\.csv: no such file$"),
     # --- ids ---------------------------------------------------------------------------------------
     ("ids_duplicate.csv", GOOD_DST, [], BAD, ERROR + r"ids_duplicate\.csv: line 5: duplicate id 'b' \(first on line 3\)$"),
-    ("ids_empty.csv", GOOD_DST, [], BAD, ERROR + r"ids_empty\.csv: line 4: empty id$"),
+    ("ids_empty.csv", GOOD_DST, [], BAD, ERROR + r"ids_empty\.csv: line 4, column id: empty id$"),
     ("good_src_ids.csv", "ids_unmatched_dst.csv", [], BAD,
-     ERROR + r"2 unmatched id\(s\): f \(only in good_src_ids\.csv\), g \(only in ids_unmatched_dst\.csv\); pass --allow-unmatched"),
+     ERROR + r"2 unmatched id\(s\): f \(only in good_src_ids\.csv, line 7\), g \(only in ids_unmatched_dst\.csv, line 7\); "
+     r"pass --allow-unmatched to fit the common ones$"),
     ("good_src_ids.csv", GOOD_DST, [], BAD, ERROR + r"good_src_ids\.csv has an id column but good_dst\.csv does not"),
     (GOOD_SRC, "good_dst_ids.csv", [], BAD, ERROR + r"good_dst_ids\.csv has an id column but good_src\.csv does not"),
     # only 2 ids in common: too few points after matching (the message names the argument, not the files)
     ("good_src_ids.csv", "ids_too_few_common_dst.csv", ["--allow-unmatched"], BAD, ERROR + r"src has 2 points; at least 3 are needed$"),
     # --- covariances -------------------------------------------------------------------------------
-    ("cov_not_psd.csv", GOOD_DST, [], BAD, ERROR + r"cov_not_psd\.csv: line 5: covariance\[3\] is not positive semi-definite \(eigenvalues"),
-    ("cov_negative_variance.csv", GOOD_DST, [], BAD, ERROR + r"cov_negative_variance\.csv: line 7: covariance\[5\] is not positive semi-definite"),
+    ("cov_not_psd.csv", GOOD_DST, [], BAD,
+     ERROR + r"cov_not_psd\.csv: line 5: covariance cxx\.\.czz is not positive semi-definite \(eigenvalues \[-1\.  1\.  3\.\]\)$"),
+    ("cov_negative_variance.csv", GOOD_DST, [], BAD,
+     ERROR + r"cov_negative_variance\.csv: line 7: covariance cxx\.\.czz is not positive semi-definite"),
     ("cov_text.csv", GOOD_DST, [], BAD, ERROR + r"cov_text\.csv: line 3, column cyy: 'big' is not a number$"),
     ("cov_zero_both.csv", "dst_cov_zero.csv", [], BAD, ERROR + r"src_cov/dst_cov: s²·R·V0\[r\]·Rᵀ \+ V0\[r'\] is singular for 6 point\(s\)"),
     # --- geometry: exit 1 ------------------------------------------------------------------------------
@@ -145,9 +173,14 @@ def test_corpus_through_main(case, capsys, monkeypatch):
 
 
 @pytest.mark.parametrize("src", ["ok_crlf.csv", "ok_cr_only.csv", "ok_bom.csv", "ok_quoted.csv",
-                                 "ok_comments_blank_lines.csv", "ok_uppercase_spaces.csv"])
+                                 "ok_comments_blank_lines.csv", "ok_uppercase_spaces.csv", "ok_semicolons.csv",
+                                 "ok_tab.csv", "ok_whitespace.csv", "ok_trailing_comma.csv",
+                                 "ok_trailing_semicolon.csv", "ok_trailing_comma_rows_only.csv",
+                                 "ok_extra_columns.csv", "ok_unnamed_index_column.csv",
+                                 "ok_repeated_ignored_columns.csv"])
 def test_valid_variants_give_the_same_fit(src, capsys, monkeypatch):
-    # CRLF, BOM, quotes, comments, padding: the same numbers as the plain file, so the same fit
+    # CRLF, BOM, quotes, comments, padding, other delimiters, extra columns: the same numbers as
+    # the plain file, so the same fit
     monkeypatch.chdir(CORPUS)
     fits = []
     for name in (GOOD_SRC, src):
@@ -196,3 +229,177 @@ def test_corpus_through_a_subprocess(case):
     proc = subprocess.run([sys.executable, "-m", "sim3fit.cli", "fit", src, dst, *extra], cwd=CORPUS,
                           capture_output=True, text=True, timeout=300, env=env)
     check(proc.returncode, proc.stdout, proc.stderr, expected_code, pattern)
+
+
+# --- the reader as a library: delimiter=, id_column=, what the PointSet records ------------------
+
+from sim3fit.io import (PointSet, match_points, pair_rows, read_points_csv, read_similarity_json,  # noqa: E402
+                        write_points_csv)
+
+POINTS = [[0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10], [10, 10, 10], [3, 7, 2]]
+
+
+def write_text(tmp_path, name, text):
+    p = tmp_path / name
+    p.write_bytes(text.encode("utf-8"))
+    return str(p)
+
+
+@pytest.mark.parametrize("name,delimiter", [("ok_semicolons.csv", ";"), ("ok_tab.csv", "\t"),
+                                            ("ok_whitespace.csv", " "), ("good_src.csv", ","),
+                                            ("ok_trailing_semicolon.csv", ";")])
+def test_the_delimiter_is_found_from_the_header(name, delimiter):
+    ps = read_points_csv(CORPUS / name)
+    assert ps.delimiter == delimiter and ps.columns == ("x", "y", "z") and ps.ignored_columns == ()
+    assert ps.points.tolist() == POINTS
+
+
+@pytest.mark.parametrize("given,name", [(",", "good_src.csv"), ("comma", "good_src.csv"), (";", "ok_semicolons.csv"),
+                                        ("Semicolon", "ok_semicolons.csv"), ("tab", "ok_tab.csv"), ("\t", "ok_tab.csv"),
+                                        ("whitespace", "ok_whitespace.csv"), (" ", "ok_whitespace.csv"),
+                                        ("auto", "ok_tab.csv"), (None, "ok_whitespace.csv")])
+def test_every_documented_delimiter_value_is_accepted(given, name):
+    assert read_points_csv(CORPUS / name, delimiter=given).points.tolist() == POINTS
+
+
+@pytest.mark.parametrize("bad", ["|", "", "spaces", 1, b","])
+def test_an_unknown_delimiter_is_refused(bad):
+    with pytest.raises(ValueError, match=r"^delimiter must be one of 'auto', 'comma', 'semicolon', 'tab', "
+                                         r"'whitespace' \(or the character ',', ';', '\\t', ' '\), got "):
+        read_points_csv(CORPUS / GOOD_SRC, delimiter=bad)
+
+
+def test_a_wrong_delimiter_says_what_the_header_looks_like():
+    with pytest.raises(ValueError, match=r"ok_semicolons\.csv: line 1: missing column\(s\) x, y, z; unknown column\(s\) "
+                                         r"'x;y;z' are ignored \(.*\); the header was split at commas: is the "
+                                         r"delimiter a semicolon\?$"):
+        read_points_csv(CORPUS / "ok_semicolons.csv", delimiter="comma")
+
+
+def test_extra_columns_are_recorded_and_kept_verbatim():
+    ps = read_points_csv(CORPUS / "ok_extra_columns.csv")
+    assert ps.ids is None and ps.id_column is None
+    assert ps.columns == ("name", "x", "y", "z", "sigma", "epoch")
+    assert ps.ignored_columns == ("name", "sigma", "epoch")
+    assert ps.ignored_values[2] == ("east", "0.02", "2011.5")
+    assert ps.lines == (2, 3, 4, 5, 6, 7)
+    unnamed = read_points_csv(CORPUS / "ok_unnamed_index_column.csv")
+    assert unnamed.ignored_columns == ("",) and unnamed.ignored_values[5] == ("5",)
+    repeated = read_points_csv(CORPUS / "ok_repeated_ignored_columns.csv")
+    assert repeated.ignored_columns == ("name", "name")  # the ',,' at the end of the lines are no columns
+
+
+def test_the_id_column_can_be_chosen(tmp_path):
+    text = "Station,id,x,y,z\nP1,9,0,0,0\nP2,8,10,0,0\nP3,7,0,10,0\n"
+    p = write_text(tmp_path, "s.csv", text)
+    assert read_points_csv(p).ids == ("9", "8", "7")  # default: the column named id
+    ps = read_points_csv(p, id_column="station")  # case-insensitive
+    assert ps.ids == ("P1", "P2", "P3") and ps.id_column == "Station" and ps.ignored_columns == ("id",)
+    with pytest.raises(ValueError, match=r"s\.csv: line 1: no id column 'name' \(the header has 'Station', 'id', "
+                                         r"'x', 'y', 'z'\)$"):
+        read_points_csv(p, id_column="name")
+    with pytest.raises(ValueError, match=r"^id_column must name a column other than x, y, z and cxx, cxy, cxz, "
+                                         r"cyy, cyz, czz, got 'X'$"):
+        read_points_csv(p, id_column="X")
+    for bad in ("", "  ", 3):
+        with pytest.raises(ValueError, match=r"^id_column must be a column name, got "):
+            read_points_csv(p, id_column=bad)
+    empty = write_text(tmp_path, "e.csv", "x,y,z,station\n0,0,0,A\n1,0,0,\n")
+    with pytest.raises(ValueError, match=r"e\.csv: line 3, column station: empty id$"):
+        read_points_csv(empty, id_column="station")
+    dup = write_text(tmp_path, "d.csv", "x,y,z,station\n0,0,0,A\n1,0,0,B\n# note\n2,0,0,A\n")
+    with pytest.raises(ValueError, match=r"d\.csv: line 5: duplicate id 'A' \(first on line 2\)$"):
+        read_points_csv(dup, id_column="station")
+
+
+def test_positions_are_file_lines_whatever_the_line_ends(tmp_path):
+    # \r\n, \r and \n end lines; \x0b, \x0c, \x1c, \x85 and \u2028 do not (str.splitlines would
+    # split there and shift every later line number)
+    text = "x,y,z,name\r\n0,0,0,a\x0bb\r1,0,0,c\x0cd\n0,1,0,e\x85f\u2028g\n0,0,1,h\x1ci\n1,1,oops,j\n"
+    p = write_text(tmp_path, "lines.csv", text)
+    with pytest.raises(ValueError, match=r"lines\.csv: line 6, column z: 'oops' is not a number$"):
+        read_points_csv(p)
+    ps = read_points_csv(write_text(tmp_path, "ok.csv", text.replace("oops", "1")))
+    assert ps.lines == (2, 3, 4, 5, 6) and ps.ignored_values[2] == ("e\x85f\u2028g",)
+
+
+def test_a_quoted_field_keeps_its_line_break_and_the_lines_are_counted(tmp_path):
+    text = (CORPUS / "multiline_field_then_bad_number.csv").read_text().replace("two", "2")
+    ps = read_points_csv(write_text(tmp_path, "m.csv", text))
+    assert ps.lines == (2, 4, 5, 8, 9, 10)
+    assert ps.ignored_values[0] == ("first\nsecond line",) and ps.ignored_values[2] == ("also\nmulti\nline",)
+
+
+def test_csv_module_errors_name_the_line(tmp_path):
+    p = write_text(tmp_path, "big.csv", "x,y,z\n1,2,3\n4,5," + "6" * 200_000 + "\n")
+    with pytest.raises(ValueError, match=r"big\.csv: line 3: malformed CSV \(field larger than field limit"):
+        read_points_csv(p)
+
+
+def test_covariance_defects_name_the_line_not_a_row_index(tmp_path):
+    p = write_text(tmp_path, "c.csv", "x,y,z,cxx,cxy,cxz,cyy,cyz,czz\n0,0,0,1,0,0,1,0,1\n# a comment\n"
+                                      "1,0,0,1e200,0,0,1e200,0,1e200\n")
+    with pytest.raises(ValueError, match=r"c\.csv: line 4: covariance cxx\.\.czz has entries outside \[1e-150, "
+                                         r"1e\+150\] in size"):
+        read_points_csv(p)
+
+
+def test_unmatched_ids_name_file_and_line():
+    a = read_points_csv(CORPUS / "good_src_ids.csv")
+    b = read_points_csv(CORPUS / "ids_unmatched_dst.csv")
+    rows_a, rows_b, ids, unmatched = pair_rows(a, b, allow_unmatched=True)
+    assert ids == ("a", "b", "c", "d", "e") and rows_a.tolist() == [0, 1, 2, 3, 4] and rows_b.tolist() == [0, 1, 2, 3, 4]
+    assert unmatched == ["f (only in %s, line 7)" % a.source, "g (only in %s, line 7)" % b.source]
+    assert match_points(a, b, allow_unmatched=True)[5] == unmatched
+    # sets made in memory have no lines to name
+    m = PointSet(np.zeros((3, 3)), None, ("p", "q", "r"), source="mem")
+    n = PointSet(np.zeros((3, 3)), None, ("p", "q", "s"), source="mem2")
+    with pytest.raises(ValueError, match=r"^2 unmatched id\(s\): r \(only in mem\), s \(only in mem2\); pass"):
+        match_points(m, n)
+
+
+@pytest.mark.parametrize("name", ["ok_extra_columns.csv", "ok_semicolons.csv", "ok_whitespace.csv", "ok_tab.csv",
+                                  "ok_unnamed_index_column.csv", "multiline_field_then_bad_number.csv",
+                                  "ok_columns_reordered_cov.csv", "good_src_ids.csv"])
+def test_written_like_the_input_it_reads_back_the_same(name, tmp_path):
+    source = CORPUS / name
+    if name.startswith("multiline"):
+        source = Path(write_text(tmp_path, "in.csv", source.read_text().replace("two", "2")))
+    ps = read_points_csv(source)
+    out = tmp_path / "out.csv"
+    write_points_csv(out, ps.points * 2, None if ps.cov is None else ps.cov * 4, ps.ids, like=ps)
+    back = read_points_csv(out)
+    assert back.columns == ps.columns and back.delimiter == ps.delimiter and back.ids == ps.ids
+    assert back.ignored_columns == ps.ignored_columns and back.ignored_values == ps.ignored_values
+    np.testing.assert_array_equal(back.points, ps.points * 2)
+    if ps.cov is not None:
+        np.testing.assert_array_equal(back.cov, ps.cov * 4)
+
+
+def test_written_with_blanks_empty_and_spaced_fields_are_quoted(tmp_path):
+    p = write_text(tmp_path, "w.csv", 'name   x y z  note\n"station one" 0 0 0 ""\nb 1 0 0 "a ""q"""\n')
+    ps = read_points_csv(p)
+    assert ps.delimiter == " " and ps.ignored_values == (("station one", ""), ("b", 'a "q"'))
+    out = tmp_path / "o.csv"
+    write_points_csv(out, ps.points, like=ps)
+    assert out.read_text().splitlines()[1] == '"station one" 0.0 0.0 0.0 ""'
+    assert read_points_csv(out).ignored_values == ps.ignored_values
+
+
+def test_write_points_csv_without_a_template(tmp_path):
+    import io as _io
+
+    buf = _io.StringIO()
+    write_points_csv(buf, np.eye(3), np.stack([np.eye(3)] * 3), ["a", "b", "c"])
+    assert buf.getvalue().splitlines()[:2] == ["id,x,y,z,cxx,cxy,cxz,cyy,cyz,czz",
+                                               "a,1.0,0.0,0.0,1.0,0.0,0.0,1.0,0.0,1.0"]
+    with pytest.raises(ValueError, match=r"^like has 6 points, but points has 3$"):
+        write_points_csv(buf, np.eye(3), like=read_points_csv(CORPUS / GOOD_SRC))
+
+
+def test_read_similarity_json(tmp_path):
+    import sim3fit
+
+    T = sim3fit.Similarity.from_rotvec([0.1, 0.2, 0.3], [1, 2, 3], 1.5)
+    p = write_text(tmp_path, "t.json", json.dumps({"R": T.R.tolist(), "t": T.t.tolist(), "s": T.s, "other": 1}))
+    assert read_similarity_json(p) == T
