@@ -38,7 +38,7 @@ EXPECTED = [
     ("ok_quoted.csv", GOOD_DST, [], OK, None),  # every field quoted
     ("ok_comments_blank_lines.csv", GOOD_DST, [], OK, None),
     ("ok_uppercase_spaces.csv", GOOD_DST, [], OK, None),  # " X , Y , Z ", padded numbers
-    ("ok_columns_reordered_cov.csv", GOOD_DST, [], OK, None),
+    ("ok_columns_reordered_cov.csv", "good_dst_cov.csv", [], OK, None),
     ("ok_semicolons.csv", GOOD_DST, [], OK, None),  # delimiters found from the header line
     ("ok_tab.csv", GOOD_DST, [], OK, None),
     ("ok_whitespace.csv", GOOD_DST, [], OK, None),  # runs of blanks, a tab among them, leading blanks
@@ -48,8 +48,18 @@ EXPECTED = [
     ("ok_extra_columns.csv", GOOD_DST, [], OK, None),  # name, sigma, epoch ignored
     ("ok_unnamed_index_column.csv", GOOD_DST, [], OK, None),  # pandas' to_csv: an unnamed first column
     ("ok_repeated_ignored_columns.csv", GOOD_DST, [], OK, None),
-    (GOOD_SRC, "dst_cov_zero.csv", [], OK, None),  # exact dst points, src noisy
-    ("cov_zero_both.csv", GOOD_DST, [], OK, None),  # exact src points, dst identity covariances
+    # covariances in one file only: the other file's points declared exact
+    (GOOD_SRC, "good_dst_cov.csv", ["--exact", "src"], OK, None),
+    ("good_dst_cov.csv", GOOD_SRC, ["--exact", "dst"], OK, None),
+    ("dst_cov_zero.csv", GOOD_SRC, ["--exact", "dst"], BAD,  # both exact: nothing to weigh them by
+     ERROR + r"src_cov/dst_cov: s²·R·V0\[r\]·Rᵀ \+ V0\[r'\] is singular for 6 point\(s\)"),
+    (GOOD_SRC, GOOD_DST, ["--exact", "dst"], OK, None),  # identity for src, exact dst
+    # the id column chosen by name; the other 'id' column (not unique) is then ignored
+    ("ok_station_src.csv", "ok_station_dst.csv", ["--id-column", "station"], OK, None),
+    ("ok_station_src.csv", "ok_station_dst.csv", ["--id-column", "STATION", "--json"], OK, None),
+    ("ok_semicolons.csv", "ok_trailing_semicolon.csv", ["--delimiter", "semicolon"], OK, None),
+    ("ok_semicolons.csv", "ok_station_dst.csv", ["--delimiter", ";"], OK, None),
+    ("ok_whitespace.csv", GOOD_DST, ["--delimiter", "auto"], OK, None),
     ("good_src_ids.csv", "ids_unmatched_dst.csv", ["--allow-unmatched"], OK, None),
     ("good_src.csv", "good_dst.csv", ["--rigid", "--method", "isotropic"], OK, None),
     # a mirrored destination is fitted (best proper rotation) with one warning line
@@ -113,7 +123,15 @@ EXPECTED = [
     ("good_src_ids.csv", GOOD_DST, [], BAD, ERROR + r"good_src_ids\.csv has an id column but good_dst\.csv does not"),
     (GOOD_SRC, "good_dst_ids.csv", [], BAD, ERROR + r"good_dst_ids\.csv has an id column but good_src\.csv does not"),
     # only 2 ids in common: too few points after matching (the message names the argument, not the files)
-    ("good_src_ids.csv", "ids_too_few_common_dst.csv", ["--allow-unmatched"], BAD, ERROR + r"src has 2 points; at least 3 are needed$"),
+    ("good_src_ids.csv", "ids_too_few_common_dst.csv", ["--allow-unmatched"], BAD,
+     ERROR + r"good_src_ids\.csv and ids_too_few_common_dst\.csv have 2 id\(s\) in common; at least 3 points are needed$"),
+    ("too_few_points.csv", "too_few_points.csv", [], BAD, ERROR + r"too_few_points\.csv and too_few_points\.csv have 2 point\(s\); at least 3 are needed$"),
+    # the fit's own range check, mapped to the file line of the point it refuses (dst row 3 = line 4)
+    ("good_src_ids.csv", "coordinate_too_large_dst_ids.csv", [], BAD,
+     ERROR + r"coordinate_too_large_dst_ids\.csv: line 4: dst has coordinates of magnitude 1e\+200 > 1e\+150, beyond"),
+    ("ok_station_src.csv", "ok_station_dst.csv", [], BAD, ERROR + r"ok_station_src\.csv: line 3: duplicate id '1' \(first on line 2\)$"),
+    ("good_src_ids.csv", "ok_station_dst.csv", ["--id-column", "station"], BAD,
+     ERROR + r"good_src_ids\.csv: line 1: no id column 'station' \(the header has 'id', 'x', 'y', 'z'\)$"),
     # --- covariances -------------------------------------------------------------------------------
     ("cov_not_psd.csv", GOOD_DST, [], BAD,
      ERROR + r"cov_not_psd\.csv: line 5: covariance cxx\.\.czz is not positive semi-definite \(eigenvalues \[-1\.  1\.  3\.\]\)$"),
@@ -121,6 +139,16 @@ EXPECTED = [
      ERROR + r"cov_negative_variance\.csv: line 7: covariance cxx\.\.czz is not positive semi-definite"),
     ("cov_text.csv", GOOD_DST, [], BAD, ERROR + r"cov_text\.csv: line 3, column cyy: 'big' is not a number$"),
     ("cov_zero_both.csv", "dst_cov_zero.csv", [], BAD, ERROR + r"src_cov/dst_cov: s²·R·V0\[r\]·Rᵀ \+ V0\[r'\] is singular for 6 point\(s\)"),
+    # covariances in one file only: refused, unless the other's points are declared exact
+    (GOOD_SRC, "dst_cov_zero.csv", [], BAD,
+     ERROR + r"dst_cov_zero\.csv has covariance columns but good_src\.csv has none: add them to good_src\.csv, "
+     r"or pass --exact src if its points are exact$"),
+    ("cov_zero_both.csv", GOOD_DST, [], BAD,
+     ERROR + r"cov_zero_both\.csv has covariance columns but good_dst\.csv has none: add them to good_dst\.csv, "
+     r"or pass --exact dst if its points are exact$"),
+    ("good_dst_cov.csv", GOOD_SRC, ["--exact", "src"], BAD,
+     ERROR + r"--exact src: good_dst_cov\.csv has covariance columns; --exact is for a file without them, whose points are then taken as exact$"),
+    (GOOD_SRC, GOOD_DST, ["--exact", "both"], BAD, r"^sim3fit fit: error: argument --exact: invalid choice: 'both' \(choose from 'src', 'dst'\)$"),
     # --- geometry: exit 1 ------------------------------------------------------------------------------
     ("geometry_collinear.csv", GOOD_DST, [], FAILED, DEGENERATE + r"src: the points lie on a line"),
     ("geometry_two_distinct_points.csv", GOOD_DST, [], FAILED, DEGENERATE + r"src: the points lie on a line"),
@@ -131,6 +159,13 @@ EXPECTED = [
     (GOOD_SRC, GOOD_DST, ["--max-iter", "ten"], BAD, r"^sim3fit fit: error: argument --max-iter: invalid int value: 'ten'$"),
     (GOOD_SRC, GOOD_DST, ["--method", "umeyama"], BAD, r"^sim3fit fit: error: argument --method: invalid choice: 'umeyama'"),
     (GOOD_SRC, GOOD_DST, ["--frobnicate"], BAD, r"^sim3fit: error: unrecognized arguments: --frobnicate$"),
+    (GOOD_SRC, GOOD_DST, ["--delimiter", "pipe"], BAD, r"^sim3fit fit: error: argument --delimiter: invalid choice: 'pipe'"),
+    (GOOD_SRC, GOOD_DST, ["--delimiter", "semicolon"], BAD,
+     ERROR + r"good_src\.csv: line 2: missing column\(s\) x, y, z; unknown column\(s\) 'x,y,z' are ignored \(.*\); "
+     r"the header was split at semicolons: is the delimiter a comma\?$"),
+    (GOOD_SRC, GOOD_DST, ["--id-column", "x"], BAD,
+     ERROR + r"--id-column must name a column other than x, y, z and cxx, cxy, cxz, cyy, cyz, czz, got 'x'$"),
+    (GOOD_SRC, GOOD_DST, ["--id-column", " "], BAD, ERROR + r"--id-column must be a column name, got ' '$"),
 ]
 
 
@@ -155,7 +190,7 @@ def check(code, out, err, expected_code, pattern):
         assert len(lines) == 1, f"expected one line on stderr, got {len(lines)}: {err!r}"
         assert re.search(pattern, lines[0]), lines[0]
     if expected_code == OK:
-        assert "converged   True" in out
+        assert json.loads(out)["converged"] is True if out.startswith("{") else "converged   True" in out
 
 
 def test_every_corpus_file_is_in_the_table():
@@ -403,3 +438,4 @@ def test_read_similarity_json(tmp_path):
     T = sim3fit.Similarity.from_rotvec([0.1, 0.2, 0.3], [1, 2, 3], 1.5)
     p = write_text(tmp_path, "t.json", json.dumps({"R": T.R.tolist(), "t": T.t.tolist(), "s": T.s, "other": 1}))
     assert read_similarity_json(p) == T
+

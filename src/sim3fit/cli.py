@@ -8,28 +8,38 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import warnings
 
 import numpy as np
 
-from ._validate import GeometryError
+from ._validate import RANGE_MAX, GeometryError
 
 EXIT_OK, EXIT_FIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
 
-_FIT_EPILOG = """\
-CSV format: a header row, then one point per row. Columns x,y,z are required; an optional id
-column matches points between the files by id (otherwise rows are matched in order); optional
-columns cxx,cxy,cxz,cyy,cyz,czz give each point's covariance (upper triangle, in the coordinates'
-unit squared; omitted means the identity, i.e. equal isotropic noise). Lines starting with # are
-comments.
+_CSV_FORMAT = """\
+CSV format: a header row, then one point per row. Columns x,y,z are required; an id column
+(named id, or the one given by --id-column) matches points between the files by id (otherwise
+rows are matched in order); optional columns cxx,cxy,cxz,cyy,cyz,czz give each point's
+covariance (upper triangle, in the coordinates' unit squared). Other columns (name, sigma,
+epoch, ...) are ignored and listed in the output. The delimiter (comma, semicolon, tab or runs of
+blanks) is found from the header line unless --delimiter names it; a delimiter at the end of a
+line is allowed. Lines starting with # are comments. Positions in messages are 1-based file
+lines, and columns are named by their header.
+"""
 
+_FIT_EPILOG = _CSV_FORMAT + """
 The model is DST ≈ s·R·SRC + t. Covariances are taken as known up to one common factor ε²:
 the a-posteriori standard errors (scaled by the estimated ε̂) are reported; the χ² p-value and the
-a-priori covariance assume the covariances are absolute.
+a-priori covariance assume the covariances are absolute. When neither file has covariances, every
+point gets the identity (equal isotropic noise) and no p-value is reported. When only one file has
+them, the other's points must be declared exact with --exact.
 
 exit status: 0 success, 1 no convergence or degenerate fit, 2 bad input
 """
+
+_DELIMITER_CHOICES = ["auto", "comma", "semicolon", "tab", "whitespace", ",", ";"]
 
 
 class _Parser(argparse.ArgumentParser):
@@ -44,12 +54,15 @@ class _UsageError(Exception):
 
 
 def _build_parser():
+    from . import __version__
+
     p = _Parser(
         prog="sim3fit",
         description="Maximum-likelihood 3-D similarity (dst ≈ s·R·src + t) from points with "
         "per-point anisotropic covariances (Hara, Niitsuma & Kanatani 2011).",
         epilog="Run 'sim3fit COMMAND --help' for each command's options.",
     )
+    p.add_argument("--version", action="version", version=f"sim3fit {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
     f = sub.add_parser("fit", help="fit a similarity between two point files",
@@ -66,6 +79,10 @@ def _build_parser():
                    help="with id columns, fit the ids present in both files and report the others "
                    "(default: unmatched ids are an error)")
     f.add_argument("--max-iter", type=int, default=100, help="iteration limit of the LM (default 100)")
+    f.add_argument("--exact", choices=["src", "dst"], default=None,
+                   help="the points of this file (which has no covariance columns) are exact: their "
+                   "covariances are zero (needed when only the other file has covariances)")
+    _add_reader_options(f)
 
     r = sub.add_parser("reproduce", help="reproduce the paper's experiments",
                        description="Reproduce the experiments of Hara, Niitsuma & Kanatani (2011).")
@@ -93,15 +110,126 @@ def _build_parser():
     return p, r
 
 
-def _print_fit_table(fit, ids, unmatched, out):
+def _add_reader_options(parser):
+    parser.add_argument("--delimiter", choices=_DELIMITER_CHOICES, default="auto",
+                        metavar="{auto,comma,semicolon,tab,whitespace}",
+                        help="the CSV files' delimiter (also ',' or ';'); whitespace: runs of spaces "
+                        "and tabs; default auto: found from each file's header line")
+    parser.add_argument("--id-column", default=None, metavar="NAME",
+                        help="the column holding the point ids (default: id, if the file has one)")
+
+
+def _read(path, args):
+    from .io import read_points_csv
+
+    return read_points_csv(path, delimiter=args.delimiter, id_column=args.id_column)
+
+
+class _FitInput:
+    """The two files, which of their rows are paired, and the covariances given to the fit."""
+
+    def __init__(self, args):
+        from .io import id_column_argument, pair_rows
+
+        id_column_argument(args.id_column, "--id-column")  # names the option, not the function's argument
+        self.a, self.b = _read(args.src, args), _read(args.dst, args)
+        self.rows_a, self.rows_b, self.ids, self.unmatched = pair_rows(self.a, self.b, args.allow_unmatched)
+        n = len(self.rows_a)
+        if n < 3:
+            if self.ids is not None:
+                raise ValueError(f"{self.a.source} and {self.b.source} have {n} id(s) in common; "
+                                 "at least 3 points are needed")
+            raise ValueError(f"{self.a.source} and {self.b.source} have {n} point(s); at least 3 are needed")
+        self.src = np.ascontiguousarray(self.a.points[self.rows_a])
+        self.dst = np.ascontiguousarray(self.b.points[self.rows_b])
+        self._covariances(args.exact)
+
+    def _covariances(self, exact):
+        a, b = self.a, self.b
+        for side, ps in (("src", a), ("dst", b)):
+            if exact == side and ps.cov is not None:
+                raise ValueError(f"--exact {side}: {ps.source} has covariance columns; --exact is for a "
+                                 "file without them, whose points are then taken as exact")
+        if (a.cov is None) != (b.cov is None) and exact is None:
+            has, lacks, side = (a, b, "dst") if a.cov is not None else (b, a, "src")
+            raise ValueError(f"{has.source} has covariance columns but {lacks.source} has none: add them "
+                             f"to {lacks.source}, or pass --exact {side} if its points are exact")
+        # a p-value and eᵀWe mean something only with covariances from a file, not the identity
+        self.real_covariances = a.cov is not None or b.cov is not None
+        self.covariance_origin = {}
+        covs = []
+        for side, ps, rows in (("src", a, self.rows_a), ("dst", b, self.rows_b)):
+            if ps.cov is not None:
+                covs.append(np.ascontiguousarray(ps.cov[rows]))
+                self.covariance_origin[side] = "file"
+            elif exact == side:
+                # the library will take the scalar 0.0 for exact points; this one needs the array
+                covs.append(np.zeros((len(rows), 3, 3)))
+                self.covariance_origin[side] = "exact"
+            else:
+                covs.append(None)
+                self.covariance_origin[side] = "identity"
+        self.src_cov, self.dst_cov = covs
+
+    def ignored_note(self):
+        ignored = [(ps.source, ps.ignored_columns) for ps in (self.a, self.b) if ps.ignored_columns]
+        if not ignored:
+            return None
+        return "ignored column(s): " + "; ".join(
+            f"{source}: {', '.join(map(repr, names))}" for source, names in ignored)
+
+    def notes(self):
+        """What the JSON output notes: the ignored columns, and why there is no p-value."""
+        out = [self.ignored_note()] if self.ignored_note() else []
+        if not self.real_covariances:
+            out.append("no covariances in either file: every point was given the identity (equal "
+                       "isotropic noise), so there is no χ² p-value (p_value is null); the standard "
+                       "errors are scaled by the estimated noise level ε̂")
+        return out
+
+    def locate(self, message):
+        """message prefixed with the file and line of the point it names (None if it names none).
+
+        The library counts points of the paired arrays from 0; the files' lines are 1-based."""
+        sides = {"src": (self.a, self.rows_a, self.src), "dst": (self.b, self.rows_b, self.dst)}
+        for pattern in _INDEXED_POINT:
+            m = pattern.match(message)
+            if m:
+                side, i = m["side"], int(m["i"])
+                message = message[:m.start("index")] + message[m.end("index"):]  # the 0-based count
+                break
+        else:
+            m = _MAGNITUDE.match(message)
+            if not m:
+                return None
+            side = m["side"]
+            i = int(np.argmax(np.abs(sides[side][2]).max(axis=1) > RANGE_MAX))
+        ps, rows, _ = sides[side]
+        if not 0 <= i < len(rows) or ps.lines is None:
+            return None
+        return f"{ps.source}: line {ps.lines[rows[i]]}: {message}"
+
+
+# Messages of fit_similarity that name a point by its 0-based index ("dst_cov[3] is not ...",
+# "src contains NaN or Inf (first at point 3)"), and one that names none but is caused by one.
+_INDEXED_POINT = (re.compile(r"^(?P<side>src|dst)(?:_cov)?(?P<index>\[(?P<i>\d+)\]) "),
+                  re.compile(r"^(?P<side>src|dst)(?:_cov)? contains NaN or Inf(?P<index> \(first at point (?P<i>\d+)\))$"))
+_MAGNITUDE = re.compile(r"^(?P<side>src|dst) has coordinates of magnitude ")
+
+
+def _print_fit_table(fit, inp, out):
     axis, angle = fit.axis_angle
     se = fit.std_errors
     names = ["ω_x [rad]", "ω_y [rad]", "ω_z [rad]", "t_x", "t_y", "t_z", "s"][: len(se)]
+    origin = {"file": "from the file", "exact": "exact (--exact)", "identity": "identity"}
     w = out.write
     w(f"method      {fit.method}{' (rigid, s = 1)' if fit.fix_scale else ''}\n")
-    w(f"points      {fit.n_points}{'  matched by id' if ids is not None else '  matched by row order'}\n")
-    if unmatched:
-        w(f"unmatched   {len(unmatched)} id(s) left out: {', '.join(unmatched)}\n")
+    w(f"points      {fit.n_points}{'  matched by id' if inp.ids is not None else '  matched by row order'}\n")
+    if inp.unmatched:
+        w(f"unmatched   {len(inp.unmatched)} id(s) left out: {', '.join(inp.unmatched)}\n")
+    w(f"covariances src: {origin[inp.covariance_origin['src']]}, dst: {origin[inp.covariance_origin['dst']]}\n")
+    if inp.ignored_note():
+        w(f"note        {inp.ignored_note()}\n")
     w(f"converged   {fit.converged} ({fit.message}; {fit.iterations} iterations)\n\n")
     w("R =\n")
     for row in fit.R:
@@ -112,39 +240,47 @@ def _print_fit_table(fit, ids, unmatched, out):
     w("standard errors (a posteriori, ε̂²·H⁻¹):\n")
     for n, v in zip(names, se):
         w(f"    {n:<10} {v:.4g}\n")
-    w(f"\nJ = {fit.cost:.6g}   dof = {fit.dof}   ε̂ = {fit.noise_level:.4g}   "
-      f"χ² p-value = {fit.p_value:.3g} (if the covariances are absolute)\n")
+    w(f"\nJ = {fit.cost:.6g}   dof = {fit.dof}   ε̂ = {fit.noise_level:.4g}")
+    if inp.real_covariances:
+        w(f"   χ² p-value = {fit.p_value:.3g} (if the covariances are absolute)\n")
+    else:
+        w("\n(no χ² p-value: neither file has covariances, so the identity was used for every point)\n")
 
 
 def _cmd_fit(args, out):
     from .fit import fit_similarity
-    from .io import match_points, read_points_csv
 
     if args.max_iter < 1:
         raise ValueError(f"--max-iter must be a positive integer, got {args.max_iter}")
-    a = read_points_csv(args.src)
-    b = read_points_csv(args.dst)
-    src, src_cov, dst, dst_cov, ids, unmatched = match_points(a, b, args.allow_unmatched)
-    # A file without covariance columns next to one with them: the identity, as before, until
-    # the command line asks which is meant (the library refuses None beside given covariances).
-    if (src_cov is None) != (dst_cov is None):
-        src_cov = np.eye(3) if src_cov is None else src_cov
-        dst_cov = np.eye(3) if dst_cov is None else dst_cov
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # reported from fit.warnings below, once, on one line each
-        fit = fit_similarity(src, dst, src_cov, dst_cov, method=args.method, fix_scale=args.rigid,
-                             max_iter=args.max_iter)
+    inp = _FitInput(args)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # reported from fit.warnings below, once, on one line each
+            fit = fit_similarity(inp.src, inp.dst, inp.src_cov, inp.dst_cov, method=args.method,
+                                 fix_scale=args.rigid, max_iter=args.max_iter)
+    except GeometryError:
+        raise
+    except ValueError as exc:
+        located = inp.locate(str(exc))
+        if located is None:
+            raise
+        raise ValueError(located) from None
     if args.json:
         d = fit.to_dict()
         keep = ("R", "t", "s", "cost", "dof", "noise_level", "covariance", "covariance_apriori",
                 "std_errors", "p_value", "iterations", "converged", "method", "message",
                 "parameter_names", "n_points", "fix_scale", "warnings")
         d = {k: d[k] for k in keep}
-        d["ids"] = list(ids) if ids is not None else None
-        d["unmatched_ids"] = unmatched
+        if not inp.real_covariances:
+            d["p_value"] = None
+        d["ids"] = list(inp.ids) if inp.ids is not None else None
+        d["unmatched_ids"] = inp.unmatched
+        d["covariances"] = dict(inp.covariance_origin)
+        d["ignored_columns"] = {"src": list(inp.a.ignored_columns), "dst": list(inp.b.ignored_columns)}
+        d["notes"] = inp.notes()
         out.write(json.dumps(d, indent=2) + "\n")
     else:
-        _print_fit_table(fit, ids, unmatched, out)
+        _print_fit_table(fit, inp, out)
     for w in fit.warnings:
         print(f"sim3fit: warning: {w}", file=sys.stderr)
     if not fit.converged:
