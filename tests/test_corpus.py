@@ -50,16 +50,16 @@ EXPECTED = [
     ("ok_repeated_ignored_columns.csv", GOOD_DST, [], OK, None),
     # covariances in one file only: the other file's points declared exact
     (GOOD_SRC, "good_dst_cov.csv", ["--exact", "src"], OK, None),
-    ("good_dst_cov.csv", GOOD_SRC, ["--exact", "dst"], OK, None),
+    ("good_dst_cov.csv", GOOD_SRC, ["--exact", "dst", "--residuals"], OK, None),
     ("dst_cov_zero.csv", GOOD_SRC, ["--exact", "dst"], BAD,  # both exact: nothing to weigh them by
      ERROR + r"src_cov/dst_cov: s²·R·V0\[r\]·Rᵀ \+ V0\[r'\] is singular for 6 point\(s\)"),
-    (GOOD_SRC, GOOD_DST, ["--exact", "dst"], OK, None),  # identity for src, exact dst
+    (GOOD_SRC, GOOD_DST, ["--exact", "dst", "--residuals"], OK, None),  # identity for src, exact dst
     # the id column chosen by name; the other 'id' column (not unique) is then ignored
     ("ok_station_src.csv", "ok_station_dst.csv", ["--id-column", "station"], OK, None),
-    ("ok_station_src.csv", "ok_station_dst.csv", ["--id-column", "STATION", "--json"], OK, None),
+    ("ok_station_src.csv", "ok_station_dst.csv", ["--id-column", "STATION", "--residuals", "--json"], OK, None),
     ("ok_semicolons.csv", "ok_trailing_semicolon.csv", ["--delimiter", "semicolon"], OK, None),
     ("ok_semicolons.csv", "ok_station_dst.csv", ["--delimiter", ";"], OK, None),
-    ("ok_whitespace.csv", GOOD_DST, ["--delimiter", "auto"], OK, None),
+    ("ok_whitespace.csv", GOOD_DST, ["--delimiter", "auto", "--residuals"], OK, None),
     ("good_src_ids.csv", "ids_unmatched_dst.csv", ["--allow-unmatched"], OK, None),
     ("good_src.csv", "good_dst.csv", ["--rigid", "--method", "isotropic"], OK, None),
     # a mirrored destination is fitted (best proper rotation) with one warning line

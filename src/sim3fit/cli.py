@@ -82,6 +82,9 @@ def _build_parser():
     f.add_argument("--exact", choices=["src", "dst"], default=None,
                    help="the points of this file (which has no covariance columns) are exact: their "
                    "covariances are zero (needed when only the other file has covariances)")
+    f.add_argument("--residuals", action="store_true",
+                   help="also print each point's residual e = r' - (s·R·r + t), its norm and, with "
+                   "covariances, eᵀWe with W = (s²·R·V0[r]·Rᵀ + V0[r'])⁻¹")
     _add_reader_options(f)
 
     r = sub.add_parser("reproduce", help="reproduce the paper's experiments",
@@ -217,6 +220,29 @@ _INDEXED_POINT = (re.compile(r"^(?P<side>src|dst)(?:_cov)?(?P<index>\[(?P<i>\d+)
 _MAGNITUDE = re.compile(r"^(?P<side>src|dst) has coordinates of magnitude ")
 
 
+def _residuals(fit, inp):
+    """Per point: e = r' - (s·R·r + t), |e| and, with covariances from a file, eᵀWe with
+    W = (s²·R·V0[r]·Rᵀ + V0[r'])⁻¹ (inf where that matrix is singular)."""
+    R, t, s = fit.R, fit.t, fit.s
+    e = inp.dst - (s * inp.src @ R.T + t)
+    norm = np.linalg.norm(e, axis=1)
+    if not inp.real_covariances:
+        return e, norm, None
+    n = e.shape[0]
+    as_stack = lambda V: np.broadcast_to(np.eye(3) if V is None else V, (n, 3, 3))
+    V = s * s * R @ as_stack(inp.src_cov) @ R.T + as_stack(inp.dst_cov)
+    try:
+        weighted = np.einsum("ni,ni->n", e, np.linalg.solve(V, e[:, :, None])[:, :, 0])
+    except np.linalg.LinAlgError:  # one singular matrix fails the stacked solve: go point by point
+        weighted = np.empty(n)
+        for k in range(n):
+            try:
+                weighted[k] = e[k] @ np.linalg.solve(V[k], e[k])
+            except np.linalg.LinAlgError:
+                weighted[k] = np.inf
+    return e, norm, weighted
+
+
 def _print_fit_table(fit, inp, out):
     axis, angle = fit.axis_angle
     se = fit.std_errors
@@ -245,6 +271,37 @@ def _print_fit_table(fit, inp, out):
         w(f"   χ² p-value = {fit.p_value:.3g} (if the covariances are absolute)\n")
     else:
         w("\n(no χ² p-value: neither file has covariances, so the identity was used for every point)\n")
+
+
+def _print_residual_table(fit, inp, out):
+    e, norm, weighted = _residuals(fit, inp)
+    w = out.write
+    w("\nresiduals e = r' − (s·R·r + t)"
+      + (", and eᵀWe with W = (s²·R·V0[r]·Rᵀ + V0[r'])⁻¹:\n" if weighted is not None else ":\n"))
+    labels = list(inp.ids) if inp.ids is not None else None
+    id_width = max([2] + [len(x) for x in labels]) if labels else 0
+    head = (f"    {'id':<{id_width}}  " if labels else "    ") + f"{'src line':>8}  {'dst line':>8}"
+    head += "".join(f"{h:>15}" for h in ("e_x", "e_y", "e_z", "|e|")) + (f"{'eᵀWe':>13}" if weighted is not None else "")
+    w(head + "\n")
+    for k in range(e.shape[0]):
+        row = (f"    {labels[k]:<{id_width}}  " if labels else "    ")
+        row += f"{inp.a.lines[inp.rows_a[k]]:>8}  {inp.b.lines[inp.rows_b[k]]:>8}"
+        row += "".join(f"{v:>15.6g}" for v in (*e[k], norm[k]))
+        if weighted is not None:
+            row += f"{weighted[k]:>13.4g}"
+        w(row + "\n")
+    if weighted is not None:
+        w(f"    Σ eᵀWe = {weighted.sum():.6g} (= 2J)\n")
+
+
+def _residuals_json(fit, inp):
+    e, norm, weighted = _residuals(fit, inp)
+    finite_or_none = lambda v: float(v) if np.isfinite(v) else None
+    return [{"id": inp.ids[k] if inp.ids is not None else None,
+             "src_line": inp.a.lines[inp.rows_a[k]], "dst_line": inp.b.lines[inp.rows_b[k]],
+             "e": e[k].tolist(), "norm": float(norm[k]),
+             "mahalanobis_sq": finite_or_none(weighted[k]) if weighted is not None else None}
+            for k in range(e.shape[0])]
 
 
 def _cmd_fit(args, out):
@@ -278,9 +335,13 @@ def _cmd_fit(args, out):
         d["covariances"] = dict(inp.covariance_origin)
         d["ignored_columns"] = {"src": list(inp.a.ignored_columns), "dst": list(inp.b.ignored_columns)}
         d["notes"] = inp.notes()
+        if args.residuals:
+            d["residuals"] = _residuals_json(fit, inp)
         out.write(json.dumps(d, indent=2) + "\n")
     else:
         _print_fit_table(fit, inp, out)
+        if args.residuals:
+            _print_residual_table(fit, inp, out)
     for w in fit.warnings:
         print(f"sim3fit: warning: {w}", file=sys.stderr)
     if not fit.converged:
