@@ -193,12 +193,6 @@ def check(code, out, err, expected_code, pattern):
         assert json.loads(out)["converged"] is True if out.startswith("{") else "converged   True" in out
 
 
-def test_every_corpus_file_is_in_the_table():
-    listed = {name for case in EXPECTED for name in case[:2]}
-    on_disk = {p.name for p in CORPUS.iterdir()}
-    assert on_disk - listed == set(), "corpus files without an expected outcome"
-
-
 @pytest.mark.parametrize("case", EXPECTED, ids=[case_id(c) for c in EXPECTED])
 def test_corpus_through_main(case, capsys, monkeypatch):
     src, dst, extra, expected_code, pattern = case
@@ -439,3 +433,83 @@ def test_read_similarity_json(tmp_path):
     p = write_text(tmp_path, "t.json", json.dumps({"R": T.R.tolist(), "t": T.t.tolist(), "s": T.s, "other": 1}))
     assert read_similarity_json(p) == T
 
+
+# --- `sim3fit apply TRANSFORM POINTS`: malformed transforms and point files -------------------------
+
+TRANSFORM = "transform_good.json"  # written by `sim3fit fit good_src.csv good_dst.csv --json`
+NOT_A_SIMILARITY = r" \(expected the output of 'sim3fit fit --json'\)$"
+
+# (TRANSFORM, POINTS, extra arguments, exit code, regular expression of stderr; None: stderr empty)
+APPLY_EXPECTED = [
+    (TRANSFORM, GOOD_SRC, [], OK, None),
+    ("transform_minimal.json", GOOD_SRC, ["--inverse"], OK, None),  # R, t and s are enough
+    ("transform_bom.json", "good_dst_cov.csv", [], OK, None),
+    (TRANSFORM, "ok_station_dst.csv", ["--inverse", "--id-column", "station"], OK, None),
+    (TRANSFORM, "ok_whitespace.csv", ["--delimiter", "whitespace"], OK, None),
+    (TRANSFORM, "too_few_points.csv", [], OK, None),  # any number of points can be transformed
+    # --- the transform ------------------------------------------------------------------------------
+    ("transform_missing_R.json", GOOD_SRC, [], BAD,
+     ERROR + r"transform_missing_R\.json: the JSON object lacks R: not a similarity" + NOT_A_SIMILARITY),
+    ("transform_missing_t_s.json", GOOD_SRC, [], BAD,
+     ERROR + r"transform_missing_t_s\.json: the JSON object lacks t and s: not a similarity" + NOT_A_SIMILARITY),
+    ("transform_table2.json", GOOD_SRC, [], BAD,  # the JSON of `reproduce table2`
+     ERROR + r"transform_table2\.json: the JSON object lacks R, t and s: not a similarity" + NOT_A_SIMILARITY),
+    ("transform_list.json", GOOD_SRC, [], BAD,
+     ERROR + r"transform_list\.json: expected a JSON object with R, t and s \(as written by 'sim3fit fit --json'\), got a list$"),
+    ("transform_not_json.json", GOOD_SRC, [], BAD, ERROR + r"transform_not_json\.json: line 1, column 1: not valid JSON \(Expecting value\)$"),
+    ("transform_truncated.json", GOOD_SRC, [], BAD, ERROR + r"transform_truncated\.json: line 5, column 24: not valid JSON \(Expecting value\)$"),
+    ("transform_empty.json", GOOD_SRC, [], BAD, ERROR + r"transform_empty\.json: line 1, column 1: not valid JSON \(Expecting value\)$"),
+    ("transform_deep.json", GOOD_SRC, [], BAD, ERROR + r"transform_deep\.json: not valid JSON \(nested too deeply\)$"),
+    ("transform_R_2x2.json", GOOD_SRC, [], BAD, ERROR + r"transform_R_2x2\.json: R must be a 3x3 array of numbers, got a list of shape \(2, 2\)$"),
+    ("transform_R_ragged.json", GOOD_SRC, [], BAD, ERROR + r"transform_R_ragged\.json: R must be a 3x3 array of numbers, got a ragged list$"),
+    ("transform_R_text.json", GOOD_SRC, [], BAD, ERROR + r"transform_R_text\.json: R must be a 3x3 array of numbers, got a string$"),
+    ("transform_R_holds_null.json", GOOD_SRC, [], BAD,
+     ERROR + r"transform_R_holds_null\.json: R must be a 3x3 array of numbers, got a list holding null$"),
+    ("transform_R_not_rotation.json", GOOD_SRC, [], BAD,
+     ERROR + r"transform_R_not_rotation\.json: R is not orthonormal \(max \|RᵀR - I\| = 3\.00e\+00\)$"),
+    ("transform_R_reflection.json", GOOD_SRC, [], BAD,
+     ERROR + r"transform_R_reflection\.json: R is a reflection \(det = -1\), not a rotation$"),
+    ("transform_t_two.json", GOOD_SRC, [], BAD, ERROR + r"transform_t_two\.json: t must be a list of 3 numbers, got a list of shape \(2,\)$"),
+    ("transform_nan.json", GOOD_SRC, [], BAD, ERROR + r"transform_nan\.json: t contains NaN or Inf$"),
+    ("transform_huge_int.json", GOOD_SRC, [], BAD, ERROR + r"transform_huge_int\.json: t holds a number too large for float64$"),
+    ("transform_s_negative.json", GOOD_SRC, [], BAD, ERROR + r"transform_s_negative\.json: s must be a finite positive number, got -1\.5$"),
+    ("transform_s_text.json", GOOD_SRC, [], BAD, ERROR + r"transform_s_text\.json: s must be a number, got a string$"),
+    ("transform_s_true.json", GOOD_SRC, [], BAD, ERROR + r"transform_s_true\.json: s must be a number, got a boolean$"),
+    ("binary.bin", GOOD_SRC, [], BAD, ERROR + r"binary\.bin: not a text file \(invalid UTF-8\)$"),
+    ("nul_bytes.csv", GOOD_SRC, [], BAD, ERROR + r"nul_bytes\.csv: not a text file \(contains NUL bytes\)$"),
+    (".", GOOD_SRC, [], BAD, ERROR + r"\.: is a directory, not a JSON file$"),
+    ("no_such_file.json", GOOD_SRC, [], BAD, ERROR + r"no_such_file\.json: no such file$"),
+    # --- the points: the reader's messages ----------------------------------------------------------
+    (TRANSFORM, "text_in_number.csv", [], BAD, ERROR + r"text_in_number\.csv: line 4, column y: 'ten' is not a number$"),
+    (TRANSFORM, "cov_not_psd.csv", [], BAD, ERROR + r"cov_not_psd\.csv: line 5: covariance cxx\.\.czz is not positive semi-definite"),
+    (TRANSFORM, "only_header.csv", [], BAD, ERROR + r"only_header\.csv: no data rows after the header$"),
+    (TRANSFORM, "ok_station_src.csv", [], BAD, ERROR + r"ok_station_src\.csv: line 3: duplicate id '1' \(first on line 2\)$"),
+    (TRANSFORM, TRANSFORM, [], BAD, ERROR + r"transform_good\.json: line 1: missing column\(s\) x, y, z; unknown column\(s\) '\{' are ignored"),
+    (TRANSFORM, "no_such_file.csv", [], BAD, ERROR + r"no_such_file\.csv: no such file$"),
+    # --- arguments ----------------------------------------------------------------------------------
+    (TRANSFORM, GOOD_SRC, ["-o", "no_such_folder/out.csv"], BAD,
+     ERROR + r"-o no_such_folder/out\.csv: cannot write \(No such file or directory\)$"),
+    (TRANSFORM, GOOD_SRC, ["--id-column", "z"], BAD, ERROR + r"--id-column must name a column other than x, y, z"),
+    (TRANSFORM, GOOD_SRC, ["--inverted"], BAD, r"^sim3fit: error: unrecognized arguments: --inverted$"),
+]
+
+
+def test_every_corpus_file_is_in_a_table():
+    listed = {name for case in EXPECTED + APPLY_EXPECTED for name in case[:2]}
+    on_disk = {p.name for p in CORPUS.iterdir()}
+    assert on_disk - listed == set(), "corpus files without an expected outcome"
+
+
+@pytest.mark.parametrize("case", APPLY_EXPECTED, ids=[case_id(c) for c in APPLY_EXPECTED])
+def test_apply_corpus_through_main(case, capsys, monkeypatch):
+    transform, points, extra, expected_code, pattern = case
+    monkeypatch.chdir(CORPUS)
+    code, out, err = run_main(["apply", transform, points, *extra], capsys)
+    assert "Traceback" not in out and "Traceback" not in err, err
+    assert code == expected_code, (code, err)
+    if pattern is None:
+        assert err == ""
+        assert out.count("\n") == len(read_points_csv(points)) + 1  # the header and one line a point
+    else:
+        assert len(err.splitlines()) == 1 and out == "", err
+        assert re.search(pattern, err.splitlines()[0]), err

@@ -39,6 +39,15 @@ them, the other's points must be declared exact with --exact.
 exit status: 0 success, 1 no convergence or degenerate fit, 2 bad input
 """
 
+_APPLY_EPILOG = """\
+TRANSFORM is the JSON written by 'sim3fit fit --json' (its R, t and s are used). POINTS is a CSV
+file in the format of 'sim3fit fit' (see 'sim3fit fit --help'); the output has the same columns,
+delimiter and ids, with x,y,z transformed, covariances propagated as s²·R·V·Rᵀ and the other
+columns copied unchanged.
+
+exit status: 0 success, 2 bad input
+"""
+
 _DELIMITER_CHOICES = ["auto", "comma", "semicolon", "tab", "whitespace", ",", ";"]
 
 
@@ -86,6 +95,18 @@ def _build_parser():
                    help="also print each point's residual e = r' - (s·R·r + t), its norm and, with "
                    "covariances, eᵀWe with W = (s²·R·V0[r]·Rᵀ + V0[r'])⁻¹")
     _add_reader_options(f)
+
+    a = sub.add_parser("apply", help="transform points by a similarity written by 'sim3fit fit --json'",
+                       description="Transform the points of a CSV file by the similarity of TRANSFORM "
+                       "(x -> s·R·x + t, or its inverse), propagating their covariances.",
+                       epilog=_APPLY_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    a.add_argument("transform", metavar="TRANSFORM", help="JSON file with R, t and s ('sim3fit fit --json')")
+    a.add_argument("points", metavar="POINTS", help="CSV file of the points to transform")
+    a.add_argument("-o", "--output", metavar="OUT", default=None,
+                   help="write the transformed points to this CSV file (default: standard output)")
+    a.add_argument("--inverse", action="store_true",
+                   help="apply the inverse, x -> (1/s)·Rᵀ·(x - t): from DST's frame back to SRC's")
+    _add_reader_options(a)
 
     r = sub.add_parser("reproduce", help="reproduce the paper's experiments",
                        description="Reproduce the experiments of Hara, Niitsuma & Kanatani (2011).")
@@ -350,6 +371,42 @@ def _cmd_fit(args, out):
     return EXIT_OK
 
 
+def _cmd_apply(args, out):
+    from .io import id_column_argument, read_similarity_json, write_points_csv
+
+    id_column_argument(args.id_column, "--id-column")
+    transform = read_similarity_json(args.transform)
+    ps = _read(args.points, args)
+    if args.inverse:
+        transform = transform.inverse()
+    R, s = transform.R, transform.s
+    with np.errstate(over="ignore", invalid="ignore"):  # overflow is reported below, per line
+        points = transform.apply(ps.points)
+        cov = None
+        if ps.cov is not None:
+            cov = s * s * (R @ ps.cov @ R.T)
+            cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))  # exactly symmetric, as written
+    bad = ~np.isfinite(points).all(axis=1)
+    if cov is not None:
+        bad |= ~np.isfinite(cov).all(axis=(1, 2))
+    if bad.any():
+        line = ps.lines[int(np.argmax(bad))]
+        raise ValueError(f"{ps.source}: line {line}: the transformed point or covariance is beyond "
+                         "float64's range")
+    if args.output is None:
+        write_points_csv(out, points, cov, ps.ids, like=ps)
+        return EXIT_OK
+    try:
+        f = open(args.output, "w", newline="", encoding="utf-8")
+    except OSError as exc:
+        raise ValueError(f"-o {args.output}: cannot write ({exc.strerror or exc})") from None
+    with f:
+        write_points_csv(f, points, cov, ps.ids, like=ps)
+    out.write(f"wrote {args.output}: {len(ps)} point(s)"
+              + (", covariances propagated" if cov is not None else "") + "\n")
+    return EXIT_OK
+
+
 def _cmd_reproduce(args, out, parser):
     from . import reproduce
 
@@ -417,6 +474,8 @@ def main(argv=None) -> int:
         args = parser.parse_args(argv)
         if args.command == "fit":
             return _cmd_fit(args, out)
+        if args.command == "apply":
+            return _cmd_apply(args, out)
         if args.command == "reproduce":
             return _cmd_reproduce(args, out, reproduce_parser)
         parser.print_help(out)

@@ -327,8 +327,9 @@ def read_similarity_json(path) -> Similarity:
                          f"'sim3fit fit --json'), got {_json_kind(obj)}")
     missing = [k for k in ("R", "t", "s") if k not in obj]
     if missing:
-        raise ValueError(f"{path}: no {', '.join(missing)} in the JSON object: not a similarity "
-                         "(expected the output of 'sim3fit fit --json')")
+        lacks = missing[0] if len(missing) == 1 else ", ".join(missing[:-1]) + " and " + missing[-1]
+        raise ValueError(f"{path}: the JSON object lacks {lacks}: not a similarity (expected the "
+                         "output of 'sim3fit fit --json')")
     R = _json_numbers(path, obj["R"], "R", (3, 3))
     t = _json_numbers(path, obj["t"], "t", (3,))
     s = obj["s"]
