@@ -2,8 +2,10 @@
 argument handling.
 
 The contract checked (docs/contract.md):
-  * read_points_csv / match_points raise only ValueError, and what they return is well formed;
-  * `sim3fit fit` returns 0, 1 or 2, never prints a traceback, and every stderr line is its own;
+  * read_points_csv (with any delimiter= and id_column=) / match_points raise only ValueError,
+    and what they return is well formed; what write_points_csv(like=) writes reads back the same;
+  * `sim3fit fit` (with the reader options, --exact and --residuals) returns 0, 1 or 2, and
+    `sim3fit apply` 0 or 2; neither prints a traceback, and every stderr line is its own;
   * fit_similarity / fit_similarity_batch raise only ValueError (numpy's LinAlgError is one), or
     return finite R, t, s; a non-finite cost only with converged False and a message saying so;
     covariances finite or inf (singular), never NaN.
@@ -15,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import json
 import math
 import os
 import tempfile
@@ -112,6 +115,11 @@ def assert_point_set(ps):
         assert (np.linalg.eigvalsh(ps.cov).min(axis=1) >= -1e-9 * scale).all()
     if ps.ids is not None:
         assert len(ps.ids) == n and len(set(ps.ids)) == n and all(isinstance(i, str) and i for i in ps.ids)
+    # 1-based file lines, one per point, increasing; every ignored column has a text per point
+    assert len(ps.lines) == n and ps.lines[0] >= 2 and all(a < b for a, b in zip(ps.lines, ps.lines[1:]))
+    assert ps.delimiter in (",", ";", "\t", " ") and "" not in ps.columns[-1:]
+    assert len(ps.ignored_values) == n and all(len(v) == len(ps.ignored_columns) for v in ps.ignored_values)
+    assert set(ps.ignored_columns) <= set(ps.columns)
 
 
 # --- the reader ------------------------------------------------------------------------------
@@ -168,6 +176,133 @@ def test_reader_round_trips_what_it_writes_or_rejects_names(ident):
             assert ps.ids == tuple(i.strip() for i in ids)
 
 
+# mostly the valid values, so that the reader gets past its argument checks
+DELIMITER_ARGUMENTS = st.one_of(st.none(), st.sampled_from(["auto", "comma", "semicolon", "tab", "whitespace", ",", ";",
+                                                            "\t", " ", "|", "", "Tab", 3]))
+ID_COLUMN_ARGUMENTS = st.one_of(st.none(), st.none(), st.sampled_from(["id", "station", "NAME", "x", "cxx", "", " ",
+                                                                       "missing", 0]))
+EXTRA_NAMES = ["name", "sigma", "epoch", "station", "", "id", "Station", "note"]
+DELIMITER_TEXTS = st.sampled_from([",", ";", "\t", " ", "   ", " \t "])
+
+
+def delimited_line(draw, fields, delimiter, trailing):
+    return delimiter.join(fields) + draw(st.sampled_from(["", "", trailing]))
+
+
+@st.composite
+def delimited_texts(draw):
+    """Point files with any of the delimiters, extra columns and trailing delimiters; about half
+    of them valid, the others with one defect (header, a row's width, a number, a covariance, a
+    stray line)."""
+    defect = draw(st.sampled_from([None] * 5 + ["header", "width", "number", "covariance", "line"]))
+    delimiter = draw(DELIMITER_TEXTS)
+    header = ["x", "y", "z"] + draw(st.sampled_from([[], list(COV_COLUMNS)]))
+    header += draw(st.lists(st.sampled_from(EXTRA_NAMES), max_size=3, unique=True))
+    draw(st.randoms(use_true_random=False)).shuffle(header)
+    if defect == "header":
+        header = draw(st.lists(st.sampled_from(NAMES + EXTRA_NAMES), min_size=1, max_size=8))
+    trailing = draw(st.sampled_from([delimiter, delimiter * 2]))
+    station = st.sampled_from(["A", "B", "C", "D", "E", "F", "G", "H", "A B", '"q;q"', "é", "1", "long name"])
+    n = draw(st.integers(3, 8) if defect != "width" else st.integers(0, 8))
+    broken_row = draw(st.integers(0, max(n - 1, 0)))
+    rows = []
+    for r in range(n):
+        width = len(header) + (draw(st.sampled_from([-1, 1, 2])) if defect == "width" and r == broken_row else 0)
+        fields = []
+        for name in header[:max(width, 0)]:
+            key = name.strip().lower()
+            here = r == broken_row and draw(st.booleans())
+            if key in COV_COLUMNS:
+                bad = defect == "covariance" and here
+                valid = ["1", "2", "0.5"] if key in ("cxx", "cyy", "czz") else ["0", "1e-3", "0.1", "-0.2"]
+                fields.append(draw(st.sampled_from(["-1", "1e300", "x", ""] if bad else valid)))
+            elif key in ("x", "y", "z"):
+                fields.append(draw(NUMBER_TEXT if defect == "number" and here else st.floats(-1e3, 1e3).map(repr)))
+            else:
+                fields.append(draw(station))
+        fields += [draw(NUMBER_TEXT) for _ in range(max(width - len(header), 0))]
+        rows.append(delimited_line(draw, fields, delimiter, trailing))
+    lines = [delimited_line(draw, header, delimiter, trailing)] + rows
+    if defect == "line" or draw(st.booleans()):
+        stray = ["# comment", "", "  "] + (['"open', "1,2", "x;y;z", "\x0b"] if defect == "line" else [])
+        lines.insert(draw(st.integers(0, len(lines))), draw(st.sampled_from(stray)))
+    return (draw(NEWLINES).join(lines) + "\n").encode("utf-8")
+
+
+@st.composite
+def file_pairs(draw):
+    """Two point files of the same points (with noise) under a similarity, each in its own layout:
+    delimiter, extra columns, covariances or not, ids (rows shuffled) or not."""
+    n = draw(st.integers(3, 8))
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    src = rng.normal(size=(n, 3)) * 10
+    T = sim3fit.Similarity.from_rotvec(rng.normal(size=3), rng.normal(size=3) * 100, float(rng.uniform(0.5, 2)))
+    dst = T.apply(src) + rng.normal(size=(n, 3)) * draw(st.sampled_from([0.0, 1e-3, 0.1]))
+    ids = draw(st.booleans())
+    id_name = draw(st.sampled_from(["id", "station"]))
+    out = []
+    for points in (src, dst):
+        delimiter = draw(DELIMITER_TEXTS)
+        header = ["x", "y", "z"] + (list(COV_COLUMNS) if draw(st.booleans()) else [])
+        header += draw(st.lists(st.sampled_from(["name", "sigma", "epoch", ""]), max_size=2, unique=True))
+        if ids:
+            header.append(id_name)
+        draw(st.randoms(use_true_random=False)).shuffle(header)
+        order = draw(st.permutations(range(n))) if ids else range(n)
+        cov = draw(st.sampled_from(["1e-4", "0", "1", "2e-6"]))
+        rows = []
+        for k in order:
+            value = {"x": repr(float(points[k, 0])), "y": repr(float(points[k, 1])), "z": repr(float(points[k, 2])),
+                     id_name: f"P{k}", "cxx": cov, "cyy": cov, "czz": cov}
+            rows.append(delimiter.join(value.get(h, "0" if h in COV_COLUMNS else "n/a") for h in header))
+        trailing = draw(st.sampled_from(["", delimiter]))
+        out.append(("\n".join([delimiter.join(header)] + rows) + trailing + "\n").encode())
+    return out
+
+
+def check_reader_error(exc, path):
+    text = str(exc)
+    assert "\n" not in text
+    assert text.startswith(path) or text.startswith(("delimiter must be", "id_column must")), text
+
+
+@FUZZ
+@given(st.one_of(delimited_texts(), FILE_BYTES), DELIMITER_ARGUMENTS, ID_COLUMN_ARGUMENTS)
+def test_reader_options_raise_only_value_errors(content, delimiter, id_column):
+    with files(content) as (path,):
+        try:
+            ps = read_points_csv(path, delimiter=delimiter, id_column=id_column)
+        except ValueError as exc:
+            check_reader_error(exc, path)
+            return
+        assert_point_set(ps)
+        if id_column not in (None, ""):
+            assert ps.ids is not None and ps.id_column.lower() == id_column.strip().lower()
+
+
+@FUZZ
+@given(delimited_texts(), DELIMITER_ARGUMENTS)
+def test_written_like_its_input_a_file_reads_back_the_same(content, delimiter):
+    from sim3fit.io import write_points_csv
+
+    with files(content) as (path,):
+        try:
+            ps = read_points_csv(path, delimiter=delimiter)
+        except ValueError:
+            return
+        out = path + ".out"
+        write_points_csv(out, ps.points, ps.cov, ps.ids, like=ps)
+        back = read_points_csv(out)
+    assert back.delimiter == ps.delimiter and back.columns == ps.columns and back.ids == ps.ids
+    assert back.ignored_columns == ps.ignored_columns
+    np.testing.assert_array_equal(back.points, ps.points)
+    assert (back.cov is None) == (ps.cov is None)
+    if ps.cov is not None:
+        np.testing.assert_array_equal(back.cov, ps.cov)
+    if ps.delimiter != " ":  # blank-separated files turn tabs inside fields into spaces
+        assert back.ignored_values == ps.ignored_values
+
+
 # --- the command line ------------------------------------------------------------------------
 
 
@@ -204,11 +339,18 @@ def point_files(draw):
     return ("\n".join(lines) + "\n").encode()
 
 
+FIT_OPTIONS = st.lists(st.sampled_from(["--rigid", "--json", "--allow-unmatched", "--method=isotropic",
+                                        "--method=ml-rotation", "--max-iter=3", "--exact=src", "--exact=dst",
+                                        "--residuals", "--delimiter=semicolon", "--delimiter=whitespace",
+                                        "--id-column=station"]), max_size=4, unique=True)
+
+
 @FUZZ
-@given(st.one_of(point_files(), FILE_BYTES), st.one_of(point_files(), FILE_BYTES),
-       st.lists(st.sampled_from(["--rigid", "--json", "--allow-unmatched", "--method=isotropic",
-                                 "--method=ml-rotation", "--max-iter=3"]), max_size=3, unique=True))
-def test_cli_exit_codes_and_messages(a, b, options):
+@given(st.one_of(file_pairs(), st.tuples(st.one_of(point_files(), FILE_BYTES, delimited_texts()),
+                                         st.one_of(point_files(), FILE_BYTES, delimited_texts()))),
+       FIT_OPTIONS)
+def test_cli_exit_codes_and_messages(pair, options):
+    a, b = pair
     with files(a, b) as (pa, pb):
         code, out, err, caught = run_cli(["fit", pa, pb, *options])
     assert code in (0, 1, 2), (code, err)
@@ -220,11 +362,63 @@ def test_cli_exit_codes_and_messages(a, b, options):
         assert len(lines) == 1 and out == "", err  # bad input: one line, nothing else
     if code == 0:
         assert all(line.startswith("sim3fit: warning: ") for line in lines), err
-        # success never shows NaN (JSON writes NaN as NaN, the table as nan)
-        assert "nan" not in out.lower(), out
+        # success never shows NaN (JSON writes NaN as NaN, the table as nan); ids and the names of
+        # ignored columns are the files' own text
+        if "--json" in options:
+            d = json.loads(out)
+            numbers = [d["cost"], d["s"], *d["t"], *np.ravel(d["R"]), *np.ravel(d["covariance"])]
+            numbers += [v for r in d.get("residuals", []) for v in (*r["e"], r["norm"])]
+            assert not np.isnan(np.array(numbers, dtype=float)).any(), out
+        else:
+            numeric = [line for line in out.splitlines() if not line.startswith(("note", "unmatched"))]
+            assert "nan" not in "\n".join(numeric).lower(), out
     if code == 1:
         assert lines and (lines[-1].startswith("sim3fit: the fit did not converge: ")
                           or lines[-1].startswith("sim3fit: degenerate geometry: ")), err
+
+
+def mostly(draw, k=7):
+    """True k times out of k + 1 (hypothesis draws small integers far more often than others)."""
+    return draw(st.sampled_from([True] * k + [False]))
+
+
+@st.composite
+def transform_texts(draw):
+    """JSON that looks more or less like `sim3fit fit --json`: R, t, s of any type and shape."""
+    if not mostly(draw):
+        return draw(st.one_of(st.binary(max_size=200), st.text(max_size=100).map(str.encode)))
+    number = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10**400, 10**400),
+                       st.sampled_from([0, 1, -1, 0.5, 1e308]))
+    anything = st.recursive(st.one_of(number, st.none(), st.booleans(), st.text(max_size=4)),
+                            lambda inner: st.lists(inner, max_size=4), max_leaves=12)
+    rotation = sim3fit.Similarity.from_rotvec(draw(st.lists(st.floats(-3, 3), min_size=3, max_size=3)), np.zeros(3)).R
+    obj = {}
+    # each of R, t, s: mostly present and valid, sometimes missing, sometimes anything
+    if mostly(draw):
+        obj["R"] = rotation.tolist() if mostly(draw, 3) else draw(anything)
+    if mostly(draw):
+        obj["t"] = draw(st.lists(st.floats(-1e3, 1e3), min_size=3, max_size=3)) if mostly(draw, 3) else draw(anything)
+    if mostly(draw):
+        obj["s"] = draw(st.floats(1e-3, 1e3)) if mostly(draw, 3) else draw(st.one_of(number, anything))
+    text = json.dumps(obj if mostly(draw) else list(obj.values()))
+    if not mostly(draw):
+        text = text[:draw(st.integers(0, len(text)))]
+    return text.encode("utf-8")
+
+
+@FUZZ
+@given(transform_texts(), st.one_of(point_files(), delimited_texts(), delimited_texts(), FILE_BYTES),
+       st.lists(st.sampled_from(["--inverse", "--delimiter=tab", "--id-column=station"]), max_size=2, unique=True))
+def test_cli_apply_exit_codes_and_messages(transform, points, options):
+    with files(transform, points) as (pt, pp):
+        code, out, err, caught = run_cli(["apply", pt, pp, *options])
+    assert code in (0, 2), (code, err)
+    assert not escaped(caught), [str(w.message) for w in caught]
+    assert "Traceback" not in err and "Traceback" not in out
+    if code == 2:
+        assert len(err.splitlines()) == 1 and err.startswith("sim3fit") and out == "", err
+    else:
+        assert err == "" and out.count("\n") >= 2
 
 
 # --- fit_similarity's arguments -----------------------------------------------------------------
