@@ -97,7 +97,7 @@ def _build_parser():
     _add_reader_options(f)
 
     a = sub.add_parser("apply", help="transform points by a similarity written by 'sim3fit fit --json'",
-                       description="Transform the points of a CSV file by the similarity of TRANSFORM "
+                       description="Transform the points of a CSV file by the similarity of TRANSFORM\n"
                        "(x -> s·R·x + t, or its inverse), propagating their covariances.",
                        epilog=_APPLY_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     a.add_argument("transform", metavar="TRANSFORM", help="JSON file with R, t and s ('sim3fit fit --json')")
