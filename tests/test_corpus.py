@@ -303,6 +303,16 @@ def test_a_wrong_delimiter_says_what_the_header_looks_like():
                                          r"'x;y;z' are ignored \(.*\); the header was split at commas: is the "
                                          r"delimiter a semicolon\?$"):
         read_points_csv(CORPUS / "ok_semicolons.csv", delimiter="comma")
+    with pytest.raises(ValueError, match=r"ok_whitespace\.csv: line 2: missing column\(s\) x, y, z; .*; the header was "
+                                         r"split at commas: is the delimiter whitespace\?$"):
+        read_points_csv(CORPUS / "ok_whitespace.csv", delimiter=",")
+    with pytest.raises(ValueError, match=r"good_src\.csv: line 2: missing column\(s\) x, y, z; .*; the header was "
+                                         r"split at runs of blanks: is the delimiter a comma\?$"):
+        read_points_csv(CORPUS / GOOD_SRC, delimiter="whitespace")
+    # no hint when the names hold no other delimiter
+    with pytest.raises(ValueError, match=r"header_unknown_column\.csv: line 1: missing column\(s\) z; unknown column\(s\) "
+                                         r"'w' are ignored \([^)]*\)$"):
+        read_points_csv(CORPUS / "header_unknown_column.csv")
 
 
 def test_extra_columns_are_recorded_and_kept_verbatim():

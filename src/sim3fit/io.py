@@ -44,7 +44,9 @@ _COV_ENTRIES = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 #: spaces and tabs.
 DELIMITERS = {"auto": None, "comma": ",", "semicolon": ";", "tab": "\t", "whitespace": " ",
               ",": ",", ";": ";", "\t": "\t", " ": " "}
-_DELIMITER_NAMES = {",": "comma", ";": "semicolon", "\t": "tab", " ": "whitespace"}
+# how the missing-column message names a delimiter: (what the header was split at, the other one)
+_DELIMITER_WORDS = {",": ("commas", "a comma"), ";": ("semicolons", "a semicolon"), "\t": ("tabs", "a tab"),
+                    " ": ("runs of blanks", "whitespace")}
 
 
 @dataclass(frozen=True, eq=False)
@@ -286,10 +288,13 @@ def _missing_message(path, header_line, missing, ignored, delimiter):
     if ignored:
         text += (f"; unknown column(s) {', '.join(map(repr, ignored))} are ignored "
                  f"(expected x, y, z, optional id and {', '.join(COV_COLUMNS)})")
+        # a name holding another delimiter: the header was most likely split at the wrong one
         others = [d for d in (",", ";", "\t") if d != delimiter and any(d in name for name in ignored)]
+        if delimiter != " " and any(re.search(r"\S[ \t]+\S", name) for name in ignored):
+            others.append(" ")
         if others:
-            text += (f"; the header was split at {_DELIMITER_NAMES[delimiter]}s: is the delimiter "
-                     f"a {_DELIMITER_NAMES[others[0]]}?")
+            text += (f"; the header was split at {_DELIMITER_WORDS[delimiter][0]}: is the delimiter "
+                     f"{_DELIMITER_WORDS[others[0]][1]}?")
     return text
 
 
@@ -372,8 +377,8 @@ def _json_numbers(path, value, name, shape):
 # --- pairing ----------------------------------------------------------------------------------
 
 
-def _describe(ident, ps):
-    line = ps.line_of(ps.ids.index(ident)) if ps.lines is not None else None
+def _describe(ident, row, ps):
+    line = ps.line_of(row)
     return f"{ident} (only in {ps.source}{f', line {line}' if line is not None else ''})"
 
 
@@ -400,8 +405,8 @@ def pair_rows(a: PointSet, b: PointSet, allow_unmatched=False):
     index_a = {ident: i for i, ident in enumerate(a.ids)}
     index_b = {ident: i for i, ident in enumerate(b.ids)}
     common = [ident for ident in a.ids if ident in index_b]
-    unmatched = ([_describe(i, a) for i in a.ids if i not in index_b]
-                 + [_describe(i, b) for i in b.ids if i not in index_a])
+    unmatched = ([_describe(i, row, a) for row, i in enumerate(a.ids) if i not in index_b]
+                 + [_describe(i, row, b) for row, i in enumerate(b.ids) if i not in index_a])
     if unmatched and not allow_unmatched:
         shown = ", ".join(unmatched[:10]) + (" ..." if len(unmatched) > 10 else "")
         raise ValueError(f"{len(unmatched)} unmatched id(s): {shown}; pass --allow-unmatched to fit the common ones")
