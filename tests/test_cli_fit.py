@@ -33,7 +33,7 @@ def test_without_covariances_there_is_no_p_value(capsys, monkeypatch):
     assert "covariances src: identity, dst: identity" in out
     code, out, err = run(["fit", "good_src.csv", "good_dst.csv", "--json"], capsys, monkeypatch)
     d = json.loads(out)
-    assert d["p_value"] is None and d["covariances"] == {"src": "identity", "dst": "identity"}
+    assert d["p_value"] is None and d["point_covariances"] == {"src": "identity", "dst": "identity"}
     assert d["notes"] == ["no covariances in either file: every point was given the identity (equal isotropic "
                           "noise), so there is no χ² p-value (p_value is null); the standard errors are scaled "
                           "by the estimated noise level ε̂"]
@@ -47,7 +47,7 @@ def test_with_covariances_the_p_value_is_reported(capsys, monkeypatch):
     code, out, err = run(args + ["--json"], capsys, monkeypatch)
     d = json.loads(out)
     assert d["p_value"] == pytest.approx(1.97e-271, rel=1e-2) and d["notes"] == []
-    assert d["covariances"] == {"src": "file", "dst": "file"}
+    assert d["point_covariances"] == {"src": "file", "dst": "file"}
 
 
 @pytest.mark.parametrize("exact", ["src", "dst"])
@@ -64,7 +64,7 @@ def test_exact_points_get_zero_covariances(exact, capsys, monkeypatch):
     assert d["s"] == pytest.approx(f.s, rel=1e-14) and d["cost"] == pytest.approx(f.cost, rel=1e-12)
     assert d["p_value"] == pytest.approx(f.p_value) and d["p_value"] is not None
     other = "dst" if exact == "src" else "src"
-    assert d["covariances"] == {exact: "exact", other: "file"}
+    assert d["point_covariances"] == {exact: "exact", other: "file"}
     code, out, err = run(["fit", *files, "--exact", exact], capsys, monkeypatch)
     assert f"covariances src: {'exact (--exact)' if exact == 'src' else 'from the file'}, " in out
 
@@ -75,7 +75,7 @@ def test_exact_without_any_covariances_keeps_the_identity_for_the_other_file(cap
     a, b = read_points_csv(CORPUS / "good_src.csv"), read_points_csv(CORPUS / "good_dst.csv")
     f = sim3fit.fit_similarity(a.points, b.points, None, np.zeros((6, 3, 3)))
     assert d["cost"] == pytest.approx(f.cost, rel=1e-12) and d["p_value"] is None
-    assert d["covariances"] == {"src": "identity", "dst": "exact"}
+    assert d["point_covariances"] == {"src": "identity", "dst": "exact"}
 
 
 def test_ignored_columns_are_listed(capsys, monkeypatch):

@@ -353,7 +353,7 @@ def _cmd_fit(args, out):
             d["p_value"] = None
         d["ids"] = list(inp.ids) if inp.ids is not None else None
         d["unmatched_ids"] = inp.unmatched
-        d["covariances"] = dict(inp.covariance_origin)
+        d["point_covariances"] = dict(inp.covariance_origin)  # not the estimate's "covariance"
         d["ignored_columns"] = {"src": list(inp.a.ignored_columns), "dst": list(inp.b.ignored_columns)}
         d["notes"] = inp.notes()
         if args.residuals:
