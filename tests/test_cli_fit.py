@@ -73,7 +73,7 @@ def test_exact_without_any_covariances_keeps_the_identity_for_the_other_file(cap
     code, out, err = run(["fit", "good_src.csv", "good_dst.csv", "--exact", "dst", "--json"], capsys, monkeypatch)
     d = json.loads(out)
     a, b = read_points_csv(CORPUS / "good_src.csv"), read_points_csv(CORPUS / "good_dst.csv")
-    f = sim3fit.fit_similarity(a.points, b.points, None, np.zeros((6, 3, 3)))
+    f = sim3fit.fit_similarity(a.points, b.points, np.eye(3), np.zeros((6, 3, 3)))
     assert d["cost"] == pytest.approx(f.cost, rel=1e-12) and d["p_value"] is None
     assert d["point_covariances"] == {"src": "identity", "dst": "exact"}
 

@@ -476,9 +476,10 @@ APPLY_EXPECTED = [
     ("transform_R_holds_null.json", GOOD_SRC, [], BAD,
      ERROR + r"transform_R_holds_null\.json: R must be a 3x3 array of numbers, got a list holding null$"),
     ("transform_R_not_rotation.json", GOOD_SRC, [], BAD,
-     ERROR + r"transform_R_not_rotation\.json: R is not orthonormal \(max \|RᵀR - I\| = 3\.00e\+00\)$"),
+     ERROR + r"transform_R_not_rotation\.json: R is not orthonormal \(max \|RᵀR - I\| = 3\.00e\+00, expected <= 1e-09\), "
+             r"and too far from any rotation for rounding \(orthonormalize=True projects only up to 0\.01\)$"),
     ("transform_R_reflection.json", GOOD_SRC, [], BAD,
-     ERROR + r"transform_R_reflection\.json: R is a reflection \(det = -1\), not a rotation$"),
+     ERROR + r"transform_R_reflection\.json: R is a reflection \(det = -1\), not a rotation: expected det = \+1$"),
     ("transform_t_two.json", GOOD_SRC, [], BAD, ERROR + r"transform_t_two\.json: t must be a list of 3 numbers, got a list of shape \(2,\)$"),
     ("transform_nan.json", GOOD_SRC, [], BAD, ERROR + r"transform_nan\.json: t contains NaN or Inf$"),
     ("transform_huge_int.json", GOOD_SRC, [], BAD, ERROR + r"transform_huge_int\.json: t holds a number too large for float64$"),

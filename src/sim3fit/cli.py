@@ -187,12 +187,13 @@ class _FitInput:
                 covs.append(np.ascontiguousarray(ps.cov[rows]))
                 self.covariance_origin[side] = "file"
             elif exact == side:
-                # the library will take the scalar 0.0 for exact points; this one needs the array
-                covs.append(np.zeros((len(rows), 3, 3)))
+                covs.append(0.0)  # the library's "exact points"
                 self.covariance_origin[side] = "exact"
             else:
                 covs.append(None)
                 self.covariance_origin[side] = "identity"
+        if (covs[0] is None) != (covs[1] is None):  # the identity beside --exact: say it to the library
+            covs = [1.0 if c is None else c for c in covs]
         self.src_cov, self.dst_cov = covs
 
     def ignored_note(self):
