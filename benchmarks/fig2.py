@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim3fit import montecarlo
+from sim3fit.experiments import montecarlo
 
 
 def main():

@@ -40,7 +40,7 @@ def test_without_covariances_there_is_no_p_value(capsys, monkeypatch):
 
 
 def test_with_covariances_the_p_value_is_reported(capsys, monkeypatch):
-    gps = Path(sim3fit.__file__).parent / "data"
+    gps = Path(sim3fit.__file__).parent / "experiments" / "data"
     args = ["fit", str(gps / "istanbul_1997.csv"), str(gps / "istanbul_1998.csv")]
     code, out, err = run(args, capsys, monkeypatch)
     assert code == 0 and "χ² p-value = 1.97e-271 (if the covariances are absolute)" in out

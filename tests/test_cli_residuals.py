@@ -16,7 +16,7 @@ from sim3fit.cli import main
 from sim3fit.io import read_points_csv
 
 CORPUS = Path(__file__).parent / "corpus"
-GPS = Path(sim3fit.__file__).parent / "data"
+GPS = Path(sim3fit.__file__).parent / "experiments" / "data"
 
 
 def run(args, capsys):

@@ -5,7 +5,7 @@ import pytest
 from scipy.optimize import minimize
 
 import sim3fit
-from sim3fit.reproduce import gps_data, paper_table2, table2
+from sim3fit.experiments.reproduce import gps_data, paper_table2, table2
 
 import twins
 

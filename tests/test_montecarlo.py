@@ -1,4 +1,4 @@
-"""Tests of sim3fit.montecarlo: the §6 Monte-Carlo experiment (Fig. 2) and its figures.
+"""Tests of sim3fit.experiments.montecarlo: the §6 Monte-Carlo experiment (Fig. 2) and its figures.
 
 Statistical tolerances. The RMS E = sqrt(mean e²) of n independent draws has, for Gaussian
 scalar errors, a relative standard error ≈ 1/sqrt(2n) (the mean square of n draws of σ²χ²₁ has
@@ -20,11 +20,11 @@ from dataclasses import FrozenInstanceError
 import numpy as np
 import pytest
 
-import sim3fit.montecarlo as mc
+import sim3fit.experiments.montecarlo as mc
 from sim3fit import kcr_bound
-from sim3fit.montecarlo import (Fig2Result, fig2_kcr_per_unit_sigma, plot_fig1, plot_fig2,
+from sim3fit.experiments.montecarlo import (Fig2Result, fig2_kcr_per_unit_sigma, plot_fig1, plot_fig2,
                                 print_progress, run_fig2, trial_rng)
-from sim3fit.simulation import StereoScene, default_scene, true_covariances, true_points
+from sim3fit.experiments.simulation import StereoScene, default_scene, true_covariances, true_points
 
 SIGMAS = (0.1, 1.0)      # small noise, and mid-range of the default 0.2–2 px sweep
 TRIALS = 150
@@ -173,7 +173,7 @@ def test_rms_is_eq34_of_stored_errors(result):
 def test_one_trial_by_hand():
     # Trial (σ index 0, trial 3) recomputed directly from the documented seed derivation.
     from sim3fit import fit_similarity, rotation_angle
-    from sim3fit.simulation import simulate_trial
+    from sim3fit.experiments.simulation import simulate_trial
 
     scene = default_scene()
     res = _run(sigmas=(0.3,), trials=4, seed=5, methods=("ml", "isotropic"), workers=1)
@@ -355,7 +355,7 @@ def test_import_does_not_load_matplotlib():
     import subprocess
     import sys
 
-    code = "import sys, sim3fit, sim3fit.montecarlo; print('matplotlib' in sys.modules)"
+    code = "import sys, sim3fit, sim3fit.experiments.montecarlo; print('matplotlib' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
 

@@ -16,7 +16,7 @@ from scipy.optimize import brentq, least_squares, minimize
 from scipy.spatial.transform import Rotation
 
 from sim3fit import _core
-from sim3fit.simulation import (
+from sim3fit.experiments.simulation import (
     StereoScene,
     default_scene,
     simulate_trial,

@@ -116,7 +116,7 @@ def _build_parser():
                          "with sim3fit) and print our results beside the printed Table 2.")
     t2.add_argument("--json", action="store_true", help="print the comparison as JSON")
     f2 = rsub.add_parser("fig2", help="§6: Monte Carlo of the stereo simulation, RMS errors vs σ with the KCR bound",
-                         description="Run the stereo simulation of §6 (scene: sim3fit.simulation.StereoScene) "
+                         description="Run the stereo simulation of §6 (scene: sim3fit.experiments.simulation.StereoScene) "
                          "and write the RMS errors of eq. (34) for Methods 1-3 and the KCR lower bound as "
                          "fig2.csv, fig2.json, fig2.png and fig2.svg.")
     f2.add_argument("--trials", type=int, default=None, help="trials per σ (default 1000, as in the paper)")
@@ -409,7 +409,7 @@ def _cmd_apply(args, out):
 
 
 def _cmd_reproduce(args, out, parser):
-    from . import reproduce
+    from .experiments import reproduce
 
     if args.experiment == "table2":
         result = reproduce.table2()
@@ -421,7 +421,7 @@ def _cmd_reproduce(args, out, parser):
     if args.experiment == "fig2":
         return _cmd_fig2(args, out)
     if args.experiment == "fig1":
-        from .montecarlo import plot_fig1
+        from .experiments.montecarlo import plot_fig1
 
         if not (args.sigma > 0):
             raise ValueError(f"--sigma must be positive, got {args.sigma}")
@@ -444,7 +444,7 @@ def _out_dir(path):
 
 
 def _cmd_fig2(args, out):
-    from . import montecarlo
+    from .experiments import montecarlo
 
     if args.trials is not None and args.trials < 1:
         raise ValueError(f"--trials must be a positive integer, got {args.trials}")

@@ -1,6 +1,6 @@
 """The Monte-Carlo experiment of the paper's §6 (Fig. 2), and Figs. 1 and 2.
 
-For each noise level σ (pixels) and each trial, :func:`sim3fit.simulation.simulate_trial` measures
+For each noise level σ (pixels) and each trial, :func:`sim3fit.experiments.simulation.simulate_trial` measures
 the grid by stereo before and after the true similarity; every method is applied to the *same*
 noisy data (a paired comparison), and the errors of eq. (34) are accumulated:
 
@@ -37,10 +37,10 @@ from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
-from .fit import METHODS, fit_similarity, kcr_bound
+from ..fit import METHODS, fit_similarity, kcr_bound
 from .simulation import (StereoScene, default_scene, simulate_trial, true_covariances,
                          true_image_points, true_points)
-from .transform import rotation_angle
+from ..transform import rotation_angle
 
 __all__ = [
     "Fig2Result",
@@ -484,7 +484,7 @@ def run_fig2(scene=None, sigmas=None, trials=None, seed=0, methods=DEFAULT_METHO
     Parameters
     ----------
     scene : StereoScene, optional
-        Default :func:`sim3fit.simulation.default_scene`.
+        Default :func:`sim3fit.experiments.simulation.default_scene`.
     sigmas : sequence of float, optional
         Noise levels in pixels; default ``scene.sigmas``.
     trials : int, optional
@@ -762,5 +762,5 @@ def plot_fig1(scene=None, out_dir=".", sigma=1.0, exaggeration=None) -> tuple:
             a.set_title(f"camera {c + 1}, {'before' if e == 0 else 'after'} "
                         f"({W}×{H} px)", fontsize=9)
     fig.suptitle("Simulated stereo measurement of a curved grid (Hara, Niitsuma, Kanatani 2011, "
-                 "Fig. 1; scene: sim3fit.simulation.StereoScene)", fontsize=10)
+                 "Fig. 1; scene: sim3fit.experiments.simulation.StereoScene)", fontsize=10)
     return _save(fig, Canvas, out_dir, "fig1")

@@ -1,5 +1,5 @@
 """The paper's experiments: Table 2 (§7, GPS data of Table 1); Fig. 1 and Fig. 2 (§6) live in
-:mod:`sim3fit.montecarlo`."""
+:mod:`sim3fit.experiments.montecarlo`."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ from importlib import resources
 
 import numpy as np
 
-from .fit import fit_similarity
-from .io import read_points_csv
-from .transform import Similarity
+from ..fit import fit_similarity
+from ..io import read_points_csv
+from ..transform import Similarity
 
 __all__ = ["gps_data", "paper_table2", "table2", "format_table2", "TABLE2_NOTES"]
 
@@ -39,14 +39,14 @@ TABLE2_NOTES = (
 
 def gps_data():
     """The paper's Table 1 with its covariances: (src, dst) PointSets, 1997-10 -> 1998-03 (metres)."""
-    base = resources.files("sim3fit") / "data"
+    base = resources.files("sim3fit.experiments") / "data"
     with resources.as_file(base / "istanbul_1997.csv") as p1, resources.as_file(base / "istanbul_1998.csv") as p2:
         return read_points_csv(p1), read_points_csv(p2)
 
 
 def paper_table2():
     """The printed Table 2 (with the list of its errata), as a dict."""
-    text = (resources.files("sim3fit") / "data" / "table2_paper.json").read_text()
+    text = (resources.files("sim3fit.experiments") / "data" / "table2_paper.json").read_text()
     return json.loads(text)
 
 
