@@ -224,9 +224,12 @@ template <int N>
 inline bool cholesky_solve_n(const double* A, const double* b, int n_rt, int ld, double* x, double* L) {
   const int n = N > 0 ? N : n_rt;
   double inv_diag[8];  // 1/L_jj: one division per pivot instead of one per entry
-  for (int i = 0; i < n; ++i)
+#pragma GCC unroll 8
+  for (int i = 0; i < n; ++i) {
+#pragma GCC unroll 8
     for (int j = 0; j <= i; ++j) {
       double acc = A[i * ld + j];
+#pragma GCC unroll 8
       for (int k = 0; k < j; ++k) acc -= L[i * ld + k] * L[j * ld + k];
       if (i == j) {
         if (!(acc > 1e-300)) return false;
@@ -236,26 +239,35 @@ inline bool cholesky_solve_n(const double* A, const double* b, int n_rt, int ld,
         L[i * ld + j] = acc * inv_diag[j];
       }
     }
+  }
+#pragma GCC unroll 8
   for (int i = 0; i < n; ++i) {  // L y = b, y kept in x
     double acc = b[i];
+#pragma GCC unroll 8
     for (int k = 0; k < i; ++k) acc -= L[i * ld + k] * x[k];
     x[i] = acc * inv_diag[i];
   }
+#pragma GCC unroll 8
   for (int i = n - 1; i >= 0; --i) {  // Lᵀ x = y, in place
     double acc = x[i];
+#pragma GCC unroll 8
     for (int k = i + 1; k < n; ++k) acc -= L[k * ld + i] * x[k];
     x[i] = acc * inv_diag[i];
   }
   return true;
 }
 
+// Solve for the leading n×n block; n = 7, 6, 3 get the unrolled code (the LM's cases).
 inline bool cholesky_solve(const double* A, const double* b, int n, int ld, double* x, double* L) {
-  switch (n) {
-    case 7: return cholesky_solve_n<7>(A, b, n, ld, x, L);
-    case 6: return cholesky_solve_n<6>(A, b, n, ld, x, L);
-    case 3: return cholesky_solve_n<3>(A, b, n, ld, x, L);
-    default: return cholesky_solve_n<0>(A, b, n, ld, x, L);
+  if (ld == 7) {
+    switch (n) {
+      case 7: return cholesky_solve_n<7>(A, b, 7, 7, x, L);
+      case 6: return cholesky_solve_n<6>(A, b, 6, 7, x, L);
+      case 3: return cholesky_solve_n<3>(A, b, 3, 7, x, L);
+      default: break;
+    }
   }
+  return cholesky_solve_n<0>(A, b, n, ld, x, L);
 }
 
 // Pivot of the unit-diagonal (Jacobi-scaled) Cholesky factor below which H counts as singular.
