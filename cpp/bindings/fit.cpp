@@ -288,21 +288,33 @@ void bind_fit(nb::module_& m) {
         in.vd_problem_stride = Vd.shape(0) > 1 ? static_cast<int64_t>(Vd.shape(1)) * 9 : 0;
         in.vd_point_stride = Vd.shape(1) > 1 ? 9 : 0;
         const size_t B = static_cast<size_t>(in.B);
+        const size_t k = static_cast<size_t>(npar);
         NumpyArray R = new_array({B, 3, 3}), t = new_array({B, 3}), s = new_array({B}), cost = new_array({B}),
-                   cov = new_array({B, 7, 7}), grad = new_array({B, 7});
+                   cov = new_array({B, k, k}), cov_post = new_array({B, k, k}), grad = new_array({B, 7});
         // diagnostics per problem: code, index, defect, ratio, iterations, status, nbad, reflection,
         // collinearity, singular_h
         NumpyArray info = new_array({B, 10});
         double *pR = R.data(), *pt = t.data(), *ps = s.data(), *pc = cost.data(), *pv = cov.data(),
-               *pg = grad.data(), *pi = info.data();
+               *pp = cov_post.data(), *pg = grad.data(), *pi = info.data();
+        const double dof = static_cast<double>(3 * in.N - npar);
         {
           nb::gil_scoped_release release;
           fit_ml_batch(in, npar, max_iter, gtol, threads, [&](int64_t b, const FitResult& r) {
             std::copy(&r.R[0][0], &r.R[0][0] + 9, pR + 9 * b);
             std::copy(r.t, r.t + 3, pt + 3 * b);
             ps[b] = r.s;
-            pc[b] = r.cost;
-            std::copy(r.cov, r.cov + 49, pv + 49 * b);
+            // as for one fit (fit_fields): inf, never NaN, where J or H⁻¹ is not finite
+            bool finite = std::isfinite(r.cost);
+            for (int i = 0; i < npar; ++i)
+              for (int j = 0; j < npar; ++j) finite = finite && std::isfinite(r.cov[7 * i + j]);
+            pc[b] = std::isfinite(r.cost) ? r.cost : std::numeric_limits<double>::infinity();
+            const double eps2 = finite ? 2.0 * r.cost / dof : 0.0;
+            for (int i = 0; i < npar; ++i)
+              for (int j = 0; j < npar; ++j) {
+                const double v = finite ? r.cov[7 * i + j] : std::numeric_limits<double>::infinity();
+                pv[(b * npar + i) * npar + j] = v;
+                pp[(b * npar + i) * npar + j] = finite ? eps2 * v : v;
+              }
             std::copy(r.grad, r.grad + 7, pg + 7 * b);
             const FitInfo& i = r.info;
             const double row[10] = {double(i.code),   double(i.index),  double(i.defect), i.ratio,
@@ -317,13 +329,15 @@ void bind_fit(nb::module_& m) {
         out["s"] = s;
         out["cost"] = cost;
         out["cov"] = cov;
+        out["cov_post"] = cov_post;
         out["grad"] = grad;
         out["info"] = info;
         return out;
       },
       nb::arg("src"), nb::arg("dst"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("npar"), nb::arg("max_iter"),
       nb::arg("gtol"), nb::arg("threads"),
-      "Method 3 for B problems in parallel: a dict of stacked R, t, s, cost, cov, grad and info rows "
+      "Method 3 for B problems in parallel: a dict of stacked R, t, s, cost (inf where not finite), cov "
+      "(a priori) and cov_post (a posteriori), npar x npar, inf where not finite, grad and info rows "
       "(code, index, defect, ratio, iterations, status, nbad, reflection, collinearity, singular_h).");
 }
 

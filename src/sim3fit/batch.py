@@ -82,6 +82,16 @@ class SimilarityFitBatch:
             a.setflags(write=False)
             object.__setattr__(self, name, a)
 
+    @classmethod
+    def _trusted(cls, **fields):
+        """Build from fresh arrays nobody else holds (the core's outputs): made read-only, not copied."""
+        obj = cls.__new__(cls)
+        for name in ("R", "t", "s", "cost", "covariance", "covariance_apriori", "iterations", "converged",
+                     "status"):
+            fields[name].flags.writeable = False
+        obj.__dict__.update(fields)
+        return obj
+
     def __len__(self):
         return self.R.shape[0]
 
@@ -206,8 +216,7 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
     out = _core.fit_ml_batch(src, dst, Vs, Vd, npar, int(max_iter), float(gtol), nthreads)
     info = out["info"]  # rows: code, index, defect, ratio, iterations, status, nbad, reflection,
     #                     collinearity, singular_h (sim3fit._core.fit_ml_batch)
-    R, t, s, cost, cov_ap = out["R"], out["t"], out["s"], out["cost"], out["cov"]
-    cost = np.where(np.isfinite(cost), cost, np.inf)  # NaN-free placeholders (status says why)
+    R, t, s, cost, cov_ap, cov = out["R"], out["t"], out["s"], out["cost"], out["cov"], out["cov_post"]
     status = info[:, 5].astype(np.int64)
     plain = (info[:, 0] == ProblemCode.OK) & (status == LmStatus.CONVERGED) & (info[:, 9] == 0)
     converged = plain.copy()
@@ -225,19 +234,14 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
         converged[b], messages[b] = pipeline_status(row, max_iter)
         if row.singular_h and status[b] == LmStatus.CONVERGED:
             status[b] = LmStatus.SINGULAR_HESSIAN
-    cov_ap = np.ascontiguousarray(cov_ap[:, :npar, :npar])
-    finite = np.isfinite(cov_ap)
-    eps2 = 2.0 * np.where(np.isfinite(cost), cost, 0.0) / dof
-    cov = np.full_like(cov_ap, np.inf)
-    cov[finite] = (np.broadcast_to(eps2[:, None, None], cov_ap.shape))[finite] * cov_ap[finite]
     flagged = (info[:, 7] != 0) | (info[:, 8] < NEAR_COLLINEAR_RATIO)
     warns = [()] * B
     for b in np.flatnonzero(flagged & (info[:, 0] == ProblemCode.OK)):
         warns[b] = pipeline_warnings(_RowInfo(info[b]))
-    return SimilarityFitBatch(R=R, t=t, s=s, cost=cost, dof=dof, covariance=cov,
-                              covariance_apriori=cov_ap, iterations=info[:, 4].astype(np.int64),
-                              converged=converged, status=status, message=tuple(messages),
-                              method=method, n_points=N, fix_scale=fix_scale, warnings=tuple(warns))
+    return SimilarityFitBatch._trusted(
+        R=R, t=t, s=s, cost=cost, dof=dof, covariance=cov, covariance_apriori=cov_ap,
+        iterations=info[:, 4].astype(np.int64), converged=converged, status=status, message=tuple(messages),
+        method=method, n_points=N, fix_scale=fix_scale, warnings=tuple(warns))
 
 
 def _loop(src, dst, Vs, Vd, method, fix_scale, max_iter, gtol, dof, npar):
