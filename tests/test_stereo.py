@@ -701,3 +701,67 @@ def test_look_at_accepts_two_focal_lengths():
     cam = Camera.look_at([0, 0, -100], [0, 0, 0], [0, -1, 0], (500, 700), (320, 240))
     np.testing.assert_allclose(cam.K, [[500, 0, 320], [0, 700, 240], [0, 0, 1]])
     np.testing.assert_allclose(cam.project(np.array([[10.0, 10.0, 0.0]])), [[370.0, 310.0]])
+
+
+# --- the numpy twin of the core's triangulation of corrected pairs ---------------------------------
+
+def intersect_rays_twin(P1, P2, x1, x2):
+    """Linear triangulation of (already consistent) point pairs, vectorised over points.
+
+    Each view gives two equations linear in X, ``(u·p3 − p1)·(X, 1) = 0`` and
+    ``(v·p3 − p2)·(X, 1) = 0``. The four are stacked into A X = b (N, 4, 3), rows scaled to unit
+    norm, and solved in the least-squares sense with one step of iterative refinement. For
+    corrected points the rays meet, so the system is consistent and the solution exact.
+    """
+    rows = []
+    for P, x in ((P1, x1), (P2, x2)):
+        rows.append(x[:, 0:1] * P[2][None, :] - P[0][None, :])
+        rows.append(x[:, 1:2] * P[2][None, :] - P[1][None, :])
+    M = np.stack(rows, axis=1)                         # (N, 4, 4)
+    M = M / np.linalg.norm(M[:, :, :3], axis=2, keepdims=True)
+    A = M[:, :, :3]
+    b = -M[:, :, 3]
+    At = np.swapaxes(A, 1, 2)
+    N_ = At @ A
+    X = np.linalg.solve(N_, (At @ b[:, :, None]))[:, :, 0]
+    r = b - (A @ X[:, :, None])[:, :, 0]               # refinement against normal-eq. rounding
+    X = X + np.linalg.solve(N_, (At @ r[:, :, None]))[:, :, 0]
+    return X
+
+
+
+
+def test_compiled_triangulation_equals_numpy_twin():
+    """The core's ray intersection and (JᵀJ)⁻¹ against the plain numpy normal equations."""
+    from sim3fit import _core
+    from sim3fit.stereo import _projection_jacobian
+
+    scene = default_scene()
+    rng = np.random.default_rng(3)
+    cam1, cam2 = scene.cameras
+    P1, P2 = cam1.P, cam2.P
+    F = fundamental_matrix(P1, P2)
+    X_true = true_points(scene)[0]
+    x1 = cam1.project(X_true) + rng.normal(scale=1.0, size=(len(X_true), 2))
+    x2 = cam2.project(X_true) + rng.normal(scale=1.0, size=(len(X_true), 2))
+    c1, c2 = optimal_correction(F, x1, x2)
+    X, cov0 = _core.triangulate_corrected(np.ascontiguousarray(P1), np.ascontiguousarray(P2), c1, c2)
+    X_twin = intersect_rays_twin(P1, P2, c1, c2)
+    J = np.concatenate([_projection_jacobian(P1, X_twin), _projection_jacobian(P2, X_twin)], axis=1)
+    cov_twin = np.linalg.inv(np.swapaxes(J, 1, 2) @ J)
+    np.testing.assert_allclose(X, X_twin, rtol=0, atol=1e-12 * np.abs(X_twin).max())
+    np.testing.assert_allclose(cov0, 0.5 * (cov_twin + np.swapaxes(cov_twin, 1, 2)), rtol=1e-9)
+
+
+def test_parallel_rays_are_reported_not_nan():
+    """Two cameras side by side ([I | 0], [I | -e_x]) and the same image point in both: the rays are
+    parallel (the point is at infinity) and cannot be intersected."""
+    P1 = np.hstack([np.eye(3), np.zeros((3, 1))])
+    P2 = np.hstack([np.eye(3), [[-1.0], [0.0], [0.0]]])
+    X = np.array([[0.2, 0.1, 5.0], [-0.3, 0.2, 4.0]])
+    x1 = X[:, :2] / X[:, 2:]
+    x2 = (X[:, :2] - [1.0, 0.0]) / X[:, 2:]
+    X_hat, _ = triangulate(P1, P2, x1, x2, corrected=True)
+    np.testing.assert_allclose(X_hat, X, atol=1e-12)
+    with pytest.raises(ValueError, match=r"x1/x2: point 2 cannot be triangulated"):
+        triangulate(P1, P2, np.vstack([x1, [[0.3, 0.2]]]), np.vstack([x2, [[0.3, 0.2]]]), corrected=True)

@@ -47,9 +47,28 @@ nb::tuple optimal_correction(Matrix3In Fp, PointsIn x1, PointsIn x2, double f0, 
                         numpy_owning(std::move(E), {n}));
 }
 
+using ProjectionIn = nb::ndarray<const double, nb::shape<3, 4>, nb::c_contig, nb::device::cpu>;
+
+nb::tuple triangulate_corrected(ProjectionIn P1, ProjectionIn P2, PointsIn x1, PointsIn x2) {
+  if (x1.shape(0) != x2.shape(0))
+    throw std::invalid_argument("x1 and x2 must have the same number of points");
+  const size_t n = x1.shape(0);
+  std::unique_ptr<double[]> X(new double[3 * n + 1]);
+  std::unique_ptr<double[]> cov0(new double[9 * n + 1]);
+  {
+    nb::gil_scoped_release release;
+    sim3fit::triangulate_corrected(P1.data(), P2.data(), x1.data(), x2.data(), static_cast<int64_t>(n), X.get(),
+                                   cov0.get());
+  }
+  return nb::make_tuple(numpy_owning(std::move(X), {n, 3}), numpy_owning(std::move(cov0), {n, 3, 3}));
+}
+
 }  // namespace
 
 void bind_stereo(nb::module_& m) {
+  m.def("triangulate_corrected", &triangulate_corrected, nb::arg("P1"), nb::arg("P2"), nb::arg("x1"), nb::arg("x2"),
+        "Triangulation of corrected pairs and the normalised covariance (J^T J)^-1 per unit pixel sigma:\n"
+        "(X (N, 3), cov0 (N, 3, 3)); NaN for a point whose normal equations are singular.");
   m.def("optimal_correction", &optimal_correction, nb::arg("Fp"), nb::arg("x1"), nb::arg("x2"),
         nb::arg("f0"), nb::arg("max_iter"), nb::arg("tol"), nb::arg("eps_floor"),
         "Optimal correction of point pairs (appendix, eqs. (35)-(40)). Fp: the paper's F for\n"

@@ -430,30 +430,6 @@ def _projection_jacobian(P, X):
     return np.stack([Ju, Jv], axis=1)
 
 
-def _intersect_rays(P1, P2, x1, x2):
-    """Linear triangulation of (already consistent) point pairs, vectorised over points.
-
-    Each view gives two equations linear in X, ``(u·p3 − p1)·(X, 1) = 0`` and
-    ``(v·p3 − p2)·(X, 1) = 0``. The four are stacked into A X = b (N, 4, 3), rows scaled to unit
-    norm, and solved in the least-squares sense with one step of iterative refinement. For
-    corrected points the rays meet, so the system is consistent and the solution exact.
-    """
-    rows = []
-    for P, x in ((P1, x1), (P2, x2)):
-        rows.append(x[:, 0:1] * P[2][None, :] - P[0][None, :])
-        rows.append(x[:, 1:2] * P[2][None, :] - P[1][None, :])
-    M = np.stack(rows, axis=1)                         # (N, 4, 4)
-    M = M / np.linalg.norm(M[:, :, :3], axis=2, keepdims=True)
-    A = M[:, :, :3]
-    b = -M[:, :, 3]
-    At = np.swapaxes(A, 1, 2)
-    N_ = At @ A
-    X = np.linalg.solve(N_, (At @ b[:, :, None]))[:, :, 0]
-    r = b - (A @ X[:, :, None])[:, :, 0]               # refinement against normal-eq. rounding
-    X = X + np.linalg.solve(N_, (At @ r[:, :, None]))[:, :, 0]
-    return X
-
-
 def triangulate(P1, P2, x1, x2, *, corrected=False, f0=None, F=None):
     """Optimal two-view triangulation and the normalised covariance of the 3-D points.
 
@@ -514,9 +490,11 @@ def triangulate(P1, P2, x1, x2, *, corrected=False, f0=None, F=None):
             if F.shape != (3, 3) or not np.all(np.isfinite(F)):
                 raise ValueError(f"F must be a finite 3x3 matrix, got shape {F.shape}")
         x1, x2 = optimal_correction(F, x1, x2, f0=f0)
-    X = _intersect_rays(P1, P2, x1, x2)
-    J = np.concatenate([_projection_jacobian(P1, X), _projection_jacobian(P2, X)], axis=1)
-    info = np.swapaxes(J, 1, 2) @ J                    # JᵀJ, (N, 3, 3)
-    cov0 = np.linalg.inv(info)
-    cov0 = 0.5 * (cov0 + np.swapaxes(cov0, 1, 2))     # exact symmetry
+    # the rays' intersection and (JᵀJ)⁻¹, point by point in the core (cpp/include/sim3fit/stereo.hpp)
+    X, cov0 = _core.triangulate_corrected(P1, P2, np.ascontiguousarray(x1), np.ascontiguousarray(x2))
+    bad = ~np.isfinite(cov0).all(axis=(1, 2))
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise ValueError(f"x1/x2: point {i} cannot be triangulated: its rays are parallel or it projects "
+                         "onto a camera centre (a point on the baseline)")
     return X, cov0

@@ -33,8 +33,17 @@ def rotation_from_rotvec(omega) -> np.ndarray:
 
 
 def rotation_angle(R) -> float:
-    """Rotation angle of a rotation matrix in radians, in [0, π], accurate near 0 and π."""
-    return float(np.linalg.norm(Rotation.from_matrix(np.asarray(R, dtype=float)).as_rotvec()))
+    """Rotation angle of a rotation matrix in radians, in [0, π], accurate near 0 and π.
+
+    atan2(‖vee(R − Rᵀ)‖/2, (tr R − 1)/2): sin θ from the skew part and cos θ from the trace, each
+    known to ~eps, so θ is known to ~eps everywhere (arccos of the trace alone loses half the
+    digits near 0, arcsin of the skew part near π/2 and π)."""
+    R = np.asarray(R, dtype=float)
+    if R.shape != (3, 3):
+        raise ValueError(f"R must be a 3x3 matrix, got shape {R.shape}")
+    sin = 0.5 * float(np.sqrt((R[2, 1] - R[1, 2]) ** 2 + (R[0, 2] - R[2, 0]) ** 2 + (R[1, 0] - R[0, 1]) ** 2))
+    cos = 0.5 * (float(R[0, 0] + R[1, 1] + R[2, 2]) - 1.0)
+    return float(np.arctan2(sin, cos))
 
 
 def _describe(x) -> str:

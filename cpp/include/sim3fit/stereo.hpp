@@ -139,4 +139,76 @@ inline void optimal_correction(const double* F_row_major, const double* x1, cons
   }
 }
 
+// Triangulation of corrected point pairs (they satisfy the epipolar equation, so the rays meet)
+// and the normalised covariance of each 3-D point per unit pixel σ.
+//
+// Each view gives two equations linear in X, (u·p3 − p1)·(X, 1) = 0 and (v·p3 − p2)·(X, 1) = 0;
+// the four rows, scaled to unit norm, are solved in the least-squares sense through the normal
+// equations with one step of iterative refinement. The covariance is (JᵀJ)⁻¹ with J (4×3) the
+// Jacobian of X ↦ (π1(X), π2(X)) at the estimate: the first-order propagation of i.i.d. image
+// noise through the optimal correction and the back-projection (sim3fit.stereo.triangulate).
+// A point whose normal equations are singular (a point on the baseline) gets NaN, reported by
+// the caller. P1, P2 row-major 3×4; x1, x2 (n, 2); X (n, 3); cov0 (n, 3, 3).
+inline void triangulate_corrected(const double* P1, const double* P2, const double* x1, const double* x2, int64_t n,
+                                  double* X, double* cov0) {
+  const double* P[2] = {P1, P2};
+  const double* xs[2] = {x1, x2};
+  for (int64_t i = 0; i < n; ++i) {
+    double A[4][3], b[4];
+    for (int view = 0; view < 2; ++view) {
+      const double* Pv = P[view];
+      const double u = xs[view][2 * i], v = xs[view][2 * i + 1];
+      for (int row = 0; row < 2; ++row) {
+        const double coord = row == 0 ? u : v;
+        double m[4];
+        for (int k = 0; k < 4; ++k) m[k] = coord * Pv[8 + k] - Pv[4 * row + k];
+        const double norm = std::sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2]);
+        const int r = 2 * view + row;
+        for (int k = 0; k < 3; ++k) A[r][k] = m[k] / norm;
+        b[r] = -m[3] / norm;
+      }
+    }
+    double N[3][3], Ni[3][3], Atb[3];
+    for (int r = 0; r < 3; ++r) {
+      for (int c = 0; c < 3; ++c) N[r][c] = A[0][r] * A[0][c] + A[1][r] * A[1][c] + A[2][r] * A[2][c] + A[3][r] * A[3][c];
+      Atb[r] = A[0][r] * b[0] + A[1][r] * b[1] + A[2][r] * b[2] + A[3][r] * b[3];
+    }
+    double* Xi = X + 3 * i;
+    double* Ci = cov0 + 9 * i;
+    // the unit rows make tr N = 4: a determinant far below 1 means (nearly) parallel rays
+    if (!(std::abs(det3(N)) > 1e-12) || !inverse3(N, Ni)) {
+      for (int k = 0; k < 3; ++k) Xi[k] = std::numeric_limits<double>::quiet_NaN();
+      for (int k = 0; k < 9; ++k) Ci[k] = std::numeric_limits<double>::quiet_NaN();
+      continue;
+    }
+    matvec3(Ni, Atb, Xi);
+    double res[4], Atr[3], dX[3];  // one step of refinement against the normal equations' rounding
+    for (int r = 0; r < 4; ++r) res[r] = b[r] - (A[r][0] * Xi[0] + A[r][1] * Xi[1] + A[r][2] * Xi[2]);
+    for (int r = 0; r < 3; ++r) Atr[r] = A[0][r] * res[0] + A[1][r] * res[1] + A[2][r] * res[2] + A[3][r] * res[3];
+    matvec3(Ni, Atr, dX);
+    for (int k = 0; k < 3; ++k) Xi[k] += dX[k];
+    // J: the rows ∂(u, v)/∂X of each view, (p_k − u·p3)/w with w = p3·(X, 1)
+    double J[4][3];
+    for (int view = 0; view < 2; ++view) {
+      const double* Pv = P[view];
+      double h[3];
+      for (int r = 0; r < 3; ++r) h[r] = Pv[4 * r] * Xi[0] + Pv[4 * r + 1] * Xi[1] + Pv[4 * r + 2] * Xi[2] + Pv[4 * r + 3];
+      const double w = h[2], u = h[0] / w, v = h[1] / w;
+      for (int k = 0; k < 3; ++k) {
+        J[2 * view][k] = (Pv[k] - u * Pv[8 + k]) / w;
+        J[2 * view + 1][k] = (Pv[4 + k] - v * Pv[8 + k]) / w;
+      }
+    }
+    double JtJ[3][3], C[3][3];
+    for (int r = 0; r < 3; ++r)
+      for (int c = 0; c < 3; ++c) JtJ[r][c] = J[0][r] * J[0][c] + J[1][r] * J[1][c] + J[2][r] * J[2][c] + J[3][r] * J[3][c];
+    if (!inverse3(JtJ, C)) {
+      for (int k = 0; k < 9; ++k) Ci[k] = std::numeric_limits<double>::quiet_NaN();
+      continue;
+    }
+    for (int r = 0; r < 3; ++r)
+      for (int c = 0; c < 3; ++c) Ci[3 * r + c] = 0.5 * (C[r][c] + C[c][r]);  // exact symmetry
+  }
+}
+
 }  // namespace sim3fit
