@@ -172,7 +172,7 @@ def covariance_array(c, name, n, other=None, other_given=False):
     a = c if type(c) is np.ndarray and c.dtype == np.float64 else _as_float_array(c, name)
     if a.ndim == 3:
         if a.shape[1:] == (3, 3) and a.shape[0] in (1, n):
-            return a if a.flags.c_contiguous and a.flags.aligned else np.ascontiguousarray(a)
+            return a  # any layout: C order is made where it is read (the binding, np.ascontiguousarray)
     elif a.shape == (3, 3):
         return np.ascontiguousarray(a).reshape(1, 3, 3)
     elif a.ndim == 0 or a.shape == (1,):

@@ -184,13 +184,15 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
 
 
 def _light_points(x, name):
-    """as_points without the finiteness pass (the compiled pipeline checks that)."""
+    """as_points without the finiteness pass (the core checks that). Any float64 layout is
+    taken as it is: the binding copies what is not C-contiguous."""
     a = x if type(x) is np.ndarray and x.dtype == _F64 else _as_float_array(x, name)
-    if a.ndim != 2 or a.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (N, 3), got {a.shape}")
-    if a.shape[0] < 3:
-        raise ValueError(f"{name} has {a.shape[0]} points; at least 3 are needed")
-    return _kernel_array(a)
+    shape = a.shape
+    if len(shape) != 2 or shape[1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3), got {shape}")
+    if shape[0] < 3:
+        raise ValueError(f"{name} has {shape[0]} points; at least 3 are needed")
+    return a
 
 
 _F64 = np.dtype(np.float64)

@@ -96,10 +96,15 @@ class SimilarityFit(_FitStatistics):
                 object.__setattr__(self, name, _frozen(v))
 
     @classmethod
-    def _trusted(cls, **fields):
-        """Build from the core's fresh, read-only float64 arrays without copying them."""
+    def _trusted(cls, R, t, s, cost, dof, covariance, covariance_apriori, iterations, converged, message,
+                 method, n_points, fix_scale, gradient, warnings):
+        """Build from the core's fresh, read-only float64 arrays without copying them (the fields
+        in their order; what the frozen dataclass's __init__ would store)."""
         obj = cls.__new__(cls)
-        obj.__dict__.update(fields)  # what the frozen dataclass's __init__ would store
+        obj.__dict__.update(R=R, t=t, s=s, cost=cost, dof=dof, covariance=covariance,
+                            covariance_apriori=covariance_apriori, iterations=iterations, converged=converged,
+                            message=message, method=method, n_points=n_points, fix_scale=fix_scale,
+                            gradient=gradient, warnings=warnings)
         return obj
 
     @property
