@@ -394,6 +394,24 @@ def test_eigh3_against_lapack():
             np.testing.assert_allclose(E.T @ E, np.eye(3), atol=1e-14)
 
 
+def test_closed_form_eigenvalues_against_lapack():
+    """The core's closed-form 3×3 eigenvalues (used for the cheap tests of the frame, whose
+    thresholds are 1e-8 and 1e-4 of the largest): within 2e-13 of the largest eigenvalue (the
+    header's stated accuracy; 8.5e-14 measured), for any spread, repeated values and multiples of
+    the identity."""
+    rng = np.random.default_rng(4)
+    for cond in (1.0, 1e3, 1e8, 1e16):
+        for _ in range(200):
+            Q = Rotation.random(random_state=rng).as_matrix()
+            lam = np.sort(np.array([1.0, rng.uniform(1 / cond, 1), 1 / cond]) * 10.0 ** rng.uniform(-100, 100))
+            S = Q @ np.diag(lam) @ Q.T
+            S = 0.5 * (S + S.T)
+            w = _core.eigvalsh3(S)
+            np.testing.assert_allclose(w, np.linalg.eigvalsh(S), rtol=0, atol=2e-13 * lam[-1])
+    for S in (np.eye(3) * 7.0, np.diag([1.0, 1.0, 2.0]), np.zeros((3, 3))):
+        np.testing.assert_allclose(_core.eigvalsh3(S), np.linalg.eigvalsh(S), atol=1e-15)
+
+
 def test_status_codes_are_distinct_and_all_have_messages():
     from sim3fit.fit import _STATUS_MESSAGES
 

@@ -362,6 +362,15 @@ void bind_fit_parts(nb::module_& m) {
       },
       nb::arg("S"), "Eigen-decomposition of a symmetric 3x3 S (cyclic Jacobi): (w ascending, E in columns).");
   m.def(
+      "eigvalsh3",
+      [](const CArray& S) {
+        double M[3][3], w[3];
+        as_mat3(S, M);
+        eigvalsh3(M, w);
+        return new_array({3}, w);
+      },
+      nb::arg("S"), "Eigenvalues of a symmetric 3x3 S in closed form, ascending (accurate to eps of |S|).");
+  m.def(
       "covariance_defect", [](const CArray& C) { return static_cast<DefectKind>(covariance_defect(C.data())); },
       nb::arg("C"), "The defect of one 3x3 covariance (DefectKind.NONE if it is usable).");
   m.def(

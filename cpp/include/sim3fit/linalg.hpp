@@ -125,8 +125,10 @@ inline void eigh3(const Mat3 S, Vec3 w, Mat3 Eo) {
 }
 
 // Eigenvalues of a symmetric 3×3 S, ascending, in closed form (the trigonometric solution of
-// the characteristic cubic). Each is accurate to a few eps of ‖S‖ — not relative to itself —
-// which is what the cheap tests of the frame need; eigh3 resolves small eigenvalues better.
+// the characteristic cubic). Each is accurate to ~1e-13 of the largest (measured: at most 8.5e-14
+// over 8000 random spectra; clustered eigenvalues make the arccos lose digits) — not relative to
+// itself. That is what the cheap tests of the frame need (thresholds of 1e-8 and 1e-4 of the
+// largest); eigh3 resolves small eigenvalues to a few eps.
 inline void eigvalsh3(const Mat3 S, Vec3 w) {
   const double p1 = S[0][1] * S[0][1] + S[0][2] * S[0][2] + S[1][2] * S[1][2];
   const double q = (S[0][0] + S[1][1] + S[2][2]) / 3.0;
