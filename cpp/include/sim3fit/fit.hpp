@@ -105,29 +105,36 @@ inline void fit_ml(const Problem& p, int npar, int max_iter, double gtol, int th
   }
 }
 
+// The estimate of the methods that take the centroids and the RMS scale (Methods 1 and 2): R, s,
+// t = r'_c − s·R·r_c, and J (9) there (τ = 0 in the frame). False, with the problem code, when a
+// weight is singular there.
+inline bool centroid_estimate(const Problem& p, const Prepared& pr, const double R[3][3], double s, Passes& passes,
+                              FitResult& res) {
+  mat3_copy(R, res.R);
+  double Rc[3];
+  matvec3(res.R, pr.c, Rc);
+  for (int j = 0; j < 3; ++j) res.t[j] = pr.cp[j] - s * Rc[j];
+  const Frame frame{{pr.c[0], pr.c[1], pr.c[2]}, {pr.cp[0], pr.cp[1], pr.cp[2]}, 1.0 / pr.a, 1.0 / pr.b};
+  const double tau0[3] = {0, 0, 0};
+  double row[acc::SIZE];
+  evaluate(p, frame, res.R, tau0, s * pr.a / pr.b, passes, row);
+  if (row[acc::NBAD] > 0) {
+    res.info.code = kSingularStart;
+    res.info.nbad = row[acc::NBAD];
+    return false;
+  }
+  res.s = s;
+  res.cost = row[acc::J];
+  return true;
+}
+
 // Method 1 for one problem: the closed form, J (9) at it and its first-order covariance.
 inline void fit_isotropic(const Problem& p, int npar, int threads, FitResult& res) {
   Passes passes(p.n, threads);
   Prepared pr;
   if (!prepare(p, passes, res.info, pr)) return;
-  const double a = pr.a, b = pr.b;
-  const double s = npar == 6 ? 1.0 : b / a;
-  mat3_copy(pr.R1, res.R);
-  double Rc[3];
-  matvec3(res.R, pr.c, Rc);
-  for (int j = 0; j < 3; ++j) res.t[j] = pr.cp[j] - s * Rc[j];
-  // J at the estimate, in the frame (τ = 0 there, since t = r'_c − sRr_c)
-  const Frame frame{{pr.c[0], pr.c[1], pr.c[2]}, {pr.cp[0], pr.cp[1], pr.cp[2]}, 1.0 / a, 1.0 / b};
-  const double tau0[3] = {0, 0, 0};
-  double row[acc::SIZE];
-  evaluate(p, frame, res.R, tau0, s * a / b, passes, row);
-  if (row[acc::NBAD] > 0) {
-    res.info.code = kSingularStart;
-    res.info.nbad = row[acc::NBAD];
-    return;
-  }
-  res.s = s;
-  res.cost = row[acc::J];
+  const double s = npar == 6 ? 1.0 : pr.b / pr.a;
+  if (!centroid_estimate(p, pr, pr.R1, s, passes, res)) return;
   method1_covariance(p, pr, res.R, s, npar, passes, res.cov);
 }
 
@@ -143,22 +150,10 @@ inline void fit_ml_rotation(const Problem& p, int npar, int max_iter, int thread
   FnsOptions opt;
   opt.max_iter = max_iter;
   fns = fns_normalised(p, pr.c, pr.cp, a, sa, opt);
-  fns_chosen_rotation(fns, res.R);
-  double Rc[3];
-  matvec3(res.R, pr.c, Rc);
-  for (int j = 0; j < 3; ++j) res.t[j] = pr.cp[j] - s * Rc[j];
-  const Frame frame{{pr.c[0], pr.c[1], pr.c[2]}, {pr.cp[0], pr.cp[1], pr.cp[2]}, 1.0 / a, 1.0 / b};
-  const double tau0[3] = {0, 0, 0};
-  double row[acc::SIZE];
-  evaluate(p, frame, res.R, tau0, s * a / b, passes, row);
-  if (row[acc::NBAD] > 0) {
-    res.info.code = kSingularStart;
-    res.info.nbad = row[acc::NBAD];
-    return;
-  }
-  res.s = s;
-  res.cost = row[acc::J];
+  double R[3][3];
+  fns_chosen_rotation(fns, R);
   res.info.iterations = fns.iterations;
+  if (!centroid_estimate(p, pr, R, s, passes, res)) return;
   method2_covariance(p, pr, res.R, s, npar, passes, res.cov);
 }
 
