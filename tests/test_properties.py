@@ -634,6 +634,10 @@ def test_mirrored_data_warn_and_still_give_a_rotation(p, method):
 @SETTINGS
 @given(st.integers(0, 2**32 - 1), st.integers(4, 12), log_uniform(1e-8, 1e-4), OFFSETS, EXTENTS)
 def test_nearly_collinear_points_warn_collinear_ones_raise(seed, n, ratio, offset, extent):
+    # The spread across the line (ratio·extent) must survive the rounding of coordinates of size
+    # |offset|: that needs ratio² ≳ eps·|offset|/extent. Rather than filter most draws (hypothesis
+    # refused the test for filtering too much), the offset is capped where that would fail.
+    offset = min(offset, 1e-4 * ratio**2 * extent / EPS)
     rng = np.random.default_rng(seed)
     direction = rng.standard_normal(3)
     direction /= np.linalg.norm(direction)
