@@ -14,9 +14,9 @@ namespace sim3fit {
 
 // Perpendicular RMS spread below this fraction of the largest one: the points lie on a line.
 constexpr double kCollinearTol = 1e-9;
-// Middle eigenvalue of a scatter above this fraction of the largest: the spreads from the
-// eigenvalues are accurate (their error is ~eps of the largest), no pass along the axes needed.
-constexpr double kResolvedSpread = 1e-8;
+// λ1/λ2 of a scatter above this: its spreads are surely not collinear (spread ratio > 2e-4, far
+// above kCollinearTol), and the pass along the axes is not needed.
+constexpr double kResolvedSpread = 4e-8;
 
 // Diagnostics of one fit: what was wrong (code, index, defect, ratio), how the LM went, and the
 // flags behind the geometry warnings.
@@ -168,19 +168,22 @@ inline bool prepare(const Problem& p, Passes& passes, FitInfo& info, Prepared& p
     for (int q = 0; q < 3; ++q) pr.K[r][q] = sc[12 + 3 * r + q];
   const double a = std::sqrt((pr.Ssrc[0][0] + pr.Ssrc[1][1] + pr.Ssrc[2][2]) / n);
   const double b = std::sqrt((pr.Sdst[0][0] + pr.Sdst[1][1] + pr.Sdst[2][2]) / n);
-  // Principal spreads, for the collinearity test. The eigenvalues of the scatter resolve a spread
-  // down to ~sqrt(eps) of the largest; only when the middle one is near that limit are the spreads
-  // measured along the eigenvectors in a pass of their own (as a QR of the centred points would).
-  double ws[3], wd[3], al[6];
-  eigvalsh3(pr.Ssrc, ws);
-  eigvalsh3(pr.Sdst, wd);
-  if (ws[1] > kResolvedSpread * ws[2] && wd[1] > kResolvedSpread * wd[2]) {
-    for (int k = 0; k < 3; ++k) {
-      al[k] = ws[k];
-      al[3 + k] = wd[k];
-    }
-  } else {
-    double Es[3][3], Ed[3][3];
+  // Principal spreads, for the collinearity test (spreads far below sqrt(eps) of the largest are
+  // resolved by measuring along the eigenvectors, as a QR of the centred points would).
+  // The middle eigenvalue is bounded below without computing it: with λ0 ≤ λ1 ≤ λ2 the sum of the
+  // principal 2×2 minors m2 = λ0λ1 + λ0λ2 + λ1λ2 ≤ 3λ1λ2 and tr ≥ λ2, so λ1/λ2 ≥ m2/(3 tr²).
+  auto resolved = [](const double S[3][3]) {
+    const double tr = S[0][0] + S[1][1] + S[2][2];
+    const double m2 = S[0][0] * S[1][1] - S[0][1] * S[0][1] + S[0][0] * S[2][2] - S[0][2] * S[0][2] +
+                      S[1][1] * S[2][2] - S[1][2] * S[1][2];
+    return m2 > 3.0 * kResolvedSpread * tr * tr;  // far above m2's rounding, ~eps·tr²
+  };
+  // Far from collinear (the usual case) the spreads are not needed; otherwise they are measured
+  // along the eigenvectors of the scatter in a pass of their own.
+  const bool test_collinear = !(resolved(pr.Ssrc) && resolved(pr.Sdst));
+  double al[6] = {0, 0, 0, 0, 0, 0};
+  if (test_collinear) {
+    double ws[3], wd[3], Es[3][3], Ed[3][3];
     eigh3(pr.Ssrc, ws, Es);
     eigh3(pr.Sdst, wd, Ed);
     passes.sum(6, [&](int64_t s, int64_t e, double* row) { along_range(p, pr.c, pr.cp, Es, Ed, s, e, row); }, al);
@@ -195,7 +198,7 @@ inline bool prepare(const Problem& p, Passes& passes, FitInfo& info, Prepared& p
       info.code = which == 0 ? kSrcCoincident : kDstCoincident;
       return false;
     }
-    if (axis1 <= kCollinearTol * axis0) {
+    if (test_collinear && axis1 <= kCollinearTol * axis0) {
       info.ratio = axis1 / axis0;
       info.code = which == 0 ? kSrcCollinear : kDstCollinear;
       return false;
