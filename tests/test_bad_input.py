@@ -207,3 +207,43 @@ def test_cli_degenerate_geometry_exits_1(tmp_path, capsys):
     src = write(tmp_path, "s.csv", "x,y,z\n0,0,0\n1,1,1\n2,2,2\n3,3,3\n")
     code, _, err = run_cli(["fit", src, write(tmp_path, "d.csv", GOOD2.replace("id,", "").replace("a,", "").replace("b,", "").replace("c,", "").replace("d,", ""))], capsys)
     assert code == 1 and err.startswith("sim3fit: degenerate geometry: src: the points lie on a line")
+
+
+@pytest.mark.parametrize("gtol", [-1.0, float("nan"), float("inf"), "0", True])
+def test_gtol_must_be_finite_and_non_negative(gtol):
+    with pytest.raises(ValueError, match=r"gtol must be a finite number >= 0, got"):
+        sim3fit.fit_similarity(P.src, P.dst, gtol=gtol)
+    with pytest.raises(ValueError, match=r"gtol must be a finite number >= 0, got"):
+        sim3fit.fit_rotation(P.src, P.dst, gtol=gtol)
+    with pytest.raises(ValueError, match=r"gtol must be a finite number >= 0, got"):
+        sim3fit.fit_similarity_batch(P.src[None], P.dst[None], gtol=gtol)
+
+
+def test_huge_counts_are_limits_not_tracebacks():
+    """Counts beyond a C int (the core's) are the same as the largest: no TypeError from the binding."""
+    f = sim3fit.fit_similarity(P.src, P.dst, max_iter=2**40, threads=2**40)
+    g = sim3fit.fit_similarity(P.src, P.dst)
+    assert f.converged and f.cost == g.cost
+    assert sim3fit.fit_rotation(P.src, P.dst, max_iter=2**40, threads=2**40).converged
+    assert sim3fit.fit_similarity_batch(P.src[None], P.dst[None], max_iter=2**40, threads=2**40).converged.all()
+    assert sim3fit.fit_similarity(P.src, P.dst, method="ml-rotation", max_iter=2**40).converged
+
+
+@pytest.mark.parametrize("init,match", [
+    (sim3fit.Similarity(np.eye(3), np.zeros(3), 1e200), r"init\.s = 1e\+200 is not a usable starting scale"),
+    (sim3fit.Similarity(np.eye(3), np.zeros(3), 1e-200), r"init\.s = 1e-200 is not a usable starting scale"),
+    (sim3fit.Similarity(np.eye(3), [1e300, 0.0, 0.0]), r"init\.t has components of magnitude 1e\+300 > 1e\+150"),
+])
+def test_unusable_starts_are_named(init, match):
+    with pytest.raises(ValueError, match=match):
+        sim3fit.fit_similarity(P.src, P.dst, init=init)
+
+
+def test_rotation_warning_points_at_the_callers_line():
+    mirrored = P.src * np.array([1.0, 1.0, -1.0])
+    with pytest.warns(sim3fit.GeometryWarning, match="mirror image") as record:
+        sim3fit.fit_rotation(P.src, mirrored)
+    assert record[0].filename == __file__
+    with pytest.warns(sim3fit.GeometryWarning, match="mirror image") as record:
+        sim3fit.fit_similarity(P.src, mirrored)
+    assert record[0].filename == __file__

@@ -202,3 +202,38 @@ def test_thread_settings_are_checked():
     p = random_problem(1, n=10)
     with pytest.raises(ValueError, match="threads must be a positive integer or None, got -1"):
         sim3fit.fit_similarity(p.src, p.dst, threads=-1)
+
+
+_FORK_SCRIPT = """
+import multiprocessing as mp, numpy as np, sim3fit
+from sim3fit.problems import random_problem
+
+def child(q):
+    p = random_problem(8, n=sim3fit.THREADS_MIN_POINTS + 5, noise=0.01)
+    q.put(sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov, threads=4).cost)
+
+if __name__ == "__main__":
+    p = random_problem(7, n=sim3fit.THREADS_MIN_POINTS + 5, noise=0.01)
+    sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov, threads=4)   # the parent's OpenMP pool
+    ctx = mp.get_context("fork")
+    q = ctx.Queue()
+    proc = ctx.Process(target=child, args=(q,))
+    proc.start()
+    cost = q.get(timeout=120)
+    proc.join(60)
+    p = random_problem(8, n=sim3fit.THREADS_MIN_POINTS + 5, noise=0.01)
+    print(cost == sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov).cost)
+"""
+
+
+def test_a_forked_child_fits_after_the_parent_used_threads(tmp_path):
+    """OpenMP's pool does not survive fork(): a forked child runs on one thread instead of hanging
+    (found hanging by review), and gives the same result."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "fork_fit.py"
+    script.write_text(_FORK_SCRIPT)
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip().splitlines()[-1] == "True"

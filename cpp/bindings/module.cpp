@@ -5,8 +5,12 @@
 
 #include <sim3fit/parallel.hpp>
 
+#include <pthread.h>
+
 NB_MODULE(_core, m) {
   m.doc() = "The compiled core of sim3fit (private: use the sim3fit package).";
+  // a forked child runs on one thread: OpenMP's pool does not survive fork (parallel.hpp)
+  pthread_atfork(nullptr, nullptr, [] { sim3fit::forked_child_flag().store(true); });
   m.def("get_num_threads", &sim3fit::default_threads,
         "Threads used by batches and by single fits of at least THREADS_MIN_POINTS points.");
   m.def("set_num_threads", &sim3fit::set_default_threads, nb::arg("n"));

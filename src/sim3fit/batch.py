@@ -15,8 +15,8 @@ import numpy as np
 from . import _core
 from ._core import DefectKind, LmStatus, ProblemCode
 from ._validate import COVARIANCE_FORMS, NEAR_COLLINEAR_RATIO, _as_float_array, covariance_array
-from .fit import (_GEOMETRY_CODES, METHODS, _kernel_array, _threads, fit_similarity, pipeline_problem,
-                  pipeline_status, pipeline_warnings)
+from .fit import (_GEOMETRY_CODES, METHODS, _check_gtol, _check_max_iter, _kernel_array, _threads,
+                  fit_similarity, pipeline_problem, pipeline_status, pipeline_warnings)
 from .results import PARAMETER_NAMES, SimilarityFit, _frozen
 
 __all__ = ["fit_similarity_batch", "SimilarityFitBatch", "BAD_INPUT", "DEGENERATE"]
@@ -194,8 +194,8 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    if not (isinstance(max_iter, (int, np.integer)) and max_iter >= 1):
-        raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+    max_iter = _check_max_iter(max_iter)
+    _check_gtol(gtol)
     nthreads = _threads(threads)
     src = _kernel_array(_as_float_array(src, "src"))
     dst = _kernel_array(_as_float_array(dst, "dst"))

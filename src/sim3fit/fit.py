@@ -17,7 +17,7 @@ from . import _core
 from ._core import LmStatus, ProblemCode
 
 from ._fns import fns_outcome
-from ._validate import (DEFECT_MESSAGES, NEAR_COLLINEAR_RATIO, GeometryError, GeometryWarning,
+from ._validate import (DEFECT_MESSAGES, NEAR_COLLINEAR_RATIO, RANGE_MAX, GeometryError, GeometryWarning,
                         _as_float_array, as_points, covariance_array, coincident_message, collinear_message,
                         not_psd_message, range_message)
 from .results import RotationFit, SimilarityFit
@@ -76,7 +76,9 @@ THREADS_MIN_POINTS = _core.THREADS_MIN_POINTS
 def set_num_threads(n):
     """Set the number of threads of batches and of single fits of at least THREADS_MIN_POINTS
     points, for the whole process (default: the environment variable SIM3FIT_NUM_THREADS, else
-    the number of CPUs). Results do not depend on it."""
+    the number of CPUs). Results do not depend on it. In a child made by fork() sim3fit runs on
+    one thread whatever is set (OpenMP's thread pool does not survive fork); processes started by
+    spawn or forkserver have their own threads."""
     if not (isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n >= 1):
         raise ValueError(f"n must be a positive integer, got {n!r}")
     _core.set_num_threads(int(n))
@@ -87,20 +89,50 @@ def get_num_threads():
     return _core.get_num_threads()
 
 
+# Counts beyond these are the same as these (the core takes C ints): an iteration limit of 2³¹ − 1
+# never binds, and no machine has more threads than this.
+_MAX_COUNT = 2**31 - 1
+_MAX_THREADS = 4096
+
+
 def _threads(threads):
     """The thread count of one call: `threads` if given, else the process default."""
     if threads is None:
         return _core.get_num_threads()
     if not (isinstance(threads, (int, np.integer)) and not isinstance(threads, bool) and threads >= 1):
         raise ValueError(f"threads must be a positive integer or None, got {threads!r}")
-    return int(threads)
+    return int(min(threads, _MAX_THREADS))
 
 
-def _check_options(method, max_iter):
+def _check_options(method, max_iter, gtol=0.0):
+    """The options every fit shares; returns max_iter as the core takes it."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    if not (isinstance(max_iter, (int, np.integer)) and max_iter >= 1):
+    _check_gtol(gtol)
+    return _check_max_iter(max_iter)
+
+
+def _check_max_iter(max_iter):
+    if not (isinstance(max_iter, (int, np.integer)) and not isinstance(max_iter, bool) and max_iter >= 1):
         raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+    return int(min(max_iter, _MAX_COUNT))
+
+
+def _check_gtol(gtol):
+    if not (isinstance(gtol, (int, float, np.integer, np.floating)) and not isinstance(gtol, bool)
+            and math.isfinite(gtol) and gtol >= 0):
+        raise ValueError(f"gtol must be a finite number >= 0, got {gtol!r}")
+
+
+def _check_init(init):
+    """A start the core can use: finite numbers whose squares and inverses stay normal."""
+    if not isinstance(init, Similarity):
+        raise ValueError(f"init must be a sim3fit.Similarity, got {type(init).__name__}")
+    if not (1e-100 <= init.s <= 1e100):
+        raise ValueError(f"init.s = {init.s!r} is not a usable starting scale (expected within [1e-100, 1e100])")
+    big = float(np.abs(init.t).max())
+    if big > RANGE_MAX:
+        raise ValueError(f"init.t has components of magnitude {big:.3g} > {RANGE_MAX:g}; rescale the data")
 
 
 def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_scale=False,
@@ -156,12 +188,12 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
     so the result is bit for bit the same on any number of threads. The GIL is released while
     the core computes.
     """
-    _check_options(method, max_iter)
+    max_iter = _check_options(method, max_iter, gtol)
     if init is not None and method != "ml":
         raise ValueError(f"init is a starting value for the iterative method 'ml'; method {method!r} is a "
                          "closed form (or starts from Method 1 by definition) and takes none")
-    if init is not None and not isinstance(init, Similarity):
-        raise ValueError(f"init must be a sim3fit.Similarity, got {type(init).__name__}")
+    if init is not None:
+        _check_init(init)
     nthreads = _threads(threads)
     src, dst, Vs, Vd = _compiled_inputs(src, dst, src_cov, dst_cov)
     n = src.shape[0]
@@ -300,13 +332,14 @@ def _compiled_result(info, R, t, s, J, cov_ap, cov, grad, Vs, Vd, method, max_it
         fix_scale=fix_scale, gradient=grad, warnings=geometry_warnings)
 
 
-def _issue_warnings(info, centred=True):
-    """The GeometryWarning texts of a core result, each also issued."""
+def _issue_warnings(info, centred=True, stacklevel=4):
+    """The GeometryWarning texts of a core result, each also issued (stacklevel: the user's call,
+    counted from here)."""
     if not info.reflection and (not centred or info.collinearity >= NEAR_COLLINEAR_RATIO):
         return ()
     texts = pipeline_warnings(info, centred)
     for w in texts:
-        _warnings.warn(w, GeometryWarning, stacklevel=4)
+        _warnings.warn(w, GeometryWarning, stacklevel=stacklevel)
     return texts
 
 
@@ -328,8 +361,8 @@ def fit_rotation(src, dst, src_cov=None, dst_cov=None, *, solver="lm", max_iter=
     """
     if solver not in ("lm", "fns"):
         raise ValueError(f"solver must be 'lm' or 'fns', got {solver!r}")
-    if not (isinstance(max_iter, (int, np.integer)) and max_iter >= 1):
-        raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+    max_iter = _check_max_iter(max_iter)
+    _check_gtol(gtol)
     nthreads = _threads(threads)
     src, dst, Vs, Vd = _compiled_inputs(src, dst, src_cov, dst_cov)
     n = src.shape[0]
@@ -338,7 +371,7 @@ def fit_rotation(src, dst, src_cov=None, dst_cov=None, *, solver="lm", max_iter=
     info, R, _, _, J, cov_ap, cov, _ = fields
     if info.code != ProblemCode.OK:
         _raise_problem(info, Vs, Vd, centred=False)
-    geometry_warnings = _issue_warnings(info, centred=False)
+    geometry_warnings = _issue_warnings(info, centred=False, stacklevel=3)
     if solver == "fns":
         converged, message = fns_outcome(run, max_iter=max_iter)
     else:

@@ -39,13 +39,25 @@ inline std::atomic<int>& default_threads_slot() {
 inline int default_threads() { return default_threads_slot().load(std::memory_order_relaxed); }
 inline void set_default_threads(int n) { default_threads_slot().store(std::max(1, n)); }
 
+// OpenMP's thread pool (libgomp's) does not survive fork(): a parallel region in a forked child
+// of a process that has used the pool waits forever. A program that forks marks its children
+// (the Python module does so with pthread_atfork), and in them every pass runs on one thread.
+inline std::atomic<bool>& forked_child_flag() {
+  static std::atomic<bool> flag(false);
+  return flag;
+}
+inline int usable_threads(int requested) {
+  return forked_child_flag().load(std::memory_order_relaxed) ? 1 : std::max(requested, 1);
+}
+
 // The passes over the n points of one problem: fixed chunks of kChunk, one row of partial results
 // per chunk, on `threads` threads when n is at least kThreadsMinPoints (serially otherwise).
 class Passes {
  public:
   static constexpr int kMaxWidth = 64;
 
-  Passes(int64_t n, int threads) : n_(n), nch_(n_chunks(n)), threads_(n >= kThreadsMinPoints ? threads : 1) {}
+  Passes(int64_t n, int threads)
+      : n_(n), nch_(n_chunks(n)), threads_(n >= kThreadsMinPoints ? usable_threads(threads) : 1) {}
 
   int64_t chunks() const { return nch_; }
 
@@ -94,7 +106,7 @@ class Passes {
 template <class Body>
 void parallel_for(int64_t count, int threads, Body&& body) {
 #ifdef _OPENMP
-  const int nt = static_cast<int>(std::min<int64_t>(std::max(threads, 1), std::max<int64_t>(count, 1)));
+  const int nt = static_cast<int>(std::min<int64_t>(usable_threads(threads), std::max<int64_t>(count, 1)));
 #pragma omp parallel for schedule(dynamic, 16) num_threads(nt) if (nt > 1)
   for (int64_t b = 0; b < count; ++b) body(b);
 #else
