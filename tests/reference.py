@@ -17,8 +17,9 @@ from sim3fit._core import LmStatus
 from sim3fit._fns import fns_rotation
 from sim3fit._validate import (NEAR_COLLINEAR_RATIO, GeometryWarning, as_covariances, as_points,
                                check_geometry, whitened_collinearity)
-from sim3fit.fit import (_DEFAULT_GTOL, _REFLECTION_WARNING, _STATUS_MESSAGES, _collinear_warning, _singular_start_message,
-                         unpack)
+from sim3fit.fit import (_DEFAULT_GTOL, _REFLECTION_WARNING, _STATUS_MESSAGES, _collinear_warning,
+                         _singular_start_message)
+from twins import unpack
 from sim3fit.results import RotationFit, SimilarityFit
 from sim3fit.transform import Similarity
 

@@ -8,7 +8,7 @@ from scipy.spatial.transform import Rotation
 
 import sim3fit
 from sim3fit import _core
-from sim3fit.fit import unpack
+from twins import unpack
 from sim3fit.problems import random_problem
 from sim3fit.transform import rotation_angle
 

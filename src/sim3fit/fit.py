@@ -38,18 +38,6 @@ _STATUS_MESSAGES = {
     LmStatus.SINGULAR_HESSIAN: "the Gauss-Newton Hessian is singular: the parameters are not determined by the data",
 }
 
-# Layout of the core's accumulator row (cpp/include/sim3fit/cost.hpp): J, J-scale, singular
-# points, gradient (7), H (7×7).
-_ACC_G = 3
-_ACC_H = 10
-
-
-def unpack(row):
-    """(J, jscale, nbad, gradient (7,), H (7, 7)) from an accumulator row of sim3fit._core."""
-    return (float(row[0]), float(row[1]), int(row[2]), np.array(row[_ACC_G:_ACC_H]),
-            np.array(row[_ACC_H:_ACC_H + 49]).reshape(7, 7))
-
-
 _REFLECTION_WARNING = (
     "dst looks like a mirror image of src: a reflection fits far better than any rotation "
     "(handedness mismatch, e.g. left- vs right-handed frames); the result is the best proper rotation")
