@@ -76,3 +76,34 @@ def test_other_methods_loop_over_single_fits():
     r = sim3fit.fit_similarity_batch(src, dst, Vs, Vd, method="isotropic")
     f = sim3fit.fit_similarity(src[1], dst[1], Vs[1], Vd[1], method="isotropic")
     assert r[1].s == f.s and np.array_equal(r[1].R, f.R)
+
+
+@pytest.mark.parametrize("method", ["isotropic", "ml-rotation", "ml"])
+@pytest.mark.parametrize("fix_scale", [False, True])
+def test_batch_of_every_method_is_the_single_fits_bit_for_bit(method, fix_scale):
+    ps = [random_problem(60 + i, n=12, noise=0.02, condition=30.0) for i in range(9)]
+    src, dst, Vs, Vd = stack(ps)
+    src[4] = np.outer(np.arange(12.0), [1.0, 2.0, 3.0])  # degenerate: reported on its row
+    r = sim3fit.fit_similarity_batch(src, dst, Vs, Vd, method=method, fix_scale=fix_scale)
+    for b in range(len(ps)):
+        if b == 4:
+            assert r.status[b] == sim3fit.batch.DEGENERATE and "line" in r.message[b] and not r.converged[b]
+            continue
+        f = sim3fit.fit_similarity(src[b], dst[b], Vs[b], Vd[b], method=method, fix_scale=fix_scale)
+        np.testing.assert_array_equal(r.R[b], f.R)
+        np.testing.assert_array_equal(r.t[b], f.t)
+        assert r.s[b] == f.s and r.cost[b] == f.cost and r.iterations[b] == f.iterations
+        np.testing.assert_array_equal(r.covariance[b], f.covariance)
+        assert r.message[b] == f.message and r.converged[b] == f.converged
+        assert (r.status[b] == 0) == f.converged  # (one Method-2 rigid problem hits FNS's limit)
+
+
+def test_batch_method_2_reports_how_fns_stopped():
+    """An FNS run that hits its iteration limit is status 1 with FNS's own message."""
+    ps = [random_problem(70 + i, n=12, noise=0.02, condition=30.0) for i in range(3)]
+    src, dst, Vs, Vd = stack(ps)
+    r = sim3fit.fit_similarity_batch(src, dst, Vs, Vd, method="ml-rotation", max_iter=1)
+    f = sim3fit.fit_similarity(src[0], dst[0], Vs[0], Vd[0], method="ml-rotation", max_iter=1)
+    assert not f.converged and not r.converged[0]
+    assert r.status[0] == sim3fit._core.LmStatus.MAX_ITER and r.message[0] == f.message
+    assert "maximum number of iterations (1)" in r.message[0]

@@ -273,9 +273,9 @@ void bind_fit(nb::module_& m) {
       "iterations, status).");
 
   m.def(
-      "fit_ml_batch",
-      [](const CArray& src, const CArray& dst, const CArray& Vs, const CArray& Vd, int npar, int max_iter,
-         double gtol, int threads) {
+      "fit_batch",
+      [](const CArray& src, const CArray& dst, const CArray& Vs, const CArray& Vd, int method, int npar,
+         int max_iter, double gtol, int threads) {
         BatchInput in;
         in.src = src.data();
         in.dst = dst.data();
@@ -294,12 +294,18 @@ void bind_fit(nb::module_& m) {
         // diagnostics per problem: code, index, defect, ratio, iterations, status, nbad, reflection,
         // collinearity, singular_h
         NumpyArray info = new_array({B, 10});
+        // Method 2's FNS run per problem: iterations, reweighting, status, dq, J, best J, floor, mu
+        NumpyArray fns_runs = new_array({B, 8});
+        double* pf = fns_runs.data();
         double *pR = R.data(), *pt = t.data(), *ps = s.data(), *pc = cost.data(), *pv = cov.data(),
                *pp = cov_post.data(), *pg = grad.data(), *pi = info.data();
         const double dof = static_cast<double>(3 * in.N - npar);
         {
           nb::gil_scoped_release release;
-          fit_ml_batch(in, npar, max_iter, gtol, threads, [&](int64_t b, const FitResult& r) {
+          fit_batch(in, method, npar, max_iter, gtol, threads, [&](int64_t b, const FitResult& r, const FnsResult& f) {
+            const double run[8] = {double(f.iterations), double(f.reweighting), double(f.status), f.dq, f.J,
+                                   f.best_J, f.floor, f.mu};
+            std::copy(run, run + 8, pf + 8 * b);
             std::copy(&r.R[0][0], &r.R[0][0] + 9, pR + 9 * b);
             std::copy(r.t, r.t + 3, pt + 3 * b);
             ps[b] = r.s;
@@ -332,13 +338,16 @@ void bind_fit(nb::module_& m) {
         out["cov_post"] = cov_post;
         out["grad"] = grad;
         out["info"] = info;
+        out["fns"] = fns_runs;
         return out;
       },
-      nb::arg("src"), nb::arg("dst"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("npar"), nb::arg("max_iter"),
-      nb::arg("gtol"), nb::arg("threads"),
-      "Method 3 for B problems in parallel: a dict of stacked R, t, s, cost (inf where not finite), cov "
+      nb::arg("src"), nb::arg("dst"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("method"), nb::arg("npar"),
+      nb::arg("max_iter"), nb::arg("gtol"), nb::arg("threads"),
+      "B problems in parallel by method 0 (Method 3), 1 (Method 1) or 2 (Method 2), one per thread: a "
+      "dict of stacked R, t, s, cost (inf where not finite), cov "
       "(a priori) and cov_post (a posteriori), npar x npar, inf where not finite, grad and info rows "
-      "(code, index, defect, ratio, iterations, status, nbad, reflection, collinearity, singular_h).");
+      "(code, index, defect, ratio, iterations, status, nbad, reflection, collinearity, singular_h), and "
+      "fns rows of Method 2's runs (iterations, reweighting, status, dq, J, best J, floor, mu).");
 }
 
 // The core's small documented building blocks, for tests against LAPACK and the numpy checks.

@@ -1,7 +1,7 @@
 """Many independent similarity problems at once: fit_similarity_batch.
 
-The "ml" method runs every problem's Levenberg–Marquardt in one call of the compiled core, the
-problems spread over its threads (see :func:`sim3fit.set_num_threads`). A problem that is bad (NaN, degenerate geometry, a covariance that is not
+Every method runs all the problems in one call of the compiled core, spread over its threads
+(see :func:`sim3fit.set_num_threads`). A problem that is bad (NaN, degenerate geometry, a covariance that is not
 PSD, ...) or whose numerics fail is reported on that problem — status, converged=False and a
 message — and never stops the others. Shape errors of the whole batch raise ValueError.
 """
@@ -14,9 +14,10 @@ import numpy as np
 
 from . import _core
 from ._core import DefectKind, LmStatus, ProblemCode
+from ._fns import fns_outcome
 from ._validate import COVARIANCE_FORMS, NEAR_COLLINEAR_RATIO, _as_float_array, covariance_array
 from .fit import (_GEOMETRY_CODES, METHODS, _check_gtol, _check_max_iter, _kernel_array, _threads,
-                  fit_similarity, pipeline_problem, pipeline_status, pipeline_warnings)
+                  pipeline_problem, pipeline_status, pipeline_warnings)
 from .results import PARAMETER_NAMES, SimilarityFit, _frozen
 
 __all__ = ["fit_similarity_batch", "SimilarityFitBatch", "BAD_INPUT", "DEGENERATE"]
@@ -24,6 +25,13 @@ __all__ = ["fit_similarity_batch", "SimilarityFitBatch", "BAD_INPUT", "DEGENERAT
 # Status codes beyond the LM's (sim3fit._core.LmStatus): problems rejected before fitting.
 BAD_INPUT = 10
 DEGENERATE = 11
+
+_METHOD_NUMBERS = {"ml": 0, "isotropic": 1, "ml-rotation": 2}  # sim3fit._core.fit_batch's method
+_PLAIN_MESSAGES = {"ml": "converged", "isotropic": "closed form (Method 1)", "ml-rotation": None}
+# An FNS run's status as a batch status: ok, iteration limit, singular weight, non-finite, and a
+# rotation the data do not determine (as a singular Hessian).
+_FNS_STATUS = np.array([LmStatus.CONVERGED, LmStatus.MAX_ITER, LmStatus.SINGULAR_WEIGHT, LmStatus.NONFINITE,
+                        LmStatus.SINGULAR_HESSIAN], dtype=np.int64)
 
 
 class _RowInfo:
@@ -179,9 +187,8 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
     src_cov, dst_cov : any form of :func:`sim3fit.fit_similarity`'s covariances (None, a scalar,
         (N,), (N, 3), (3, 3), (N, 3, 3)), shared by the problems; or per problem (B, N) variances,
         (B, N, 3) per-axis variances, (B, 1, 3, 3) one matrix per problem, (B, N, 3, 3).
-    method, fix_scale, max_iter, gtol : as in :func:`sim3fit.fit_similarity`. "ml" runs every
-        problem's compiled pipeline in parallel in one call; the other methods loop over
-        fit_similarity.
+    method, fix_scale, max_iter, gtol : as in :func:`sim3fit.fit_similarity`; every method runs
+        the problems' compiled pipelines in parallel in one call.
     threads : int, optional
         Threads over the problems (default: see :func:`sim3fit.set_num_threads`); the results do
         not depend on it.
@@ -210,18 +217,18 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
     Vd = _batch_covariances(dst_cov, "dst_cov", B, N, "src_cov", src_cov is not None)
     npar = 6 if fix_scale else 7
     dof = 3 * N - npar
-    if method != "ml":
-        return _loop(src, dst, Vs, Vd, method, fix_scale, max_iter, gtol, dof, npar)
-
-    out = _core.fit_ml_batch(src, dst, Vs, Vd, npar, int(max_iter), float(gtol), nthreads)
+    out = _core.fit_batch(src, dst, Vs, Vd, _METHOD_NUMBERS[method], npar, max_iter, float(gtol), nthreads)
     info = out["info"]  # rows: code, index, defect, ratio, iterations, status, nbad, reflection,
-    #                     collinearity, singular_h (sim3fit._core.fit_ml_batch)
+    #                     collinearity, singular_h (sim3fit._core.fit_batch)
     R, t, s, cost, cov_ap, cov = out["R"], out["t"], out["s"], out["cost"], out["cov"], out["cov_post"]
     status = info[:, 5].astype(np.int64)
+    if method == "ml-rotation":  # the FNS run says how the rotation went
+        runs = out["fns"]  # rows: iterations, reweighting, status, dq, J, best J, floor, mu
+        status = _FNS_STATUS[runs[:, 2].astype(np.int64)]
     plain = (info[:, 0] == ProblemCode.OK) & (status == LmStatus.CONVERGED) & (info[:, 9] == 0)
     converged = plain.copy()
-    messages = ["converged"] * B
-    for b in np.flatnonzero(~plain):  # messages only where something happened
+    messages = [_PLAIN_MESSAGES[method]] * B
+    for b in np.flatnonzero(~plain | (method == "ml-rotation")):  # messages only where they differ
         vs = Vs[b if Vs.shape[0] > 1 else 0]
         vd = Vd[b if Vd.shape[0] > 1 else 0]
         row = _RowInfo(info[b])
@@ -229,7 +236,14 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
         if problem is not None:
             status[b] = (LmStatus.SINGULAR_WEIGHT if row.code == ProblemCode.SINGULAR_START else
                          DEGENERATE if row.code in _GEOMETRY_CODES else BAD_INPUT)
+            converged[b] = False
             messages[b] = problem
+            continue
+        if method == "ml-rotation":
+            r = runs[b]
+            converged[b], text = fns_outcome((None, int(r[0]), int(r[1]), int(r[2]), r[3], r[4], None, r[5], r[6],
+                                              r[7]), max_iter=max_iter)
+            messages[b] = f"FNS rotation (Method 2): {text}"
             continue
         converged[b], messages[b] = pipeline_status(row, max_iter)
         if row.singular_h and status[b] == LmStatus.CONVERGED:
@@ -242,42 +256,3 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
         R=R, t=t, s=s, cost=cost, dof=dof, covariance=cov, covariance_apriori=cov_ap,
         iterations=info[:, 4].astype(np.int64), converged=converged, status=status, message=tuple(messages),
         method=method, n_points=N, fix_scale=fix_scale, warnings=tuple(warns))
-
-
-def _loop(src, dst, Vs, Vd, method, fix_scale, max_iter, gtol, dof, npar):
-    """The methods without a batched kernel: one fit_similarity per problem, failures recorded."""
-    import warnings
-
-    B, N = src.shape[:2]
-    status = np.full(B, -1, dtype=np.int64)
-    messages = [None] * B
-    R = np.tile(np.eye(3), (B, 1, 1))
-    t = np.zeros((B, 3))
-    s = np.ones(B)
-    cost = np.full(B, np.inf)
-    cov = np.full((B, npar, npar), np.inf)
-    cov_ap = np.full((B, npar, npar), np.inf)
-    iters = np.zeros(B, dtype=np.int64)
-    converged = np.zeros(B, dtype=bool)
-    warns = [()] * B
-    for b in range(B):
-        vs = Vs[b if Vs.shape[0] > 1 else 0]
-        vd = Vd[b if Vd.shape[0] > 1 else 0]
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                f = fit_similarity(src[b], dst[b], vs, vd, method=method, fix_scale=fix_scale,
-                                   max_iter=max_iter, gtol=gtol)
-        except ValueError as exc:
-            status[b] = DEGENERATE if type(exc).__name__ == "GeometryError" else BAD_INPUT
-            messages[b] = str(exc)
-            continue
-        R[b], t[b], s[b], cost[b] = f.R, f.t, f.s, f.cost
-        cov[b], cov_ap[b], iters[b], converged[b] = f.covariance, f.covariance_apriori, f.iterations, f.converged
-        status[b] = LmStatus.CONVERGED if f.converged else LmStatus.MAX_ITER
-        messages[b] = f.message
-        warns[b] = f.warnings
-    return SimilarityFitBatch(R=R, t=t, s=s, cost=cost, dof=dof, covariance=cov,
-                              covariance_apriori=cov_ap, iterations=iters, converged=converged,
-                              status=status, message=tuple(messages), method=method, n_points=N,
-                              fix_scale=fix_scale, warnings=tuple(warns))

@@ -252,12 +252,24 @@ inline Problem batch_problem(const BatchInput& in, int64_t b) {
                  in.Vd + b * in.vd_problem_stride, in.N, in.vs_point_stride, in.vd_point_stride};
 }
 
+// The estimators of §6 by number: Method 3 (ML similarity), 1 (isotropic), 2 (ML rotation).
+enum BatchMethod : int { kMethodMl = 0, kMethodIsotropic = 1, kMethodMlRotation = 2 };
+
+// B problems in parallel, one per thread; store(b, result, fns) receives each (fns is the FNS run
+// of Method 2, empty for the others).
 template <class Store>
-void fit_ml_batch(const BatchInput& in, int npar, int max_iter, double gtol, int threads, Store&& store) {
+void fit_batch(const BatchInput& in, int method, int npar, int max_iter, double gtol, int threads, Store&& store) {
   parallel_for(in.B, threads, [&](int64_t b) {
     FitResult res;
-    fit_ml(batch_problem(in, b), npar, max_iter, gtol, 1, res);
-    store(b, res);
+    FnsResult fns{};
+    const Problem p = batch_problem(in, b);
+    if (method == kMethodIsotropic)
+      fit_isotropic(p, npar, 1, res);
+    else if (method == kMethodMlRotation)
+      fit_ml_rotation(p, npar, max_iter, 1, res, fns);
+    else
+      fit_ml(p, npar, max_iter, gtol, 1, res);
+    store(b, res, fns);
   });
 }
 
