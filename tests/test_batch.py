@@ -70,7 +70,7 @@ def test_shared_covariances_broadcast():
     assert r[3].cost == pytest.approx(f.cost, rel=1e-10)
 
 
-def test_other_methods_loop_over_single_fits():
+def test_other_methods_match_single_fits():
     ps = [random_problem(i, n=10, noise=0.02) for i in range(4)]
     src, dst, Vs, Vd = stack(ps)
     r = sim3fit.fit_similarity_batch(src, dst, Vs, Vd, method="isotropic")

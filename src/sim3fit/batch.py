@@ -228,7 +228,13 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
     plain = (info[:, 0] == ProblemCode.OK) & (status == LmStatus.CONVERGED) & (info[:, 9] == 0)
     converged = plain.copy()
     messages = [_PLAIN_MESSAGES[method]] * B
-    for b in np.flatnonzero(~plain | (method == "ml-rotation")):  # messages only where they differ
+    if method == "ml-rotation":  # FNS's own message on every fitted row, as for one fit
+        for b in np.flatnonzero(info[:, 0] == ProblemCode.OK):
+            r = runs[b]
+            converged[b], text = fns_outcome((None, int(r[0]), int(r[1]), int(r[2]), r[3], r[4], None, r[5],
+                                              r[6], r[7]), max_iter=max_iter)
+            messages[b] = f"FNS rotation (Method 2): {text}"
+    for b in np.flatnonzero(~plain):  # the other messages only where something happened
         vs = Vs[b if Vs.shape[0] > 1 else 0]
         vd = Vd[b if Vd.shape[0] > 1 else 0]
         row = _RowInfo(info[b])
@@ -240,11 +246,7 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
             messages[b] = problem
             continue
         if method == "ml-rotation":
-            r = runs[b]
-            converged[b], text = fns_outcome((None, int(r[0]), int(r[1]), int(r[2]), r[3], r[4], None, r[5], r[6],
-                                              r[7]), max_iter=max_iter)
-            messages[b] = f"FNS rotation (Method 2): {text}"
-            continue
+            continue  # its message is FNS's, above
         converged[b], messages[b] = pipeline_status(row, max_iter)
         if row.singular_h and status[b] == LmStatus.CONVERGED:
             status[b] = LmStatus.SINGULAR_HESSIAN
