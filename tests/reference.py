@@ -15,13 +15,70 @@ import numpy as np
 from sim3fit import _core
 from sim3fit._core import LmStatus
 from sim3fit._fns import fns_rotation
-from sim3fit._validate import (NEAR_COLLINEAR_RATIO, GeometryWarning, as_covariances, as_points,
-                               check_geometry, whitened_collinearity)
+from sim3fit._validate import (NEAR_COLLINEAR_RATIO, GeometryError, GeometryWarning, as_covariances, as_points,
+                               coincident_message, collinear_message)
 from sim3fit.fit import (_DEFAULT_GTOL, _REFLECTION_WARNING, _STATUS_MESSAGES, _collinear_warning,
                          _singular_start_message)
 from twins import unpack
 from sim3fit.results import RotationFit, SimilarityFit
 from sim3fit.transform import Similarity
+
+
+# --- the geometry checks (the core's in frame.hpp: coincident, collinear, whitened spread) ---------
+
+# Perpendicular RMS spread below this fraction of the largest one: the points lie on a line.
+_COLLINEAR_TOL = _core.COLLINEAR_TOL
+
+
+def whitened_collinearity(points, mean_cov):
+    """Ratio of the second to the first principal spread of the centred points after whitening
+    by the mean covariance (the raw points when it is singular): 1 for a round cloud, 0 for a line."""
+    d = points - points.mean(axis=0)
+    w, U = np.linalg.eigh(0.5 * (mean_cov + mean_cov.T))
+    if w[0] > 1e-12 * w[-1]:
+        d = d @ (U / np.sqrt(w))  # coordinates in units of the noise's standard deviations
+    axes = _principal_spreads(d)
+    return float(axes[1] / axes[0])
+
+
+def _principal_spreads(d):
+    """RMS spreads of the rows of d along its principal axes, descending.
+
+    From the singular values of the QR factor of d rather than the eigenvalues of dᵀd, which
+    would square the condition and hide spreads below sqrt(eps) of the largest."""
+    r = np.linalg.qr(d, mode="r")
+    return np.linalg.svd(r, compute_uv=False) / np.sqrt(d.shape[0])
+
+
+def spread(points):
+    """Centroid, RMS distance from it, and the RMS spreads along the principal axes (descending).
+
+    The centroid is taken about the first point, so that its rounding is relative to the spread
+    of the points, not to their distance from the origin (as the core does it)."""
+    c = points[0] + (points - points[0]).mean(axis=0)
+    axes = _principal_spreads(points - c)
+    return c, float(np.sqrt((axes**2).sum())), axes
+
+
+def check_geometry(points, name, centred=True):
+    """Raise GeometryError when `points` cannot determine a rotation: all coincident, or collinear.
+
+    With centred=False (rotation only, about the origin) the configuration is taken as it is.
+    Returns (centroid, RMS distance from it, principal spreads), the centroid zero if not centred."""
+    if centred:
+        c, rms, axes = spread(points)
+        magnitude = float(np.abs(c).max())
+    else:
+        c = np.zeros(3)
+        axes = _principal_spreads(points)
+        rms = float(np.sqrt((axes**2).sum()))
+        magnitude = 0.0
+    # Coincident up to the rounding of the coordinates themselves.
+    if rms == 0.0 or rms <= 1e-12 * magnitude:
+        raise GeometryError(coincident_message(name, centred))
+    if axes[1] <= _COLLINEAR_TOL * axes[0]:
+        raise GeometryError(collinear_message(name, axes[1] / axes[0], centred))
+    return c, rms, axes
 
 
 # --- closed forms and first-order covariances (Methods 1 and 2) --------------------------------
@@ -371,19 +428,7 @@ def _closed_form_result(P, R, s, method, fix_scale, covariance_of, iterations, c
 
 def fit_rotation_reference(src, dst, src_cov=None, dst_cov=None, *, solver="lm", max_iter=100,
                  gtol=_DEFAULT_GTOL) -> RotationFit:
-    """Maximum-likelihood rotation dst ≈ R·src (no translation, no scale) with covariances.
-
-    Minimises J(R) = ½ Σ (r'_α - R r_α)ᵀ (R V0[r_α] Rᵀ + V0[r'_α])⁻¹ (r'_α - R r_α).
-    solver "lm" (default): the rotation-only case of Method 3's Levenberg–Marquardt, started
-    from the SVD rotation of the uncentred points; it decreases J at every step and converges
-    on every problem tested. solver "fns": FNS on the quaternion (the authors' previous work;
-    derivation in docs/method2.md), which needs no initial value. Where both converge they agree
-    to rounding. FNS can fail to converge on few points with very anisotropic covariances —
-    about a third of the problems at condition 1e8 with 1 % noise, and at condition 1e4 with
-    noise near 30 % of the spread: it then returns converged=False and its lowest-J iterate,
-    which may be above the LM's minimum. Returns a RotationFit; its covariance is
-    over ω (radians), H⁻¹ of the Gauss–Newton Hessian at the estimate (scaled by ε̂² = 2J/dof).
-    """
+    """The rotation-only fit step by step (sim3fit.fit_rotation's twin, same arguments and result)."""
     if solver not in ("lm", "fns"):
         raise ValueError(f"solver must be 'lm' or 'fns', got {solver!r}")
     if not (isinstance(max_iter, (int, np.integer)) and max_iter >= 1):

@@ -6,13 +6,11 @@ import numpy as np
 
 from . import _core
 
-__all__ = ["as_points", "as_covariances", "check_geometry", "GeometryError"]
+__all__ = ["as_points", "as_covariances", "GeometryError"]
 
 # Relative tolerances for symmetric / PSD tests of covariance matrices (as given, before scaling).
 _SYM_TOL = _core.SYM_TOL
 _PSD_TOL = _core.PSD_TOL
-# Perpendicular RMS spread below this fraction of the largest one: the points lie on a line.
-_COLLINEAR_TOL = _core.COLLINEAR_TOL
 
 
 class GeometryError(ValueError):
@@ -26,17 +24,6 @@ class GeometryWarning(UserWarning):
 
 # Whitened perpendicular/along-line spread below this: warn of near-collinearity.
 NEAR_COLLINEAR_RATIO = 1e-3
-
-
-def whitened_collinearity(points, mean_cov):
-    """Ratio of the second to the first principal spread of the centred points after whitening
-    by the mean covariance (the raw points when it is singular): 1 for a round cloud, 0 for a line."""
-    d = points - points.mean(axis=0)
-    w, U = np.linalg.eigh(0.5 * (mean_cov + mean_cov.T))
-    if w[0] > 1e-12 * w[-1]:
-        d = d @ (U / np.sqrt(w))  # coordinates in units of the noise's standard deviations
-    axes = _principal_spreads(d)
-    return float(axes[1] / axes[0])
 
 
 def _point_error(message, index):
@@ -214,43 +201,3 @@ def as_covariances(c, name, n, other=None, other_given=False) -> np.ndarray:
             raise _point_error(f"{name}[{i}] is not symmetric (|C - Cᵀ| = {asym:.3g})", i)
         raise _point_error(not_psd_message(name, i, a[i]), i)
     return a
-
-
-def _principal_spreads(d):
-    """RMS spreads of the rows of d along its principal axes, descending.
-
-    From the singular values of the QR factor of d rather than the eigenvalues of dᵀd, which
-    would square the condition and hide spreads below sqrt(eps) of the largest."""
-    r = np.linalg.qr(d, mode="r")
-    return np.linalg.svd(r, compute_uv=False) / np.sqrt(d.shape[0])
-
-
-def spread(points):
-    """Centroid, RMS distance from it, and the RMS spreads along the principal axes (descending).
-
-    The centroid is taken about the first point, so that its rounding is relative to the spread
-    of the points, not to their distance from the origin (as the core does it)."""
-    c = points[0] + (points - points[0]).mean(axis=0)
-    axes = _principal_spreads(points - c)
-    return c, float(np.sqrt((axes**2).sum())), axes
-
-
-def check_geometry(points, name, centred=True):
-    """Raise GeometryError when `points` cannot determine a rotation: all coincident, or collinear.
-
-    With centred=False (rotation only, about the origin) the configuration is taken as it is.
-    Returns (centroid, RMS distance from it, principal spreads), the centroid zero if not centred."""
-    if centred:
-        c, rms, axes = spread(points)
-        magnitude = float(np.abs(c).max())
-    else:
-        c = np.zeros(3)
-        axes = _principal_spreads(points)
-        rms = float(np.sqrt((axes**2).sum()))
-        magnitude = 0.0
-    # Coincident up to the rounding of the coordinates themselves.
-    if rms == 0.0 or rms <= 1e-12 * magnitude:
-        raise GeometryError(coincident_message(name, centred))
-    if axes[1] <= _COLLINEAR_TOL * axes[0]:
-        raise GeometryError(collinear_message(name, axes[1] / axes[0], centred))
-    return c, rms, axes

@@ -39,6 +39,27 @@ inline void evaluate(const Problem& p, const Frame& frame, const double R[3][3],
              [&](int64_t s, int64_t e, double* out) { accumulate_range(p, frame, R, tau, sigma, s, e, out); }, row);
 }
 
+// The LM of §5 on the problem in `frame` from (R0, τ0, σ0), its outcome recorded in info; false
+// (info.code = kSingularStart) when a weight is singular at the start itself.
+inline bool run_lm(const Problem& p, const Frame& frame, Passes& passes, const double R0[3][3], const double tau0[3],
+                   double sigma0, int nfree, int max_iter, double gtol, FitInfo& info, LmState& st) {
+  LmOptions opt;
+  opt.nfree = nfree;
+  opt.max_iter = max_iter;
+  opt.gtol = gtol;
+  lm_minimise([&](const double R[3][3], const double tau[3], double sigma,
+                  double* row) { evaluate(p, frame, R, tau, sigma, passes, row); },
+              R0, tau0, sigma0, opt, st);
+  info.iterations = st.iterations;
+  info.status = st.status;
+  info.nbad = st.acc[acc::NBAD];
+  if (st.status == kSingularWeight && st.iterations == 0) {
+    info.code = kSingularStart;
+    return false;
+  }
+  return true;
+}
+
 // A starting similarity for the LM instead of Method 1's (user frame).
 struct Start {
   double R[3][3];
@@ -63,21 +84,8 @@ inline void fit_ml(const Problem& p, int npar, int max_iter, double gtol, int th
     matvec3(start->R, pr.c, Rc);
     for (int j = 0; j < 3; ++j) tau0[j] = (s1 * Rc[j] + start->t[j] - pr.cp[j]) / b;
   }
-  LmOptions opt;
-  opt.nfree = npar;
-  opt.max_iter = max_iter;
-  opt.gtol = gtol;
   LmState st;
-  lm_minimise([&](const double R[3][3], const double tau[3], double sigma,
-                  double* row) { evaluate(p, frame, R, tau, sigma, passes, row); },
-              pr.R1, tau0, s1 * a / b, opt, st);
-  res.info.iterations = st.iterations;
-  res.info.status = st.status;
-  res.info.nbad = st.acc[acc::NBAD];
-  if (st.status == kSingularWeight && st.iterations == 0) {
-    res.info.code = kSingularStart;
-    return;
-  }
+  if (!run_lm(p, frame, passes, pr.R1, tau0, s1 * a / b, npar, max_iter, gtol, res.info, st)) return;
   // --- back to the user's frame ----------------------------------------------------------------
   reorthonormalise(st.R, res.R);
   const double s = npar == 6 ? 1.0 : st.sigma * b / a;
@@ -169,21 +177,8 @@ inline void fit_rotation(const Problem& p, int solver, int max_iter, double gtol
   const double tau0[3] = {0, 0, 0};
   double H[49];
   if (solver == 0) {
-    LmOptions opt;
-    opt.nfree = 3;
-    opt.max_iter = max_iter;
-    opt.gtol = gtol;
     LmState st;
-    lm_minimise([&](const double R[3][3], const double tau[3], double sigma,
-                    double* row) { evaluate(p, frame, R, tau, sigma, passes, row); },
-                pr.R1, tau0, 1.0, opt, st);
-    res.info.iterations = st.iterations;
-    res.info.status = st.status;
-    res.info.nbad = st.acc[acc::NBAD];
-    if (st.status == kSingularWeight && st.iterations == 0) {
-      res.info.code = kSingularStart;
-      return;
-    }
+    if (!run_lm(p, frame, passes, pr.R1, tau0, 1.0, 3, max_iter, gtol, res.info, st)) return;
     reorthonormalise(st.R, res.R);
     res.cost = st.acc[acc::J];
     std::copy(st.acc + acc::H, st.acc + acc::H + 49, H);
