@@ -39,6 +39,8 @@ include(CheckCXXCompilerFlag)
 check_cxx_compiler_flag(-march=native SIM3FIT_HAS_MARCH_NATIVE)
 if(SIM3FIT_NATIVE AND SIM3FIT_HAS_MARCH_NATIVE)
   target_compile_options(_core PRIVATE -march=native)
+  # sim3fit._core.NATIVE_BUILD says which build is loaded (make test runs the tests on both)
+  target_compile_definitions(_core PRIVATE SIM3FIT_NATIVE_BUILD=1)
 endif()
 
 install(TARGETS _core LIBRARY DESTINATION sim3fit)

@@ -283,13 +283,13 @@ def test_estimate_refuses_bad_arguments():
 
 
 def test_docs_example_prints_what_the_docs_show():
-    """docs/helmert.md's GPS example runs and prints its two output blocks (the PROJ string's
-    digits compared as numbers: its last digits are the float64 rounding of this machine's fit)."""
+    """docs/helmert.md's GPS example runs and prints its two output blocks (up to the last digit's
+    rounding, the PROJ string by its action: tests/printed.py)."""
     import contextlib
     import io
     import pathlib
 
-    from sim3fit.helmert import parse_proj_helmert
+    from printed import assert_prints_as_shown
 
     text = (pathlib.Path(__file__).parent.parent / "docs" / "helmert.md").read_text()
     example = text[text.index("## Example"):]
@@ -308,15 +308,7 @@ def test_docs_example_prints_what_the_docs_show():
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
         exec(compile(code, "docs/helmert.md", "exec"), {})
-    printed = out.getvalue().splitlines()
-    assert len(printed) == len(shown)
-    for got, want in zip(printed, shown):
-        if want.startswith("+proj="):
-            a, b = parse_proj_helmert(got), parse_proj_helmert(want)
-            np.testing.assert_allclose(a.values, b.values, rtol=1e-9)
-            assert (a.convention, a.exact) == (b.convention, b.exact)
-        else:
-            assert got == want
+    assert_prints_as_shown(out.getvalue(), "\n".join(shown) + "\n")
 
 
 def test_estimate_of_a_failed_fit_is_refused():

@@ -5,6 +5,8 @@ import io
 import pathlib
 import re
 
+from printed import assert_prints_as_shown
+
 DOC = pathlib.Path(__file__).parent.parent / "docs" / "sinex.md"
 
 
@@ -16,6 +18,6 @@ def test_sinex_example_runs_and_prints_what_the_page_shows():
     namespace = {}
     with contextlib.redirect_stdout(out):
         exec(compile(code, str(DOC), "exec"), namespace)
-    assert out.getvalue() == "".join(line[4:] + "\n" for line in shown.splitlines())
+    assert_prints_as_shown(out.getvalue(), "".join(line[4:] + "\n" for line in shown.splitlines()))
     assert namespace["full"].converged and namespace["blocks"].converged
     assert len(namespace["ids"]) == 12 and namespace["unmatched"] == []

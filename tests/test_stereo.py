@@ -174,10 +174,14 @@ def correction_loop_twin(Fp, x1, x2, f0, max_iter, tol, eps_floor):
     (f, V0[ξ̂] f) as the squared gradient (36), (f, ξ*) as the linearised constraint (37), the
     updates (38)–(39) from the rows and the columns of F, x̂ ← x − x̃, E of (40) and the stop
     |E − E0| ≤ tol·E + 2·sqrt(E)·δ + δ². Status 0 converged, 1 iteration cap, 2 on an epipole.
+    Also returns, per point, whether a stop test saw |E − E0| within a factor 2 of its threshold:
+    near convergence the threshold is the rounding floor 2·sqrt(E)·δ (δ = 16·eps·max|x|), so
+    there the kernel's differently rounded E may stop one iteration earlier or later.
     """
     n = len(x1)
     out1, out2 = np.empty((n, 2)), np.empty((n, 2))
     n_iter, status, err = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64), np.zeros(n)
+    near = np.zeros(n, dtype=bool)
     for a in range(n):
         x, y = float(x1[a, 0]), float(x1[a, 1])
         xp, yp = float(x2[a, 0]), float(x2[a, 1])
@@ -198,13 +202,15 @@ def correction_loop_twin(Fp, x1, x2, f0, max_iter, tol, eps_floor):
             xt, yt, xpt, ypt = lam * a1, lam * a2, lam * b1, lam * b2
             xh, yh, xph, yph = x - xt, y - yt, xp - xpt, yp - ypt
             E = xt * xt + yt * yt + xpt * xpt + ypt * ypt
-            if abs(E - E0) <= tol * E + 2.0 * np.sqrt(E) * delta + delta * delta:
+            threshold = tol * E + 2.0 * np.sqrt(E) * delta + delta * delta
+            near[a] |= 0.5 * threshold <= abs(E - E0) <= 2.0 * threshold
+            if abs(E - E0) <= threshold:
                 st = 0
                 break
             E0 = E
         out1[a], out2[a] = (xh, yh), (xph, yph)
         n_iter[a], status[a], err[a] = k, st, E
-    return out1, out2, n_iter, status, err
+    return out1, out2, n_iter, status, err, near
 
 
 def compiled_correction(F_hz, x1, x2, f0, max_iter=DEFAULT_MAX_ITER, tol=DEFAULT_TOL):
@@ -218,12 +224,15 @@ def compiled_correction(F_hz, x1, x2, f0, max_iter=DEFAULT_MAX_ITER, tol=DEFAULT
 
 def assert_same_correction(got, ref):
     h1, h2, n_iter, status, E = got
-    r1, r2, rn, rs, rE = ref
+    r1, r2, rn, rs, rE, near = ref
     np.testing.assert_allclose(h1, r1, rtol=0, atol=1e-9)     # measured: 1.1e-13 px (numpy's
     # 3×3 products round differently from the kernel's written-out sums)
     np.testing.assert_allclose(h2, r2, rtol=0, atol=1e-9)
     np.testing.assert_array_equal(status, rs)
-    np.testing.assert_array_equal(n_iter, rn)
+    # counts are equal but where a stop test was at the size of its rounding floor (seen on a
+    # portable build: one point of 400 at 1.004 × the threshold stopped one iteration after the twin)
+    np.testing.assert_array_equal(n_iter[~near], rn[~near])
+    assert np.all(np.abs(n_iter - rn) <= 1) and near.mean() < 0.2  # measured: 0.03-0.05 of the points
     np.testing.assert_allclose(E, rE, rtol=1e-9, atol=1e-18)
 
 

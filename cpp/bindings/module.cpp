@@ -16,6 +16,11 @@ NB_MODULE(_core, m) {
   m.def("set_num_threads", &sim3fit::set_default_threads, nb::arg("n"));
   m.attr("THREADS_MIN_POINTS") = sim3fit::kThreadsMinPoints;
   m.attr("CHUNK") = sim3fit::kChunk;
+#ifdef SIM3FIT_NATIVE_BUILD
+  m.attr("NATIVE_BUILD") = true;  // compiled with -march=native: for this CPU family only
+#else
+  m.attr("NATIVE_BUILD") = false;
+#endif
   bind_fit(m);
   bind_fns(m);
   bind_stereo(m);
