@@ -34,8 +34,8 @@ BAD = [
     ("bad_nan.tum", "tum", r"line 2, column tz: 'nan' is not finite$"),
     ("bad_underscore.tum", "tum", r"line 1, column tz: '1_000' is not a number$"),
     ("bad_range.tum", "tum", r"line 1, column tz: 1e200 is out of range"),
-    ("bad_repeated_time.tum", "tum", r"line 2: timestamp 1.0 s is not after the previous pose's 1.0 s \(line 1\)"),
-    ("bad_decreasing_time.tum", "tum", r"line 2: timestamp 1.0 s is not after the previous pose's 2.0 s"),
+    ("bad_decreasing_time.tum", "tum", r"line 2: timestamp 1.0 s is before the previous pose's 2.0 s \(line 1\); "
+                                       r"timestamps must increase$"),
     ("bad_zero_quaternion.tum", "tum", r"line 1: the quaternion \(qx qy qz qw\) has norm 0, not 1"),
     ("bad_quaternion_norm.tum", "tum", r"line 1: the quaternion \(qx qy qz qw\) has norm 0.5, not 1"),
     ("bad_cov_not_psd.tum", "tum", r"line 1: covariance cxx..czz is not positive semi-definite \(eigenvalues"),
@@ -71,8 +71,36 @@ def test_good_files_of_every_format():
     assert not a.positions.flags.writeable and not b.covariances.flags.writeable
 
 
+def test_a_repeated_timestamp_keeps_its_first_line_and_says_so():
+    # as TUM fr2_desk's ground truth (line 10863) and an EuRoC V1_02 estimate (4 lines) have them
+    with pytest.warns(tj.TrajectoryWarning) as caught:
+        a = tj.read_trajectory(CORPUS / "ok_repeated_pose.tum")
+    assert a.timestamps.tolist() == [1.0, 1.5, 2.0, 2.5] and a.positions[:, 0].tolist() == [0, 1, 2, 3]
+    message = (f"{CORPUS / 'ok_repeated_pose.tum'}: line(s) 4 (as 3) give another pose at the timestamp of an "
+               "earlier line; each timestamp is read once, from its first line (1 line(s) left out)")
+    assert [str(w.message) for w in caught] == [message] and a.warnings == (message,)
+    with pytest.warns(tj.TrajectoryWarning) as caught:
+        b = tj.read_trajectory(CORPUS / "ok_repeated_line.tum")
+    assert b.timestamps.tolist() == [1, 2, 3, 4] and b.positions[:, 0].tolist() == [0, 1, 2, 3]
+    assert str(caught[0].message).endswith(": line(s) 3 (as 2), 5 (as 4) repeat a line exactly; line(s) 6 (as 4) "
+                                           "give another pose at the timestamp of an earlier line; each timestamp "
+                                           "is read once, from its first line (3 line(s) left out)")
+    # the kept poses go on to subsets and the evaluation with their warning
+    assert b.subset([0, 1]).warnings == b.warnings
+
+
+def test_crossing_candidates_are_not_paired_and_the_pairs_keep_time_order():
+    # nearest first alone takes (ref 1, est 0) at 1 ms, then (ref 0, est 1) at 21 ms: crossing in time
+    ref, est = tj.read_tum(CORPUS / "assoc_cross_ref.tum"), tj.read_tum(CORPUS / "assoc_cross_est.tum")
+    a = tj.associate(ref, est, max_diff=0.05)
+    assert list(zip(a.ref_indices.tolist(), a.est_indices.tolist())) == [(1, 0), (2, 2), (3, 3)]
+    ev = tj.evaluate(ref, est, kind="se3", max_diff=0.05)  # stopped with "timestamps must increase" before
+    assert len(ev.association) == 3
+
+
 def test_every_traj_corpus_file_is_tested():
-    good = {"good.tum", "good_cov.tum", "ok_tabs_crlf.tum", "good.kitti", "good_euroc.csv"}
+    good = {"good.tum", "good_cov.tum", "ok_tabs_crlf.tum", "good.kitti", "good_euroc.csv", "ok_repeated_pose.tum",
+            "ok_repeated_line.tum", "assoc_cross_ref.tum", "assoc_cross_est.tum"}
     assert {p.name for p in CORPUS.iterdir()} == good | {case[0] for case in BAD}
 
 
@@ -119,14 +147,13 @@ def test_fuzzed_files_give_a_trajectory_or_a_value_error(content, fmt):
 # --- association --------------------------------------------------------------------------------
 
 def _sequential_twin(t_ref, t_est, max_diff):
-    """The rule as written: all candidates by (|dt|, i, j), each taken if both poses are free."""
+    """The rule as written: all candidates by (|dt|, i, j), each taken if both poses are free and no
+    taken pair crosses it in time."""
     cands = sorted((abs(a - b), i, j) for i, a in enumerate(t_ref) for j, b in enumerate(t_est)
                    if abs(a - b) <= max_diff)
-    used_i, used_j, pairs = set(), set(), []
+    pairs = []
     for _, i, j in cands:
-        if i not in used_i and j not in used_j:
-            used_i.add(i)
-            used_j.add(j)
+        if all(i != p and j != q and (p < i) == (q < j) for p, q in pairs):
             pairs.append((i, j))
     return sorted(pairs)
 

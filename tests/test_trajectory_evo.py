@@ -176,3 +176,46 @@ def test_readers_equal_evo_readers(tmp_path):
     # evo divides float(ns) by 1e9 (two roundings); ours is ns / 10⁹ rounded once: within an ulp
     np.testing.assert_allclose(ours.timestamps, theirs.timestamps, rtol=2.3e-16, atol=0)
     np.testing.assert_allclose(ours.orientations.as_matrix(), np.array(theirs.poses_se3)[:, :3, :3], atol=1e-15)
+
+
+def _desk_like_files(d, rate_est, seed):
+    """A ground truth at 100 Hz printed to 4 decimals with one repeated timestamp (as TUM fr2_desk's,
+    line 10863) and an estimate at `rate_est` Hz printed to 6 decimals, jittered, with gaps."""
+    rng = np.random.default_rng(seed)
+    t, pos, rot = loop(1500, rng, period=0.01, t0=1311868164.0)
+    t = np.round(t + rng.uniform(-0.002, 0.002, t.size), 4)
+    t[700] = t[699]  # another pose at the same time
+    with open(d / f"gt{seed}.txt", "w") as f:
+        for k in range(len(t)):
+            f.write(f"{t[k]:.4f} " + " ".join(f"{v:.4f}" for v in (*pos[k], *rot[k].as_quat())) + "\n")
+    te = np.arange(t[0] + 0.7, t[-1] - 0.7, 1.0 / rate_est)  # inside the ground truth after the offsets
+    te = np.sort(te + rng.uniform(-0.3, 0.3, te.size) / rate_est)
+    te = te[(te < t[300]) | (te > t[400])]  # tracking lost for a second
+    th = np.interp(te, t, np.linspace(0, 2 * np.pi, len(t)))
+    pe = np.c_[10 * np.cos(th), 6 * np.sin(th), 0.5 * np.sin(3 * th)] * 0.8 + rng.normal(scale=0.01, size=(te.size, 3))
+    write_tum(d / f"est{seed}.txt", te, pe, Rotation.from_rotvec(np.c_[0 * th, 0 * th, th]))
+    return d / f"gt{seed}.txt", d / f"est{seed}.txt"
+
+
+@pytest.mark.parametrize("rate_est,seed", [(30.0, 5), (95.0, 6)])
+@pytest.mark.parametrize("max_diff,offset", [(0.05, 0.0), (0.05, 0.3), (0.1, -0.5), (0.1, 0.0)])
+def test_association_at_wide_max_diff_is_ordered_and_equals_evo_where_evo_is_one_to_one(
+        tmp_path, rate_est, seed, max_diff, offset):
+    # the runs of the field report: max_diff 0.05-0.1 with offsets on fr2_desk / fr1_xyz estimates
+    ref_path, est_path = _desk_like_files(tmp_path, rate_est, seed)
+    with pytest.warns(tj.TrajectoryWarning, match="give another pose at the timestamp of an earlier line"):
+        ref = tj.read_tum(ref_path)
+    est = tj.read_tum(est_path)
+    a = tj.associate(ref, est, max_diff=max_diff, offset=offset)
+    assert len(a) > 200
+    assert np.all(np.diff(a.ref_indices) > 0) and np.all(np.diff(a.est_indices) > 0)  # one-to-one, in time order
+    assert np.all(np.abs(a.time_differences) <= max_diff)
+    r, e = _evo_pair(ref_path, est_path, max_diff, offset)
+    evo_pairs = list(zip(r.timestamps.tolist(), e.timestamps.tolist()))
+    ours = list(zip(ref.timestamps[a.ref_indices].tolist(), est.timestamps[a.est_indices].tolist()))
+    one_to_one = len(set(p for p, _ in evo_pairs)) == len(evo_pairs) == len(set(q for _, q in evo_pairs))
+    assert one_to_one == (rate_est < 50)  # the sparse estimate: evo's nearest poses are distinct
+    if one_to_one:
+        assert ours == evo_pairs
+    ev = tj.evaluate(ref, est, kind="sim3", max_diff=max_diff, offset=offset)  # stopped here before
+    assert ev.alignment.converged and ev.alignment.s == pytest.approx(1 / 0.8, rel=0.01)

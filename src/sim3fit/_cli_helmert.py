@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .results import no_p_value_note
+
 _EPILOG = """\
 Inputs: two SINEX files (plain or .gz; SOLUTION/ESTIMATE STAX/STAY/STAZ with SOLUTION/MATRIX_ESTIMATE,
 stations paired by site code and point code; covariances in m² by the format, with their
@@ -168,8 +170,8 @@ class _Input:
         else:
             self.src_cov = self.dst_cov = None
             self.covariances = "none in either file: the identity for every station (equal isotropic noise)"
-            self.notes.append("no covariances in either file: every station was given the identity, so there is no "
-                              "χ² test (p_value is null) and the standard errors come from the residuals alone")
+            self.notes.append(no_p_value_note("no covariances in either file: every station was given the "
+                                              "identity (equal isotropic noise)"))
         for ps in (a, b):
             if ps.ignored_columns:
                 self.notes.append(f"{ps.source}: ignored column(s) {', '.join(map(repr, ps.ignored_columns))}")

@@ -5,20 +5,22 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import warnings
 
 import numpy as np
 
 _TRAJ_EPILOG = """\
-Formats (--format, default auto: commas -> euroc, 12 or 18 blank-separated values -> kitti,
-otherwise tum); lines starting with # are comments:
+Formats (--format for both files, or --ref-format / --est-format for each; default auto: commas ->
+euroc, 12 or 18 blank-separated values -> kitti, otherwise tum); lines starting with # are comments:
   tum    timestamp tx ty tz qx qy qz qw           seconds, quaternion scalar last
   kitti  r11 r12 r13 tx r21 r22 r23 ty r31 r32 r33 tz   no timestamps: poses matched by index
   euroc  timestamp,px,py,pz,qw,qx,qy,qz[,9 ignored]     nanoseconds, quaternion scalar first
 Each may end with cxx cxy cxz cyy cyz czz, the position covariance (m²), used by --estimator ml.
+A timestamp repeated on consecutive lines is read once, from its first line (a warning names them).
 
 The estimate is aligned to the reference, REF ≈ s·R·EST + t, on the first --n-align pose pairs
-(default all); the ATE is over all pairs. Pairs: one-to-one, nearest in time first, within
---max-diff seconds after adding --offset to EST's timestamps.
+(default all); the ATE is over all pairs. Pairs: one-to-one and in time order, nearest in time
+first, within --max-diff seconds after adding --offset to EST's timestamps (docs/trajectory.md).
 
 exit status: 0 success, 1 degenerate geometry or no convergence, 2 bad input
 """
@@ -47,8 +49,11 @@ def add_traj_parser(sub):
                    help="largest time difference of a pair, seconds (default 0.01)")
     t.add_argument("--offset", type=float, default=0.0, metavar="S",
                    help="seconds added to EST's timestamps before pairing (default 0)")
-    t.add_argument("--format", choices=["auto", "tum", "kitti", "euroc"], default="auto",
-                   help="format of both files (default auto)")
+    formats = ["auto", "tum", "kitti", "euroc"]
+    t.add_argument("--format", choices=formats, default=None,
+                   help="format of both files (default auto; --ref-format / --est-format for each)")
+    t.add_argument("--ref-format", choices=formats, default=None, help="format of REF (default: --format)")
+    t.add_argument("--est-format", choices=formats, default=None, help="format of EST (default: --format)")
     t.add_argument("--plot", metavar="FILE", default=None,
                    help="write a figure (top view and x, y, z, coloured by the error; .png/.svg/.pdf)")
     t.add_argument("--json", action="store_true", help="print the result as JSON")
@@ -57,14 +62,19 @@ def add_traj_parser(sub):
 
 def run_traj(args, out):
     """Run ``sim3fit traj``; returns the exit code (errors raise ValueError / GeometryError)."""
-    from .trajectory import evaluate, plot, read_trajectory
+    from .trajectory import TrajectoryWarning, evaluate, plot, read_trajectory
 
     if args.n_align is not None and args.n_align < 3:
         raise ValueError(f"--n-align must be an integer >= 3, got {args.n_align}")
     if args.scale and args.align != "posyaw":
         raise ValueError("--scale is for --align posyaw (sim3 always fits the scale, se3 never)")
-    ref = read_trajectory(args.ref, args.format)
-    est = read_trajectory(args.est, args.format)
+    ref_format, est_format = (_file_format(args, "ref"), _file_format(args, "est"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", TrajectoryWarning)  # printed below from .warnings, one line each
+        ref = read_trajectory(args.ref, ref_format)
+        est = read_trajectory(args.est, est_format)
+    for w in ref.warnings + est.warnings:
+        print(f"sim3fit: warning: {w}", file=sys.stderr)
     if args.estimator == "ml" and args.align != "none" and ref.covariances is None and est.covariances is None:
         raise ValueError("--estimator ml needs position covariances (cxx..czz columns) in REF or EST")
     ev = evaluate(ref, est, kind=args.align, estimator=args.estimator, n_align=args.n_align, scale=args.scale,
@@ -76,6 +86,7 @@ def run_traj(args, out):
     if args.json:
         d = ev.to_dict()
         d["ref"], d["est"] = args.ref, args.est
+        d["warnings"] = list(ref.warnings + est.warnings)
         if args.plot:
             d["plot"] = args.plot
         out.write(json.dumps(d, indent=2) + "\n")
@@ -85,6 +96,13 @@ def run_traj(args, out):
         print(f"sim3fit: the alignment did not converge: {ev.alignment.message}", file=sys.stderr)
         return 1
     return 0
+
+
+def _file_format(args, which):
+    own = getattr(args, f"{which}_format")
+    if own is not None and args.format is not None and own != args.format:
+        raise ValueError(f"--{which}-format {own} contradicts --format {args.format}: give one of them")
+    return own or args.format or "auto"
 
 
 def _report(ev, args):

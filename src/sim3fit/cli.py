@@ -18,6 +18,7 @@ import numpy as np
 from ._cli_helmert import add_helmert_parser, run_helmert
 from ._cli_traj import add_traj_parser, run_traj
 from ._validate import RANGE_MAX, GeometryError
+from .results import no_p_value_note
 
 EXIT_OK, EXIT_FIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
 
@@ -228,9 +229,8 @@ class _FitInput:
         """What the JSON output notes: the ignored columns, and why there is no p-value."""
         out = [self.ignored_note()] if self.ignored_note() else []
         if not self.real_covariances:
-            out.append("no covariances in either file: every point was given the identity (equal "
-                       "isotropic noise), so there is no χ² p-value (p_value is null); the standard "
-                       "errors are scaled by the estimated noise level ε̂")
+            out.append(no_p_value_note("no covariances in either file: every point was given the identity "
+                                       "(equal isotropic noise)"))
         return out
 
     def locate(self, message):

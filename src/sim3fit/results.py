@@ -16,6 +16,13 @@ PARAMETER_NAMES = ("omega_x", "omega_y", "omega_z", "t_x", "t_y", "t_z", "s")
 PARAMETER_SETS = ("similarity", "rigid", "translation")
 
 
+def no_p_value_note(why):
+    """The note of a JSON result whose covariances were not given: its p_value is null (one rule
+    for `sim3fit fit`, `sim3fit traj` and `sim3fit helmert`)."""
+    return (f"{why}, so there is no χ² p-value (p_value is null); the standard errors are scaled by the "
+            "estimated noise level ε̂")
+
+
 def _frozen(a, dtype=float):
     """A read-only copy of a (as dtype; None keeps a's): the arrays of the immutable results."""
     a = np.array(a, dtype=dtype)

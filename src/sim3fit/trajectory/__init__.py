@@ -14,8 +14,8 @@ from ._associate import Association, associate
 from ._ate import ATE, ErrorStatistics, TrajectoryEvaluation, ate, evaluate
 from ._plot import plot
 from ._readers import COV_COLUMNS, FORMATS, read_euroc, read_kitti, read_trajectory, read_tum
-from ._trajectory import Trajectory
+from ._trajectory import Trajectory, TrajectoryWarning
 
-__all__ = ["align_robust", "Trajectory", "read_tum", "read_kitti", "read_euroc", "read_trajectory", "FORMATS", "COV_COLUMNS",
+__all__ = ["align_robust", "Trajectory", "TrajectoryWarning", "read_tum", "read_kitti", "read_euroc", "read_trajectory", "FORMATS", "COV_COLUMNS",
            "Association", "associate", "align", "umeyama", "posyaw_closed_form", "KINDS", "ESTIMATORS", "ATE",
            "ErrorStatistics", "ate", "TrajectoryEvaluation", "evaluate", "plot"]

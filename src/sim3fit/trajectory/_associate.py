@@ -1,8 +1,10 @@
-"""Timestamp association: one-to-one, nearest first, within max_diff, after an offset."""
+"""Timestamp association: one-to-one and in time order, nearest first, within max_diff, after an offset."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+import bisect
 
 import numpy as np
 
@@ -53,13 +55,16 @@ def _check_seconds(value, name, minimum=None):
 
 
 def associate(ref: Trajectory, est: Trajectory, *, max_diff=0.01, offset=0.0) -> Association:
-    """Pair the poses of `ref` and `est` by time: one-to-one, nearest first.
+    """Pair the poses of `ref` and `est` by time: one-to-one, in time order, nearest first.
 
     Every pair (i, j) with |t_ref[i] − (t_est[j] + offset)| ≤ max_diff is a candidate; candidates
-    are taken in increasing time difference (ties: lower ref index, then lower est index), each
-    pose at most once (the rule of the TUM benchmark's associate.py, with ≤). max_diff and offset
-    in seconds. Trajectories without timestamps (KITTI) are paired by index and must have the
-    same length. docs/trajectory.md compares this with evo's association.
+    are taken in increasing time difference (ties: lower ref index, then lower est index) when
+    both poses are still free and the pair keeps the time order of the pairs taken before it (no
+    taken pair has an earlier ref pose and a later est pose, or the reverse). So the pairs are
+    one-to-one and increasing in both clocks. Where evo's association (each pose of the shorter
+    trajectory with its nearest pose of the other) is one-to-one, the pairs are evo's. max_diff
+    and offset in seconds. Trajectories without timestamps (KITTI) are paired by index and must
+    have the same length. docs/trajectory.md states the rule and compares it with evo's.
     """
     _check_trajectory(ref, "ref")
     _check_trajectory(est, "est")
@@ -98,14 +103,29 @@ def _candidates(t_ref, t_est, max_diff):
 
 
 def _greedy_matching(i, j, cost, n_ref, n_est):
-    """Which candidates the greedy one-to-one matching in the order (cost, i, j) takes.
+    """Which candidates the nearest-first, one-to-one, order-keeping matching takes (the rule of
+    :func:`associate`), in the order (cost, i, j).
 
-    Equal to the sequential rule (take the next candidate whose poses are both free) without its
-    loop: a candidate that comes first among the remaining ones of its ref pose and of its est pose
-    is taken by the sequential rule too (everything before it involves other poses), so such mutual
-    firsts are taken in rounds, and the candidates of their poses removed, until none remain."""
+    First without the order condition, vectorised: a candidate that comes first among the
+    remaining ones of its ref pose and of its est pose is taken by the sequential rule too
+    (everything before it involves other poses), so such mutual firsts are taken in rounds, and
+    the candidates of their poses removed, until none remain. When those pairs do not cross, the
+    order condition never refused anything and they are the answer (the usual case); otherwise the
+    sequential rule runs with the order condition."""
     order = np.lexsort((j, i, cost))
     i, j = i[order], j[order]
+    keep = _mutual_firsts(i, j, n_ref, n_est)
+    ti, tj = i[keep], j[keep]
+    by_ref = np.argsort(ti, kind="stable")
+    if np.any(np.diff(tj[by_ref]) <= 0):
+        keep = _ordered_sequential(i, j)
+    out = np.zeros_like(keep)
+    out[order] = keep
+    return out
+
+
+def _mutual_firsts(i, j, n_ref, n_est):
+    """The greedy one-to-one matching of the candidates (i, j) in their given order, in rounds."""
     alive = np.arange(i.shape[0])
     taken = []
     ref_used = np.zeros(n_ref, dtype=bool)
@@ -124,6 +144,22 @@ def _greedy_matching(i, j, cost, n_ref, n_est):
     keep = np.zeros(i.shape[0], dtype=bool)
     if taken:
         keep[np.concatenate(taken)] = True
-    out = np.zeros_like(keep)
-    out[order] = keep
-    return out
+    return keep
+
+
+def _ordered_sequential(i, j):
+    """The candidates (i, j), in their given order, taken one by one when both poses are free and
+    the pair falls between the taken pairs in both clocks (sorted lists of the taken i and j)."""
+    taken_i, taken_j = [], []
+    keep = np.zeros(i.shape[0], dtype=bool)
+    for k, (a, b) in enumerate(zip(i.tolist(), j.tolist())):
+        p = bisect.bisect_left(taken_i, a)
+        if p < len(taken_i) and taken_i[p] == a:
+            continue  # ref pose taken
+        # both lists are increasing together (the pairs are ordered), so b must go at position p too
+        if (p > 0 and taken_j[p - 1] >= b) or (p < len(taken_j) and taken_j[p] <= b):
+            continue  # est pose taken, or the pair would cross a taken one
+        taken_i.insert(p, a)
+        taken_j.insert(p, b)
+        keep[k] = True
+    return keep

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..results import SimilarityFit, _frozen
+from ..results import SimilarityFit, _frozen, no_p_value_note
 from ..transform import Similarity
 from ._align import align, align_robust
 from ._associate import Association, associate
@@ -101,13 +101,27 @@ class TrajectoryEvaluation:
     ate: ATE
     robust: object = None
 
+    @property
+    def covariances_used(self) -> bool:
+        """True when the alignment weighed the poses by the files' position covariances (estimator
+        "ml" or "robust" with covariances in ref or est): only then is its χ² p-value meaningful."""
+        return self.estimator in ("ml", "robust") and (self.ref.covariances is not None
+                                                       or self.est_aligned.covariances is not None)
+
     def to_dict(self):
         a = self.association
         out = {"pairs": len(a), "ref_poses": a.n_ref, "est_poses": a.n_est, "max_diff": a.max_diff,
                "offset": a.offset, "align": self.kind, "estimator": self.estimator, "n_align": self.n_align,
                "transform": {"R": self.transform.R.tolist(), "t": self.transform.t.tolist(), "s": self.transform.s},
                "alignment": None if self.alignment is None else self.alignment.to_dict(),
-               "ate": self.ate.to_dict()}
+               "ate": self.ate.to_dict(), "notes": []}
+        if self.alignment is not None and not self.covariances_used:  # the rule of `sim3fit fit --json`
+            out["alignment"]["p_value"] = None
+            out["notes"].append(no_p_value_note(
+                "the alignment used no position covariances (least squares on the positions: equal isotropic "
+                "noise of unknown size)" if self.estimator == "isotropic" else
+                "neither trajectory has position covariances: every pose was given the identity (equal isotropic "
+                "noise)"))
         if self.robust is not None:
             out["robust"] = {"inliers": int(self.robust.n_inliers), "outlier_pairs": np.flatnonzero(
                 ~self.robust.inliers).tolist(), "noise_level": self.robust.noise_level, "trials": self.robust.trials,

@@ -14,18 +14,26 @@ Each format may end with six more values ``cxx cxy cxz cyy cyz czz``: the upper 
 position's 3×3 covariance (length unit squared). So a TUM line has 8 or 14 values, a KITTI line
 12 or 18, an EuRoC line 8, 14, 17 or 23 (8 + 6 and 17 + 6 with covariances); every line of a
 file has the same count. Every problem is a ValueError naming the file, the line and the column.
+
+Timestamps must not decrease. A timestamp repeated on consecutive lines (real files have them:
+TUM fr2_desk's ground truth once, an EuRoC V1_02 estimate four times) keeps the first of those
+lines: when the lines are identical nothing is lost; when they hold different poses, the first is
+the one a nearest-in-time association would pair anyway (evo's takes the first of equally near
+poses). Either way a :class:`TrajectoryWarning` names the lines left out, and the Trajectory's
+``warnings`` repeat it.
 """
 
 from __future__ import annotations
 
 import os
 import re
+import warnings as _warnings
 
 import numpy as np
 
 from .._validate import DEFECT_MESSAGES, RANGE_MAX, covariance_defects
 from ..io import _PHYSICAL_LINE, read_text
-from ._trajectory import Trajectory
+from ._trajectory import Trajectory, TrajectoryWarning
 
 __all__ = ["read_tum", "read_kitti", "read_euroc", "read_trajectory", "FORMATS", "COV_COLUMNS"]
 
@@ -133,11 +141,38 @@ def _covariances(path, lines, upper):
 
 
 def _check_increasing(path, lines, t):
-    bad = np.flatnonzero(np.diff(t) <= 0)
+    bad = np.flatnonzero(np.diff(t) < 0)
     if bad.size:
         i = int(bad[0]) + 1
-        raise ValueError(f"{path}: line {lines[i]}: timestamp {float(t[i])!r} s is not after the previous pose's "
-                         f"{float(t[i - 1])!r} s (line {lines[i - 1]}); timestamps must increase strictly")
+        raise ValueError(f"{path}: line {lines[i]}: timestamp {float(t[i])!r} s is before the previous pose's "
+                         f"{float(t[i - 1])!r} s (line {lines[i - 1]}); timestamps must increase")
+
+
+def _repeated_timestamps(path, lines, rows, t):
+    """(rows to keep, warning or None): of consecutive rows with one timestamp, the first is kept."""
+    repeat = np.flatnonzero(np.diff(t) == 0) + 1
+    if not repeat.size:
+        return None, None
+    keep = np.ones(t.shape[0], dtype=bool)
+    keep[repeat] = False
+    same, different = [], []
+    for k in repeat.tolist():
+        first = k - 1
+        while not keep[first]:
+            first -= 1
+        (same if rows[k] == rows[first] else different).append(f"{lines[k]} (as {lines[first]})")
+    parts = []
+    if same:
+        parts.append(f"line(s) {_listed(same)} repeat a line exactly")
+    if different:
+        parts.append(f"line(s) {_listed(different)} give another pose at the timestamp of an earlier line")
+    message = (f"{path}: {'; '.join(parts)}; each timestamp is read once, from its first line "
+               f"({repeat.size} line(s) left out)")
+    return keep, message
+
+
+def _listed(items, limit=10):
+    return ", ".join(items[:limit]) + (f" and {len(items) - limit} more" if len(items) > limit else "")
 
 
 def _unit_quaternions(path, lines, q, order):
@@ -152,7 +187,17 @@ def _unit_quaternions(path, lines, q, order):
     return Rotation.from_quat(q / norm[:, None])
 
 
-def _finish(path, lines, values, names, t, q_cols, order):
+def _finish(path, lines, rows, values, names, t, q_cols, order):
+    """(positions, orientations, covariances, timestamps, warnings) of the rows read."""
+    warned = ()
+    if t is not None:
+        _check_increasing(path, lines, t)
+        keep, message = _repeated_timestamps(path, lines, rows, t)
+        if keep is not None:
+            values, t = values[keep], t[keep]
+            lines = [no for no, k in zip(lines, keep.tolist()) if k]
+            _warnings.warn(message, TrajectoryWarning, stacklevel=3)
+            warned = (message,)
     n = values.shape[0]
     col = {name: k for k, name in enumerate(names)}
     positions = values[:, [col[c] for c in names if c in ("tx", "ty", "tz", "px", "py", "pz")]]
@@ -160,10 +205,8 @@ def _finish(path, lines, values, names, t, q_cols, order):
     rot = None
     if q_cols is not None:
         rot = _unit_quaternions(path, lines, values[:, [col[c] for c in q_cols]], order)
-    if t is not None:
-        _check_increasing(path, lines, t)
     assert positions.shape == (n, 3)
-    return positions, rot, cov
+    return positions, rot, cov, t, warned
 
 
 def read_tum(path) -> Trajectory:
@@ -174,8 +217,10 @@ def read_tum(path) -> Trajectory:
     names = _layout(path, "tum", lines, rows)
     values = _numbers(path, lines, rows, names)
     t = values[:, 0].copy()
-    positions, rot, cov = _finish(path, lines, values, names, t, ("qx", "qy", "qz", "qw"), "qx qy qz qw")
-    return Trajectory(positions=positions, timestamps=t, orientations=rot, covariances=cov, name=str(path))
+    positions, rot, cov, t, warned = _finish(path, lines, rows, values, names, t, ("qx", "qy", "qz", "qw"),
+                                             "qx qy qz qw")
+    return Trajectory(positions=positions, timestamps=t, orientations=rot, covariances=cov, name=str(path),
+                      warnings=warned)
 
 
 def read_kitti(path) -> Trajectory:
@@ -188,7 +233,7 @@ def read_kitti(path) -> Trajectory:
     lines, rows = _rows(path, text, "kitti")
     names = _layout(path, "kitti", lines, rows)
     values = _numbers(path, lines, rows, names)
-    positions, _, cov = _finish(path, lines, values, names, None, None, "")
+    positions, _, cov, _, _ = _finish(path, lines, rows, values, names, None, None, "")
     M = values[:, [0, 1, 2, 4, 5, 6, 8, 9, 10]].reshape(-1, 3, 3)
     dev = np.abs(np.einsum("nji,njk->nik", M, M) - np.eye(3)).max(axis=(1, 2))
     det = np.linalg.det(M)
@@ -212,8 +257,10 @@ def read_euroc(path) -> Trajectory:
     values = _numbers(path, lines, rows, names)
     # nanoseconds beyond 2⁵³ are not exact in float64: divide the integers exactly, then round once
     t = np.array([int(r[0]) / 10**9 if _INTEGER.fullmatch(r[0]) else float(r[0]) / 1e9 for r in rows])
-    positions, rot, cov = _finish(path, lines, values, names, t, ("qx", "qy", "qz", "qw"), "qw qx qy qz")
-    return Trajectory(positions=positions, timestamps=t, orientations=rot, covariances=cov, name=str(path))
+    positions, rot, cov, t, warned = _finish(path, lines, rows, values, names, t, ("qx", "qy", "qz", "qw"),
+                                             "qw qx qy qz")
+    return Trajectory(positions=positions, timestamps=t, orientations=rot, covariances=cov, name=str(path),
+                      warnings=warned)
 
 
 def read_trajectory(path, format="auto") -> Trajectory:

@@ -10,6 +10,10 @@ from .._validate import DEFECT_MESSAGES, RANGE_MAX, _as_float_array, covariance_
 from ..results import _frozen
 
 
+class TrajectoryWarning(UserWarning):
+    """A trajectory file was read with a repair (repeated timestamps: the first line of each kept)."""
+
+
 @dataclass(frozen=True, eq=False)
 class Trajectory:
     """A sequence of poses (immutable; arrays read-only).
@@ -24,6 +28,8 @@ class Trajectory:
     covariances : (N, 3, 3) covariances of the positions (length unit squared), or None. They
         are the V0 of :func:`sim3fit.fit_similarity`: absolute, or known up to one common factor.
     name : where it came from (a file name), for messages.
+    warnings : what the reader repaired (repeated timestamps), one message each; also issued as a
+        :class:`TrajectoryWarning` when the file was read.
     """
 
     positions: np.ndarray
@@ -31,9 +37,13 @@ class Trajectory:
     orientations: object = None
     covariances: np.ndarray | None = None
     name: str = "trajectory"
+    warnings: tuple = ()
 
     def __post_init__(self):
         name = self.name
+        if isinstance(self.warnings, str) or not all(isinstance(w, str) for w in self.warnings):
+            raise ValueError(f"{name}: warnings must be a tuple of str, got {self.warnings!r}")
+        object.__setattr__(self, "warnings", tuple(self.warnings))
         p = _as_float_array(self.positions, f"{name}: positions")
         if p.ndim != 2 or p.shape[1] != 3:
             raise ValueError(f"{name}: positions must have shape (N, 3), got {p.shape}")
@@ -84,7 +94,7 @@ class Trajectory:
             timestamps=None if self.timestamps is None else self.timestamps[idx],
             orientations=None if self.orientations is None else self.orientations[idx],
             covariances=None if self.covariances is None else self.covariances[idx],
-            name=self.name)
+            name=self.name, warnings=self.warnings)
 
     def transformed(self, transform) -> Trajectory:
         """The trajectory moved by a :class:`sim3fit.Similarity` T: positions s·R·p + t,
@@ -99,7 +109,8 @@ class Trajectory:
         if self.orientations is not None:
             rot = Rotation.from_matrix(R) * self.orientations
         return Trajectory(positions=transform.apply(self.positions) if len(self) else self.positions,
-                          timestamps=self.timestamps, orientations=rot, covariances=cov, name=self.name)
+                          timestamps=self.timestamps, orientations=rot, covariances=cov, name=self.name,
+                          warnings=self.warnings)
 
     def __repr__(self):
         span = ""
