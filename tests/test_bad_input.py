@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import sim3fit
+import sim3fit.trajectory
 from sim3fit.cli import main
 from sim3fit.problems import random_problem
 
@@ -247,3 +248,19 @@ def test_rotation_warning_points_at_the_callers_line():
     with pytest.warns(sim3fit.GeometryWarning, match="mirror image") as record:
         sim3fit.fit_similarity(P.src, mirrored)
     assert record[0].filename == __file__
+
+
+@pytest.mark.parametrize("call,match", [
+    (lambda: sim3fit.fit_similarity(np.zeros((3, 20)), np.zeros((3, 20))),
+     r"^src must have shape \(N, 3\), got \(3, 20\); did you mean src.T\?$"),
+    (lambda: sim3fit.fit_similarity(np.ones((20, 3)), np.zeros((3, 20))),
+     r"^dst must have shape \(N, 3\), got \(3, 20\); did you mean dst.T\?$"),
+    (lambda: sim3fit.fit_similarity(np.zeros((3, 3, 20)), np.zeros((3, 3, 20))), r"^src must have shape \(N, 3\), got \(3, 3, 20\)$"),
+    (lambda: sim3fit.fit_similarity_batch(np.zeros((4, 3, 20)), np.zeros((4, 3, 20))),
+     r"^src must have shape \(B, N, 3\), got \(4, 3, 20\); did you mean src.transpose\(0, 2, 1\)\?$"),
+    (lambda: sim3fit.trajectory.Trajectory(np.zeros((3, 20))),
+     r"^trajectory: positions must have shape \(N, 3\), got \(3, 20\); did you mean positions.T\?$"),
+])
+def test_points_given_as_columns_get_the_transpose_as_a_hint(call, match):
+    with pytest.raises(ValueError, match=match):
+        call()

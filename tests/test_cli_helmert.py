@@ -155,7 +155,7 @@ def test_without_covariances_there_is_no_chi2_test(tmp_path, capsys):
     code, out, err = run(["helmert", str(tmp_path / "a.csv"), str(tmp_path / "b.csv"), "--convention",
                           "position_vector", "--json"], capsys)
     d = json.loads(out)
-    assert code == 0 and d["fit"]["p_value"] is None and "no χ² test" in d["notes"][0]
+    assert code == 0 and d["fit"]["p_value"] is None and "so there is no χ² p-value (p_value is null)" in d["notes"][0]
     assert "cov_enu" not in d["residuals"]["stations"][0]
 
 
@@ -203,14 +203,14 @@ BAD = {
                                  r"columns$"),
     "unmatched ids": (["A", "FEW", "--convention", "position_vector", "--cov-unit", "m2"],
                       r"^sim3fit: error: 4 unmatched id\(s\): P3 \(only in .*istanbul_1997.csv, line 10\), P4 .*, Q "
-                      r"\(only in .*few.csv, line 4\); pass --allow-unmatched to fit the common ones$"),
+                      r"\(only in .*few.csv, line 4\); give --allow-unmatched to fit the common ones$"),
     "too few common": (["A", "FEW", "--convention", "position_vector", "--cov-unit", "m2", "--allow-unmatched"],
                        r"^sim3fit: error: .* and .*few.csv have 2 station\(s\) in common; at least 3 are needed$"),
     "not ecef": (["LOCAL", "LOCAL", "--convention", "position_vector"],
                  r"^sim3fit: error: .*local.csv: station p0 is 1.73\d* m from the geocentre: sim3fit helmert takes "
                  r"geocentric \(ECEF\) coordinates in metres"),
     "unmatched sinex station": (["S", "S3", "--convention", "position_vector"],
-                                r"^sim3fit: error: \d+ unmatched station\(s\): .*; pass --allow-unmatched to fit the "
+                                r"^sim3fit: error: \d+ unmatched station\(s\): .*; give --allow-unmatched to fit the "
                                 r"common ones$"),
     "bad ellipsoid": (["A", "B", "--convention", "position_vector", "--ellipsoid", "Bessel"],
                       r"^sim3fit helmert: error: argument --ellipsoid: invalid choice: 'Bessel'"),
@@ -288,3 +288,47 @@ def test_any_invocation_exits_0_1_or_2_with_one_line_errors(bad_files, capsys, w
     assert "internal error" not in err and "Traceback" not in err
     if code == 2:
         assert out == "" and err.count("\n") == 1, (argv, err)
+
+
+# --- messages name the command line's flags, not the library's keywords ----------------------------
+
+def test_a_sinex_file_without_a_matrix_names_the_flag_that_reads_it(sinex_pair, tmp_path, capsys):
+    pa, pb = sinex_pair
+    text = Path(pb).read_text()
+    start, end = text.index("+SOLUTION/MATRIX_ESTIMATE"), text.index("%ENDSNX")
+    no_matrix = tmp_path / "no_matrix.snx"
+    no_matrix.write_text(text[:start] + text[end:])
+    argv = ["helmert", pa, str(no_matrix), "--convention", "position_vector", "--allow-unmatched"]
+    code, out, err = run(argv, capsys)
+    assert code == 2 and out == ""
+    assert err == (f"sim3fit: error: {no_matrix}: no +SOLUTION/MATRIX_ESTIMATE block, so no covariance of the "
+                   "stations (give --allow-no-matrix to use the standard deviations of SOLUTION/ESTIMATE alone, "
+                   "without correlations)\n")
+    code, out, err = run(argv + ["--allow-no-matrix"], capsys)
+    assert code == 0 and "no SOLUTION/MATRIX_ESTIMATE block: the covariance is diagonal" in err
+    with pytest.raises(ValueError, match=r"\(pass allow_no_matrix=True to use the standard deviations"):
+        read_sinex(no_matrix)  # the library names its keyword
+
+
+def test_a_sinex_fit_says_how_to_get_the_station_test_and_station_blocks_give_it(sinex_pair, capsys):
+    pa, pb = sinex_pair
+    argv = ["helmert", pa, pb, "--convention", "position_vector", "--allow-unmatched"]
+    code, out, err = run(argv, capsys)
+    assert code == 0
+    note = ("note: no per-station outlier test (p(tau)): it takes each station's own covariance, and the SINEX "
+            "covariance correlates the stations; --station-blocks fits with each station's 3×3 block (dropping "
+            "the correlations between stations) and gives the test")
+    assert note in out and "src_cov" not in out + err and "p(tau)" not in out.split("note:")[0]
+    code, out, err = run(argv + ["--station-blocks"], capsys)
+    assert code == 0 and err == ""
+    assert "covariances: SINEX, each station's 3×3 block (m²; the correlations between stations dropped)" in out
+    assert "p(tau): Pope's tau-test of each station" in out
+    src, src_cov, dst, dst_cov, _, _ = match_sinex(read_sinex(pa), read_sinex(pb), allow_unmatched=True)
+    from sim3fit.sinex import diagonal_blocks
+    fit = sim3fit.fit_similarity(src, dst, diagonal_blocks(src_cov), diagonal_blocks(dst_cov))
+    test = fit.diagnostics(src, dst, diagonal_blocks(src_cov), diagonal_blocks(dst_cov)).tau_test(alpha=0.05)
+    assert float(out.split("S000 A", 1)[1].splitlines()[0].split()[-1]) == pytest.approx(test.p_value[0], abs=0.005)
+    code, out, err = run(["helmert", CSV_A, CSV_B, "--convention", "position_vector", "--cov-unit", "m2",
+                          "--station-blocks"], capsys)
+    assert code == 2 and err == "sim3fit: error: --station-blocks is for SINEX files; CSV covariances are per " \
+                                "station already\n"

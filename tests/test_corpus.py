@@ -119,7 +119,7 @@ EXPECTED = [
     ("ids_empty.csv", GOOD_DST, [], BAD, ERROR + r"ids_empty\.csv: line 4, column id: empty id$"),
     ("good_src_ids.csv", "ids_unmatched_dst.csv", [], BAD,
      ERROR + r"2 unmatched id\(s\): f \(only in good_src_ids\.csv, line 7\), g \(only in ids_unmatched_dst\.csv, line 7\); "
-     r"pass --allow-unmatched to fit the common ones$"),
+     r"give --allow-unmatched to fit the common ones$"),
     ("good_src_ids.csv", GOOD_DST, [], BAD, ERROR + r"good_src_ids\.csv has an id column but good_dst\.csv does not"),
     (GOOD_SRC, "good_dst_ids.csv", [], BAD, ERROR + r"good_dst_ids\.csv has an id column but good_src\.csv does not"),
     # only 2 ids in common: too few points after matching (the message names the argument, not the files)

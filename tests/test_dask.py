@@ -1,5 +1,7 @@
 """sim3fit.dask: the in-memory batch's results, bit for bit, block by block, on a real cluster."""
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -102,3 +104,20 @@ def test_a_local_cluster_gives_the_same_bits():
         workers = client.run(lambda: __import__("os").getpid())
     assert len(set(workers.values())) == 2
     assert_same(got, ref)
+
+
+def test_the_in_memory_batch_given_dask_arrays_says_so_and_names_sim3fit_dask():
+    import dask.array as da
+
+    p = [random_problem(40 + b, n=6, noise=0.01) for b in range(4)]
+    src, dst = np.stack([q.src for q in p]), np.stack([q.dst for q in p])
+    with pytest.warns(sim3fit.DaskArrayWarning, match=r"^src is a Dask array: sim3fit.fit_similarity_batch computes "
+                      r"it into this process's memory \(0.000576 MB\) and fits it here; "
+                      r"sim3fit.dask.fit_similarity_batch fits it block by block"):
+        r = sim3fit.fit_similarity_batch(da.from_array(src, chunks=2), dst)
+    np.testing.assert_array_equal(r.R, sim3fit.fit_similarity_batch(src, dst).R)  # the same numbers
+    with pytest.warns(sim3fit.DaskArrayWarning, match=r"^dst_cov is a Dask array"):
+        sim3fit.fit_similarity_batch(src, dst, 1.0, da.ones((4, 6)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", sim3fit.DaskArrayWarning)
+        sd.fit_similarity_batch(da.from_array(src, chunks=2), da.from_array(dst, chunks=2)).compute()

@@ -313,7 +313,7 @@ def test_matching_many_ids_in_another_order():
     src, _, dst, _, common, unmatched = match_points(a, b, allow_unmatched=True)
     assert len(common) == n - 1 and unmatched == [f"{ids[order[-1]]} (only in a)"]
     np.testing.assert_array_equal(dst, src * 2)
-    with pytest.raises(ValueError, match=r"^1 unmatched id\(s\): P\d+ \(only in a\); pass --allow-unmatched"):
+    with pytest.raises(ValueError, match=r"^1 unmatched id\(s\): P\d+ \(only in a\); pass allow_unmatched=True"):
         match_points(a, b)
 
 

@@ -95,7 +95,7 @@ EXPECTED = [
      ERROR + r"names_differ_in_case\.npz: the archive holds 'POINTS' twice \(names are case-insensitive\)$"),
     # --- .npz: its arrays -------------------------------------------------------------------------------
     ("missing_points.npz", "good_dst.npz", [], BAD, ERROR + r"missing_points\.npz: no array 'points' \(the archive holds 'pts', 'cov'; "),
-    ("points_wrong_shape.npz", "good_dst.npz", [], BAD, ERROR + r"points_wrong_shape\.npz: points must have shape \(N, 3\), got \(3, 6\)$"),
+    ("points_wrong_shape.npz", "good_dst.npz", [], BAD, ERROR + r"points_wrong_shape\.npz: points must have shape \(N, 3\), got \(3, 6\) \(the points as columns: save the transpose\)$"),
     ("points_object.npz", "good_dst.npz", [], BAD, ERROR + r"points_object\.npz: points: " + OBJECTS),
     ("cov_wrong_shape.npz", "good_dst.npz", [], BAD,
      ERROR + r"cov_wrong_shape\.npz: cov must have shape \(6, 3, 3\) for 6 points, got \(6, 3\)$"),

@@ -328,7 +328,11 @@ CORPUS_ERRORS = [
     ("bad_number_estimate.snx", r"line 5, columns 48-68 \(estimate\): '4\.20883072400000X\+06' is not a number"),
     ("bad_number_matrix.snx", r"line 19, columns 14-34 \(matrix value\): '4,49738090726478E-08' is not a number"),
     ("bad_index.snx", r"line 6, columns 2-6 \(parameter index\): 'x2' is not a parameter index"),
-    ("bad_epoch.snx", r"line 5, columns 28-39 \(epoch\): '97:1x2:43200' is not an epoch YY:DDD:SSSSS"),
+    ("bad_epoch.snx", r"line 5, columns 28-39 \(epoch\): '97:1x2:43200' is not an epoch YY:DDD:SSSSS \(or "
+                      r"YYYY:DDD:SSSSS\)"),
+    ("four_digit_year_not_shifted.snx", r"line 5: not in the column layout of SOLUTION/ESTIMATE \(column 49 should be "
+                                        r"blank; .* epoch 28-41 \(YYYY:DDD:SSSSS\), unit 43-46"),
+    ("free_text_wrong_end.snx", r"line 4: -SITE/ID does not end the block \+FILE/COMMENT started on line 2"),
     ("bad_epoch_day.snx", r"line 5, columns 28-39 \(epoch\): '97:366:43200' has no such day"),
     ("bad_unit.snx", r"line 5, columns 41-44 \(unit\): STAX is in 'mm'; expected m"),
     ("negative_std.snx", r"line 5, columns 70-80 \(standard deviation\): '-1\.0000E-03' must be >= 0"),
@@ -353,7 +357,10 @@ CORPUS_ERRORS = [
     ("info_zero_diagonal.snx", r"line 11: the normal matrix \(INFO, line 19\) has diagonal -1 for parameter 4"),
 ]
 CORPUS_OK = ["good_cova_l.snx", "good_cova_u.snx", "good_corr_u.snx", "good_info_l.snx", "ok_crlf.snx",
-             "ok_gzip.snx.gz", "ok_fortran_d_exponent.snx", "ok_comments_blank_lines.snx", "ok_zeros_omitted.snx"]
+             "ok_gzip.snx.gz", "ok_fortran_d_exponent.snx", "ok_comments_blank_lines.snx", "ok_zeros_omitted.snx",
+             # SINEX 2.10+ epochs (YYYY:DDD:SSSSS, later fields two columns right); free text in
+             # FILE/COMMENT without the leading blank, as Bernese writes it, and in other unread blocks
+             "ok_four_digit_year.snx", "ok_free_text_comment.snx"]
 
 
 @pytest.mark.parametrize("name,match", CORPUS_ERRORS, ids=[c[0] for c in CORPUS_ERRORS])
@@ -378,7 +385,7 @@ def test_corpus_valid_files_agree():
     ref = read_sinex(CORPUS / "good_cova_l.snx")
     for name in CORPUS_OK:
         sol = read_sinex(CORPUS / name)
-        assert sol.ids == ref.ids and sol.warnings == ()
+        assert sol.ids == ref.ids and sol.warnings == () and sol.epochs == ref.epochs
         np.testing.assert_allclose(sol.points, ref.points, rtol=0, atol=1e-8)
         if name == "ok_zeros_omitted.snx":
             assert sol.covariance[6:, :3].max() == 0.0
@@ -392,6 +399,8 @@ FUZZ = settings(max_examples=150, deadline=None, derandomize=True,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 GOOD = (CORPUS / "good_cova_l.snx").read_text()
 GOOD_INFO = (CORPUS / "good_info_l.snx").read_text()
+GOOD_YYYY = (CORPUS / "ok_four_digit_year.snx").read_text()
+GOOD_FREE_TEXT = (CORPUS / "ok_free_text_comment.snx").read_text()
 
 
 def check_result_or_value_error(data):
@@ -424,7 +433,7 @@ def test_fuzz_bytes_after_a_header(data):
 @st.composite
 def mutated(draw):
     """A valid file with a few line-level and character-level changes."""
-    lines = draw(st.sampled_from([GOOD, GOOD_INFO])).split("\n")
+    lines = draw(st.sampled_from([GOOD, GOOD_INFO, GOOD_YYYY, GOOD_FREE_TEXT])).split("\n")
     for _ in range(draw(st.integers(1, 4))):
         op = draw(st.sampled_from(["delete", "duplicate", "swap", "char", "truncate", "blank"]))
         i = draw(st.integers(0, len(lines) - 1))

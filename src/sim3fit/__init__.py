@@ -10,7 +10,7 @@ Conventions, used everywhere in the package:
   * parameter / covariance order (ω, t, s) as in eq. (30), in radians, the user's units and 1.
 """
 
-from .batch import SimilarityFitBatch, fit_similarity_batch
+from .batch import DaskArrayWarning, SimilarityFitBatch, fit_similarity_batch
 from .fit import (METHODS, THREADS_MIN_POINTS, fit_rotation, fit_similarity, get_num_threads, kcr_bound,
                   set_num_threads)
 from .results import PARAMETER_NAMES, RotationFit, SimilarityFit
@@ -39,6 +39,7 @@ __all__ = [
     "RotationFit",
     "GeometryError",
     "GeometryWarning",
+    "DaskArrayWarning",
     "METHODS",
     "PARAMETER_NAMES",
     "rotation_angle",

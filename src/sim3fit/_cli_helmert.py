@@ -71,6 +71,13 @@ def add_helmert_parser(sub):
     h.add_argument("--format", choices=_FORMATS, default="auto", help="the files' kind (default auto)")
     h.add_argument("--allow-unmatched", action="store_true",
                    help="fit the stations found in both files and list the others (default: an error)")
+    h.add_argument("--allow-no-matrix", action="store_true",
+                   help="SINEX only: a file without SOLUTION/MATRIX_ESTIMATE is read with the standard deviations of "
+                   "SOLUTION/ESTIMATE alone, without correlations (default: an error)")
+    h.add_argument("--station-blocks", action="store_true",
+                   help="SINEX only: fit with each station's own 3×3 covariance block, dropping the correlations "
+                   "between stations; this gives the per-station outlier test (p(tau)), which the full (3N, 3N) "
+                   "covariance does not have")
     h.add_argument("--json", action="store_true", help="print the result as JSON")
     _add_reader_options(h)
     return h
@@ -120,7 +127,7 @@ class _Input:
                                  "takes geocentric (ECEF) coordinates in metres (for other data use sim3fit fit)")
 
     def _sinex(self, args):
-        from .sinex import SinexWarning, match_sinex, read_sinex
+        from .sinex import SinexWarning, diagonal_blocks, match_sinex, read_sinex
 
         if args.cov_unit is not None:
             raise ValueError("--cov-unit is for CSV files: SINEX covariances are in m² by the format")
@@ -128,15 +135,16 @@ class _Input:
             raise ValueError("--delimiter and --id-column are for CSV files; SINEX stations are paired by site")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", SinexWarning)  # reported from .warnings, once
-            a, b = read_sinex(args.a), read_sinex(args.b)
+            a = read_sinex(args.a, allow_no_matrix=args.allow_no_matrix)
+            b = read_sinex(args.b, allow_no_matrix=args.allow_no_matrix)
         self.warnings += list(a.warnings) + list(b.warnings)
-        try:
-            self.src, self.src_cov, self.dst, self.dst_cov, ids, self.unmatched = match_sinex(
-                a, b, allow_unmatched=args.allow_unmatched)
-        except ValueError as exc:
-            raise ValueError(str(exc).replace("pass allow_unmatched=True", "pass --allow-unmatched")) from None
+        self.src, self.src_cov, self.dst, self.dst_cov, ids, self.unmatched = match_sinex(
+            a, b, allow_unmatched=args.allow_unmatched)
         self.ids = list(ids)
         self.covariances = "SINEX (3N, 3N), m², correlated across stations"
+        if args.station_blocks:
+            self.src_cov, self.dst_cov = diagonal_blocks(self.src_cov), diagonal_blocks(self.dst_cov)
+            self.covariances = "SINEX, each station's 3×3 block (m²; the correlations between stations dropped)"
         self.pairing = "by site"
         self.real_covariances = True
 
@@ -144,6 +152,9 @@ class _Input:
         from .io import cov_unit_factor, id_column_argument, pair_rows, read_points_csv, with_cov_unit
 
         id_column_argument(args.id_column, "--id-column")
+        for flag, given in (("--allow-no-matrix", args.allow_no_matrix), ("--station-blocks", args.station_blocks)):
+            if given:
+                raise ValueError(f"{flag} is for SINEX files; CSV covariances are per station already")
         factor = None if args.cov_unit is None else cov_unit_factor(args.cov_unit, "--cov-unit")
         a, b = (read_points_csv(p, delimiter=args.delimiter, id_column=args.id_column) for p in (args.a, args.b))
         with_cov = [ps.source for ps in (a, b) if ps.cov is not None]
@@ -242,6 +253,16 @@ def _with_outlier_test(fit, inp, res):
     covariances, dof ≤ 3) the table as it is and a note saying why."""
     import dataclasses
 
+    if inp.src_cov is not None and np.ndim(inp.src_cov) == 2 and np.shape(inp.src_cov)[0] > 3:
+        return res, ("no per-station outlier test (p(tau)): it takes each station's own covariance, and the SINEX "
+                     "covariance correlates the stations; --station-blocks fits with each station's 3×3 block "
+                     "(dropping the correlations between stations) and gives the test")
+    if fit.parameters == "translation":
+        return res, ("no per-station outlier test (p(tau)): it is for the similarity and the rigid fit; "
+                     "--parameters similarity or rigid gives it")
+    if fit.dof <= 3:
+        return res, (f"no per-station outlier test (p(tau)): it needs more than 3 degrees of freedom, and "
+                     f"{fit.n_points} stations give dof = {fit.dof}; more common stations give it")
     try:
         test = fit.diagnostics(inp.src, inp.dst, inp.src_cov, inp.dst_cov).tau_test(alpha=0.05)
     except ValueError as exc:

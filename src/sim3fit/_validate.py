@@ -6,7 +6,7 @@ import numpy as np
 
 from . import _core
 
-__all__ = ["as_points", "as_covariances", "GeometryError"]
+__all__ = ["as_points", "as_covariances", "GeometryError", "OptionError"]
 
 # Relative tolerances for symmetric / PSD tests of covariance matrices (as given, before scaling).
 _SYM_TOL = _core.SYM_TOL
@@ -15,6 +15,23 @@ _PSD_TOL = _core.PSD_TOL
 
 class GeometryError(ValueError):
     """The point configuration does not determine the transformation (coincident, collinear)."""
+
+
+class OptionError(ValueError):
+    """Bad input that an option of the call would accept (a SINEX file without a matrix, unmatched
+    stations, a matrix a little off a rotation).
+
+    ``message`` has the text ``{how}`` where the remedy goes; ``str()`` fills it with the Python keyword
+    ("pass allow_no_matrix=True"), and the command line with its own flag (``naming``), so that a
+    message names the interface that was used and no text is rewritten by pattern."""
+
+    def __init__(self, message, option, value=True):
+        self.template, self.option, self.value = message, option, value
+        super().__init__(message.replace("{how}", f"pass {option}={value!r}"))
+
+    def naming(self, flag):
+        """The message with the command line's `flag` as the remedy."""
+        return self.template.replace("{how}", f"give {flag}")
 
 
 class GeometryWarning(UserWarning):
@@ -52,11 +69,26 @@ def _as_float_array(x, name):
     return np.ascontiguousarray(a, dtype=np.float64)
 
 
+def points_shape_message(name, shape, batch=False, in_file=False):
+    """"{name} must have shape (N, 3), got ..." — with the transpose that fixes a (3, N) array
+    (column-major points, as MATLAB and Eigen hold them); (B, N, 3) for a batch; `in_file`: the
+    array of a file, which the user cannot transpose in the call."""
+    shape = tuple(shape)
+    if in_file:
+        hint = " (the points as columns: save the transpose)" if len(shape) == 2 and shape[0] == 3 != shape[1] else ""
+        return f"{name} must have shape (N, 3), got {shape}{hint}"
+    if batch:
+        hint = f"; did you mean {name}.transpose(0, 2, 1)?" if len(shape) == 3 and shape[1] == 3 != shape[2] else ""
+        return f"{name} must have shape (B, N, 3), got {shape}{hint}"
+    hint = f"; did you mean {name}.T?" if len(shape) == 2 and shape[0] == 3 != shape[1] else ""
+    return f"{name} must have shape (N, 3), got {shape}{hint}"
+
+
 def as_points(x, name, min_points=3) -> np.ndarray:
     """(N, 3) C-contiguous float64 array of finite values, N >= min_points."""
     a = _as_float_array(x, name)
     if a.ndim != 2 or a.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (N, 3), got {a.shape}")
+        raise ValueError(points_shape_message(name, a.shape))
     if a.shape[0] < min_points:
         raise ValueError(f"{name} has {a.shape[0]} points; at least {min_points} are needed")
     bad = ~np.isfinite(a)

@@ -15,7 +15,7 @@ import numpy as np
 from . import _core
 from ._core import DefectKind, LmStatus, ProblemCode
 from ._fns import fns_outcome
-from ._validate import COVARIANCE_FORMS, NEAR_COLLINEAR_RATIO, _as_float_array, covariance_array
+from ._validate import COVARIANCE_FORMS, NEAR_COLLINEAR_RATIO, _as_float_array, covariance_array, points_shape_message
 from .fit import (_GEOMETRY_CODES, METHODS, _check_gtol, _check_max_iter, _kernel_array, _threads,
                   pipeline_problem, pipeline_status, pipeline_warnings)
 from .results import PARAMETER_NAMES, SimilarityFit, _frozen
@@ -227,6 +227,23 @@ def _problem_sizes(n_points, B, N):
     return np.ascontiguousarray(a, dtype=np.int64)
 
 
+class DaskArrayWarning(UserWarning):
+    """A Dask array was given to an in-memory function, which computed it into this process."""
+
+
+def _warn_if_dask(**arrays):
+    """Warn, naming sim3fit.dask, when an argument is a Dask array (numpy would gather it here)."""
+    for name, a in arrays.items():
+        if type(a).__module__.split(".")[0] == "dask" and hasattr(a, "chunks"):
+            import warnings
+
+            warnings.warn(f"{name} is a Dask array: sim3fit.fit_similarity_batch computes it into this process's "
+                          f"memory ({a.nbytes / 1e6:.3g} MB) and fits it here; sim3fit.dask.fit_similarity_batch "
+                          "fits it block by block where its chunks are, lazily (docs/dask.md)",
+                          DaskArrayWarning, stacklevel=3)
+            return
+
+
 def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_scale=False,
                          max_iter=100, gtol=0.0, threads=None, n_points=None) -> SimilarityFitBatch:
     """Fit B independent problems dst[b] ≈ s_b·R_b·src[b] + t_b.
@@ -258,10 +275,11 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
     max_iter = _check_max_iter(max_iter)
     _check_gtol(gtol)
     nthreads = _threads(threads)
+    _warn_if_dask(src=src, dst=dst, src_cov=src_cov, dst_cov=dst_cov)
     src = _kernel_array(_as_float_array(src, "src"))
     dst = _kernel_array(_as_float_array(dst, "dst"))
     if src.ndim != 3 or src.shape[2] != 3:
-        raise ValueError(f"src must have shape (B, N, 3), got {src.shape}")
+        raise ValueError(points_shape_message("src", src.shape, batch=True))
     if dst.shape != src.shape:
         raise ValueError(f"src and dst must have the same shape, got {src.shape} and {dst.shape}")
     B, N = src.shape[:2]

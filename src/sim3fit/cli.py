@@ -17,7 +17,7 @@ import numpy as np
 
 from ._cli_helmert import add_helmert_parser, run_helmert
 from ._cli_traj import add_traj_parser, run_traj
-from ._validate import RANGE_MAX, GeometryError
+from ._validate import RANGE_MAX, GeometryError, OptionError
 from .results import no_p_value_note
 
 EXIT_OK, EXIT_FIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
@@ -122,6 +122,8 @@ def _build_parser():
     a.add_argument("points", metavar="POINTS", help="point file (CSV, .npy or .npz) of the points to transform")
     a.add_argument("-o", "--output", metavar="OUT", default=None,
                    help="write the transformed points to this CSV file (default: standard output)")
+    a.add_argument("--orthonormalize", action="store_true",
+                   help="take the nearest rotation of an R printed with few digits (up to 1e-2 off a rotation)")
     a.add_argument("--inverse", action="store_true",
                    help="apply the inverse, x -> (1/s)·Rᵀ·(x - t): from DST's frame back to SRC's")
     _add_reader_options(a)
@@ -488,7 +490,7 @@ def _cmd_apply(args, out):
     from .io import id_column_argument, read_similarity_json, write_points_csv
 
     id_column_argument(args.id_column, "--id-column")
-    transform = read_similarity_json(args.transform)
+    transform = read_similarity_json(args.transform, orthonormalize=args.orthonormalize)
     ps = _read(args.points, args)
     if args.inverse:
         transform = transform.inverse()
@@ -581,6 +583,16 @@ def _cmd_fig2(args, out):
     return EXIT_OK
 
 
+# The command line's flag for each option that an OptionError of the library names, by command
+# (tests/test_cli_messages.py: every OptionError the library raises has one where it can occur).
+OPTION_FLAGS = {
+    ("fit", "allow_unmatched"): "--allow-unmatched",
+    ("helmert", "allow_no_matrix"): "--allow-no-matrix",
+    ("helmert", "allow_unmatched"): "--allow-unmatched",
+    ("apply", "orthonormalize"): "--orthonormalize",
+}
+
+
 def main(argv=None) -> int:
     parser, reproduce_parser = _build_parser()
     out = sys.stdout
@@ -604,6 +616,10 @@ def main(argv=None) -> int:
     except GeometryError as exc:
         print(f"sim3fit: degenerate geometry: {exc}", file=sys.stderr)
         return EXIT_FIT_FAILED
+    except OptionError as exc:  # the remedy named as this command line's flag
+        flag = OPTION_FLAGS.get((args.command, exc.option))
+        print(f"sim3fit: error: {exc.naming(flag) if flag else exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     except (ValueError, NotImplementedError) as exc:
         print(f"sim3fit: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -20,7 +20,7 @@ from ._correlated import fit_similarity_correlated, is_dense_covariance
 from ._fns import fns_outcome
 from ._validate import (DEFECT_MESSAGES, NEAR_COLLINEAR_RATIO, RANGE_MAX, GeometryError, GeometryWarning,
                         _as_float_array, as_covariances, as_points, covariance_array, coincident_message,
-                        collinear_message, not_psd_message, range_message)
+                        collinear_message, not_psd_message, range_message, points_shape_message)
 from .results import PARAMETER_SETS, RotationFit, SimilarityFit, _frozen
 from .transform import Similarity
 
@@ -436,7 +436,7 @@ def _light_points(x, name):
     a = x if type(x) is np.ndarray and x.dtype == _F64 else _as_float_array(x, name)
     shape = a.shape
     if len(shape) != 2 or shape[1] != 3:
-        raise ValueError(f"{name} must have shape (N, 3), got {shape}")
+        raise ValueError(points_shape_message(name, shape))
     if shape[0] < 3:
         raise ValueError(f"{name} has {shape[0]} points; at least 3 are needed")
     return a

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._validate import RANGE_MAX, _as_float_array, range_message
+from ._validate import RANGE_MAX, OptionError, _as_float_array, range_message
 from .results import SimilarityFit, _frozen
 from .transform import Similarity
 
@@ -414,12 +414,12 @@ def similarity_from_helmert(params, *, orthonormalize=False) -> Similarity:
         R = Similarity.from_rotvec(sign * math.atan(norm) / norm * r, np.zeros(3)).R
     else:
         err = float(np.abs(params.matrix().T @ params.matrix() - np.eye(3)).max())
-        raise ValueError(
+        raise OptionError(
             f"these are small-angle (exact=False) Helmert parameters: their matrix I ± [r]× is not a "
-            f"rotation (max |MᵀM − I| = {err:.2e}); pass orthonormalize=True for the nearest "
+            f"rotation (max |MᵀM − I| = {err:.2e}); {{how}} for the nearest "
             f"rotation (it differs from PROJ's small-angle transformation by ≈ |r|²·|X|/2 = "
             f"{0.5 * float(r @ r) * 6.371e6:.2g} m at the Earth's surface), or apply them as PROJ "
-            f"does with HelmertParameters.apply ({_HELP})")
+            f"does with HelmertParameters.apply ({_HELP})", "orthonormalize")
     P = params.origin
     # x -> scale·R·(x − P) + P + T = scale·R·x + (T + P − scale·R·P)
     t = params.translation if params.reference_point is None else params.translation + (P - params.scale * (R @ P))

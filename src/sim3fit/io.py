@@ -58,7 +58,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._validate import ASYMMETRIC, DEFECT_MESSAGES, NOT_PSD, OUT_OF_RANGE, covariance_defects
+from ._validate import ASYMMETRIC, DEFECT_MESSAGES, NOT_PSD, OUT_OF_RANGE, OptionError, covariance_defects, points_shape_message
 from .transform import Similarity
 
 __all__ = ["PointSet", "ColumnView", "RowsView", "read_points", "read_points_csv", "read_points_npy",
@@ -1185,7 +1185,7 @@ def _npz_point_set(path, archive, members, wanted_id, id_column):
 
     name, a = load("points")
     if a.ndim != 2 or a.shape[1] != 3:
-        raise ValueError(f"{path}: {name} must have shape (N, 3), got {a.shape}")
+        raise ValueError(f"{path}: " + points_shape_message(name, a.shape, in_file=True))
     n = a.shape[0]
     if n == 0:
         raise ValueError(f"{path}: no points ({name} has shape {a.shape})")
@@ -1248,8 +1248,9 @@ def _npz_ids(path, name, a, n):
 # --- reading a similarity -------------------------------------------------------------------------
 
 
-def read_similarity_json(path) -> Similarity:
-    """The similarity (R, t, s) of a JSON object such as `sim3fit fit --json` writes."""
+def read_similarity_json(path, *, orthonormalize=False) -> Similarity:
+    """The similarity (R, t, s) of a JSON object such as `sim3fit fit --json` writes
+    (``orthonormalize``: as :class:`Similarity`'s, for an R printed with few digits)."""
     text = read_text(path, kind="JSON")
     try:
         obj = json.loads(text)
@@ -1271,7 +1272,9 @@ def read_similarity_json(path) -> Similarity:
     if isinstance(s, bool) or not isinstance(s, (int, float)):
         raise ValueError(f"{path}: s must be a number, got {_json_kind(s)}")
     try:
-        return Similarity(R, t, s)
+        return Similarity(R, t, s, orthonormalize=orthonormalize)
+    except OptionError as exc:
+        raise OptionError(f"{path}: {exc.template}", exc.option, exc.value) from None
     except (ValueError, OverflowError) as exc:
         raise ValueError(f"{path}: {exc}") from None
 
@@ -1350,7 +1353,7 @@ def pair_rows(a: PointSet, b: PointSet, allow_unmatched=False):
         first = [_describe(ida[r], r, a) for r in only_a[:10].tolist()]
         first += [_describe(idb[r], r, b) for r in only_b[:10 - len(first)].tolist()]
         shown = ", ".join(first) + (" ..." if n_unmatched > 10 else "")
-        raise ValueError(f"{n_unmatched} unmatched id(s): {shown}; pass --allow-unmatched to fit the common ones")
+        raise OptionError(f"{n_unmatched} unmatched id(s): {shown}; {{how}} to fit the common ones", "allow_unmatched")
     unmatched = ([_describe(ida[r], r, a) for r in only_a.tolist()]
                  + [_describe(idb[r], r, b) for r in only_b.tolist()])
     return rows_a, rows_b, ColumnView(ida.array[rows_a]), unmatched

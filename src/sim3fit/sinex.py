@@ -6,8 +6,10 @@ small solutions (for tests and examples):
 
 * ``+SOLUTION/ESTIMATE``: the STAX, STAY, STAZ rows (1-based columns: index 2–6, type 8–13,
   site code 15–18, point code 20–21, solution number 23–26, epoch 28–39 as YY:DDD:SSSSS, unit
-  41–44, constraint code 46, estimate 48–68, standard deviation 70–80); rows of other types
-  (VELX, ..., XPO, LOD, ...) are counted and not used;
+  41–44, constraint code 46, estimate 48–68, standard deviation 70–80; a row whose epoch has a
+  four-digit year, YYYY:DDD:SSSSS as SINEX 2.10 and later write it, has the epoch at 28–41 and
+  every later field two columns to the right); rows of other types (VELX, ..., XPO, LOD, ...)
+  are counted and not used;
 * ``+SOLUTION/MATRIX_ESTIMATE {L|U} {COVA|CORR|INFO}`` (row index 2–6, column index 8–12, up to
   three values at 14–34, 36–56, 58–78; missing entries are zero): COVA is the covariance; CORR
   has the standard deviations on the diagonal and the correlations off it; INFO is the normal
@@ -26,6 +28,10 @@ saying so, and the matrix is still used as written.
 Units: coordinates in metres (unit ``m``, the only one accepted for STA*), covariances in m².
 Layout of the covariance (3N, 3N): point-major, rows 3α..3α+2 are X, Y, Z of station α, stations
 in the order of their first STAX/STAY/STAZ row; the form ``fit_similarity`` takes.
+
+Blocks the reader does not use (FILE/COMMENT, SITE/ID, ...) are skipped as the format allows,
+free text included (Bernese writes FILE/COMMENT lines without the leading blank); only their
+start and end lines are checked. The blocks above are read strictly.
 
 Every problem is a ValueError that starts with the file's name and gives the 1-based line.
 """
@@ -47,7 +53,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from . import _core
-from ._validate import RANGE_MAX, RANGE_MIN, _as_float_array
+from ._validate import RANGE_MAX, RANGE_MIN, OptionError, _as_float_array
 
 __all__ = ["SinexSolution", "SinexParameter", "SinexWarning", "read_sinex", "parse_sinex", "match_sinex",
            "diagonal_blocks", "station_parameters", "write_sinex"]
@@ -163,7 +169,8 @@ def _decode(data, source):
 
 _LINE = re.compile(r"[^\r\n]*(?:\r\n|\r|\n)|[^\r\n]+\Z")
 _NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[EeDd][+-]?\d+)?\Z")
-_EPOCH = re.compile(r"(\d\d):(\d\d\d):(\d\d\d\d\d)\Z")
+_EPOCH = re.compile(r"(\d\d|\d\d\d\d):(\d\d\d):(\d\d\d\d\d)\Z")
+_EPOCH_4 = re.compile(r"\d\d\d\d:\d\d\d:\d\d\d\d\d")  # SINEX 2.10+: YYYY:DDD:SSSSS
 
 
 def _lines(text):
@@ -175,12 +182,30 @@ class _Block:
     def __init__(self, title, line):
         self.title = title
         self.line = line
+        self.read = title.split()[0] in _READ_BLOCKS
         self.rows = []  # (line number, text)
         self.end = None
 
 
 def _title(text):
     return " ".join(text[1:].split())
+
+
+# The blocks whose lines the reader interprets: their lines must follow the format strictly. The
+# lines of other blocks are not read, so they may hold free text (FILE/COMMENT of Bernese files).
+_READ_BLOCKS = ("SOLUTION/ESTIMATE", "SOLUTION/MATRIX_ESTIMATE", "SOLUTION/STATISTICS")
+_BLOCK_TITLE = re.compile(r"[A-Z0-9_]+/[A-Z0-9_/]+")
+
+
+def _structural(text, block):
+    """Whether a line inside `block` (one the reader does not use) starts or ends a block or the
+    file's end; any other line there is free text ("+/- 2 mm", "LOCAL_GEODETIC_DATUM: IGS20")."""
+    if text.startswith("%ENDSNX"):
+        return True
+    if text[0] in "+-":
+        title = _title(text)
+        return title == block.title or bool(title and _BLOCK_TITLE.fullmatch(title.split(" ")[0]))
+    return False
 
 
 def _structure(lines, source):
@@ -200,6 +225,8 @@ def _structure(lines, source):
         if not text.strip() or text[0] == "*":
             continue
         head = text[0]
+        if current is not None and not current.read and not _structural(text, current):
+            continue  # free text of a block the reader does not use
         if text.startswith("%ENDSNX"):
             if current is not None:
                 raise ValueError(f"{source}: line {current.line}: block +{current.title} is not closed before "
@@ -264,18 +291,22 @@ def _index(field, source, no, columns, what):
     return int(text)
 
 
-def _epoch(field, source, no):
+def _epoch(field, source, no, columns="28-39"):
     text = field.strip()
     m = _EPOCH.match(text)
     if not m:
-        raise ValueError(f"{source}: line {no}, columns 28-39 (epoch): {text!r} is not an epoch YY:DDD:SSSSS")
+        raise ValueError(f"{source}: line {no}, columns {columns} (epoch): {text!r} is not an epoch YY:DDD:SSSSS "
+                         "(or YYYY:DDD:SSSSS)")
     yy, doy, sec = (int(g) for g in m.groups())
     if yy == 0 and doy == 0 and sec == 0:
         return None
-    year = 2000 + yy if yy <= 50 else 1900 + yy  # SINEX: YY <= 50 is 20YY, YY > 50 is 19YY
+    if len(m.group(1)) == 4:
+        year = yy
+    else:
+        year = 2000 + yy if yy <= 50 else 1900 + yy  # SINEX: YY <= 50 is 20YY, YY > 50 is 19YY
     days = 366 if (year % 4 == 0 and year % 100 != 0) or year % 400 == 0 else 365
-    if not (1 <= doy <= days) or sec > 86400:
-        raise ValueError(f"{source}: line {no}, columns 28-39 (epoch): {text!r} has no such day or second "
+    if not (1 <= doy <= days) or sec > 86400 or year < 1:
+        raise ValueError(f"{source}: line {no}, columns {columns} (epoch): {text!r} has no such day or second "
                          f"(day of year 1-{days}, seconds 0-86400)")
     return _dt.datetime(year, 1, 1) + _dt.timedelta(days=doy - 1, seconds=sec)
 
@@ -284,6 +315,11 @@ def _epoch(field, source, no):
 _ESTIMATE_BLANKS = (0, 6, 13, 18, 21, 26, 39, 44, 46, 68)
 _ESTIMATE_LAYOUT = ("index 2-6, type 8-13, site 15-18, point 20-21, solution 23-26, epoch 28-39, unit 41-44, "
                     "constraint 46, estimate 48-68, std 70-80")
+# With a four-digit year (YYYY:DDD:SSSSS, SINEX 2.10+) the epoch takes 28-41 and what follows
+# moves two columns right.
+_ESTIMATE_BLANKS_4 = (0, 6, 13, 18, 21, 26, 41, 46, 48, 70)
+_ESTIMATE_LAYOUT_4 = ("index 2-6, type 8-13, site 15-18, point 20-21, solution 23-26, epoch 28-41 (YYYY:DDD:SSSSS), "
+                      "unit 43-46, constraint 48, estimate 50-70, std 72-82")
 _MATRIX_BLANKS = (0, 6, 12, 34, 56)
 _MATRIX_FIELDS = ((13, 34, "14-34"), (35, 56, "36-56"), (57, 78, "58-78"))
 
@@ -330,19 +366,24 @@ class _Estimates:
             if ptype not in STATION_TYPES:
                 self.other[ptype] = self.other.get(ptype, 0) + 1
                 continue
-            err = _layout_error(source, no, text, _ESTIMATE_BLANKS, _ESTIMATE_LAYOUT, "SOLUTION/ESTIMATE")
+            shift = 2 if _EPOCH_4.fullmatch(text[27:41]) else 0  # the four-digit year of SINEX 2.10+
+            blanks, layout = (_ESTIMATE_BLANKS_4, _ESTIMATE_LAYOUT_4) if shift else (_ESTIMATE_BLANKS,
+                                                                                   _ESTIMATE_LAYOUT)
+            err = _layout_error(source, no, text, blanks, layout, "SOLUTION/ESTIMATE")
             if err:
                 raise err
             site = _field(text, "site")
             if not site:
                 raise ValueError(f"{source}: line {no}, columns 15-18 (site code): an empty field")
             key = (site, _field(text, "point") or "-", _field(text, "solution") or "-")
-            epoch = _epoch(text[27:39], source, no)
-            unit = _field(text, "unit")
+            epoch = _epoch(text[27:39 + shift], source, no, f"28-{39 + shift}")
+            unit = text[40 + shift:44 + shift].strip()
             if unit != "m":
-                raise ValueError(f"{source}: line {no}, columns 41-44 (unit): {ptype} is in {unit!r}; expected m")
-            value = _number(text[47:68], source, no, "48-68", "estimate")
-            std = _number(text[69:], source, no, "70-80", "standard deviation", minimum=0.0)
+                raise ValueError(f"{source}: line {no}, columns {41 + shift}-{44 + shift} (unit): {ptype} is in "
+                                 f"{unit!r}; expected m")
+            value = _number(text[47 + shift:68 + shift], source, no, f"{48 + shift}-{68 + shift}", "estimate")
+            std = _number(text[69 + shift:], source, no, f"{70 + shift}-{80 + shift}", "standard deviation",
+                          minimum=0.0)
             if key not in self.stations:
                 self.stations[key] = {}
                 self.order.append(key)
@@ -699,9 +740,9 @@ def parse_sinex(data, source="<data>", *, allow_no_matrix=False) -> SinexSolutio
         notes.append("no SOLUTION/MATRIX_ESTIMATE block: the covariance is diagonal, from the STD_DEV column "
                      "(the correlations, within and between stations, are unknown)")
     else:
-        raise ValueError(f"{source}: no +SOLUTION/MATRIX_ESTIMATE block, so no covariance of the stations "
-                         "(pass allow_no_matrix=True to use the standard deviations of SOLUTION/ESTIMATE alone, "
-                         "without correlations)")
+        raise OptionError(f"{source}: no +SOLUTION/MATRIX_ESTIMATE block, so no covariance of the stations "
+                          "({how} to use the standard deviations of SOLUTION/ESTIMATE alone, without "
+                          "correlations)", "allow_no_matrix")
     for w in notes:
         _warnings.warn(f"{source}: {w}", SinexWarning, stacklevel=3)
     return SinexSolution(
@@ -795,8 +836,8 @@ def match_sinex(a: SinexSolution, b: SinexSolution, *, allow_unmatched=False):
     rows_a, rows_b, ids, unmatched = _pairs(a, b)
     if unmatched and not allow_unmatched:
         shown = ", ".join(unmatched[:10]) + (" ..." if len(unmatched) > 10 else "")
-        raise ValueError(f"{len(unmatched)} unmatched station(s): {shown}; pass allow_unmatched=True to fit the "
-                         "common ones")
+        raise OptionError(f"{len(unmatched)} unmatched station(s): {shown}; "
+                          "{how} to fit the common ones", "allow_unmatched")
 
     def take(sol, rows):
         k = (3 * rows[:, None] + np.arange(3)).reshape(-1)

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ._validate import _as_float_array
+from ._validate import OptionError, _as_float_array
 
 __all__ = ["Similarity", "rotation_from_rotvec", "rotation_angle"]
 
@@ -86,9 +86,8 @@ def _as_rotation(R, name="R", orthonormalize=False) -> np.ndarray:
     if orthonormalize:
         R = _nearest_rotation(R)
     elif err > _ORTHO_TOL:
-        raise ValueError(f"{name} is not orthonormal (max |RᵀR - I| = {err:.2e}, expected <= "
-                         f"{_ORTHO_TOL:g}); pass orthonormalize=True to project it onto the "
-                         "nearest rotation")
+        raise OptionError(f"{name} is not orthonormal (max |RᵀR - I| = {err:.2e}, expected <= "
+                          f"{_ORTHO_TOL:g}); {{how}} to project it onto the nearest rotation", "orthonormalize")
     R.setflags(write=False)
     return R
 

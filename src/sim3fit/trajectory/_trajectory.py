@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .._validate import DEFECT_MESSAGES, RANGE_MAX, _as_float_array, covariance_defects
+from .._validate import DEFECT_MESSAGES, RANGE_MAX, _as_float_array, covariance_defects, points_shape_message
 from ..results import _frozen
 
 
@@ -46,7 +46,7 @@ class Trajectory:
         object.__setattr__(self, "warnings", tuple(self.warnings))
         p = _as_float_array(self.positions, f"{name}: positions")
         if p.ndim != 2 or p.shape[1] != 3:
-            raise ValueError(f"{name}: positions must have shape (N, 3), got {p.shape}")
+            raise ValueError(f"{name}: " + points_shape_message("positions", p.shape))
         if not np.all(np.isfinite(p)):
             raise ValueError(f"{name}: positions contain NaN or Inf (first at pose "
                              f"{int(np.argmin(np.isfinite(p).all(1)))})")
