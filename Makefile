@@ -1,23 +1,23 @@
 # Two commands do all set-up on a fresh machine (only Python, compilers and pip needed):
 #   make demo   - create .venv, install sim3fit, run the paper's experiments
-#   make test   - create .venv, install sim3fit with its dev extras, run the tests; then the same
-#                 tests on a portable build (.venv-portable: no -march=native), as CI does
+#   make test   - create .venv, install sim3fit with its dev extras, run the tests on the core this
+#                 CPU loads (x86-64-v3 on an AVX2 machine) and again on the base core every CPU runs
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
-PORTABLE_VENV ?= .venv-portable
-PORTABLE_PY := $(PORTABLE_VENV)/bin/python
+NATIVE_VENV ?= .venv-native
+NATIVE_PY := $(NATIVE_VENV)/bin/python
 OUT ?= out
 
-.PHONY: demo test test-native test-portable bench venv clean
+.PHONY: demo test test-native bench venv clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 
-$(PORTABLE_PY):
-	$(PYTHON) -m venv $(PORTABLE_VENV)
-	$(PORTABLE_PY) -m pip install --quiet --upgrade pip
+$(NATIVE_PY):
+	$(PYTHON) -m venv $(NATIVE_VENV)
+	$(NATIVE_PY) -m pip install --quiet --upgrade pip
 
 venv: $(PY)
 	$(PY) -m pip install --quiet -e ".[plot]"
@@ -32,18 +32,20 @@ demo: venv
 	@echo "Done. Table 2: $(OUT)/table2.txt, $(OUT)/table2.json; Fig. 1: $(OUT)/fig1.png (.svg);"
 	@echo "Fig. 2: $(OUT)/fig2.png (.svg), its table $(OUT)/fig2.csv and $(OUT)/fig2.json."
 
-test: test-native test-portable
-
-# the default build: compiled for this machine's CPU (-march=native)
-test-native: $(PY)
+# the default build: a portable core and, on x86-64, an x86-64-v3 one (sim3fit/_core.py chooses)
+test: $(PY)
 	$(PY) -m pip install --quiet -e ".[dev]"
+	$(PY) -c "import sim3fit._core as c; print('sim3fit: tests on the', c.VARIANT, 'core')"
 	$(PY) -m pytest -q
+	@if [ "$$($(PY) -c 'import sim3fit._core as c; print(c.VARIANT)')" != base ]; then \
+	  echo "sim3fit: tests on the base core (SIM3FIT_CORE=base)"; \
+	  SIM3FIT_CORE=base $(PY) -m pytest -q -p no:cacheprovider; fi
 
-# the build of a wheel for any x86-64 / aarch64 CPU (SIM3FIT_NATIVE=OFF), in its own venv and build dir
-test-portable: $(PORTABLE_PY)
-	$(PORTABLE_PY) -m pip install --quiet -e ".[dev]" -C cmake.define.SIM3FIT_NATIVE=OFF -C build-dir=build/portable
-	$(PORTABLE_PY) -c "import sim3fit._core as c; assert not c.NATIVE_BUILD, 'the portable venv has a native build'"
-	$(PORTABLE_PY) -m pytest -q -p no:cacheprovider
+# the opt-in build for this machine's CPU only (SIM3FIT_NATIVE=ON), in its own venv and build dir
+test-native: $(NATIVE_PY)
+	$(NATIVE_PY) -m pip install --quiet -e ".[dev]" -C cmake.define.SIM3FIT_NATIVE=ON -C build-dir=build/native
+	$(NATIVE_PY) -c "import sim3fit._core as c; assert c.VARIANT == 'native', c.VARIANT"
+	$(NATIVE_PY) -m pytest -q -p no:cacheprovider
 
 bench: $(PY)
 	$(PY) -m pip install --quiet -e ".[dev,bench]"
@@ -54,6 +56,7 @@ bench: $(PY)
 	$(PY) benchmarks/robust.py --out benchmarks/results
 	$(PY) benchmarks/io.py --out benchmarks/results
 	$(PY) benchmarks/trajectory.py --out benchmarks/results
+	$(PY) benchmarks/variants.py --out benchmarks/results
 
 clean:
-	rm -rf $(VENV) $(PORTABLE_VENV) $(OUT) build *.egg-info src/*.egg-info
+	rm -rf $(VENV) $(NATIVE_VENV) $(OUT) build *.egg-info src/*.egg-info
