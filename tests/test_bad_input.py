@@ -10,7 +10,6 @@ import pytest
 
 import sim3fit
 import sim3fit.trajectory
-from sim3fit.cli import main
 from sim3fit.problems import random_problem
 
 P = random_problem(3, n=6, noise=0.01)
@@ -90,12 +89,6 @@ GOOD = "id,x,y,z\na,0,0,0\nb,1,0,0\nc,0,1,0\nd,0,0,1\n"
 GOOD2 = "id,x,y,z\na,1,2,3\nb,3,2,3\nc,1,4,3\nd,1,2,5\n"
 
 
-def run_cli(args, capsys):
-    code = main(args)
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
 @pytest.mark.parametrize("text,match", [
     ("", "empty file"),
     ("# only a comment\n", "empty file"),
@@ -111,10 +104,10 @@ def run_cli(args, capsys):
     ("x,x,y,z\n1,1,2,3\n", "duplicate column"),
     ("x,y,z,cxx,cxy,cxz,cyy,cyz,czz\n1,2,3,1,0,0,-1,0,1\n", "line 2: .*not positive semi-definite"),
 ])
-def test_cli_rejects_malformed_csv(tmp_path, capsys, text, match):
+def test_cli_rejects_malformed_csv(cli, tmp_path, text, match):
     src = write(tmp_path, "src.csv", text)
     dst = write(tmp_path, "dst.csv", GOOD2)
-    code, out, err = run_cli(["fit", src, dst], capsys)
+    code, out, err = cli(["fit", src, dst])
     assert code == 2
     assert err.count("\n") == 1 and err.startswith("sim3fit: error:")
     assert "Traceback" not in err
@@ -123,28 +116,28 @@ def test_cli_rejects_malformed_csv(tmp_path, capsys, text, match):
     assert re.search(match, err), err
 
 
-def test_cli_mismatched_files(tmp_path, capsys):
+def test_cli_mismatched_files(cli, tmp_path):
     src = write(tmp_path, "src.csv", GOOD)
-    code, _, err = run_cli(["fit", src, write(tmp_path, "d.csv", "x,y,z\n1,2,3\n3,2,3\n1,4,3\n1,2,5\n")], capsys)
+    code, _, err = cli(["fit", src, write(tmp_path, "d.csv", "x,y,z\n1,2,3\n3,2,3\n1,4,3\n1,2,5\n")])
     assert code == 2 and "has an id column but" in err
-    code, _, err = run_cli(["fit", write(tmp_path, "s.csv", "x,y,z\n0,0,0\n1,0,0\n0,1,0\n"),
-                            write(tmp_path, "d2.csv", "x,y,z\n1,2,3\n3,2,3\n1,4,3\n1,2,5\n")], capsys)
+    code, _, err = cli(["fit", write(tmp_path, "s.csv", "x,y,z\n0,0,0\n1,0,0\n0,1,0\n"),
+                            write(tmp_path, "d2.csv", "x,y,z\n1,2,3\n3,2,3\n1,4,3\n1,2,5\n")])
     assert code == 2 and "matched by row order, so the counts must agree" in err
     other = write(tmp_path, "o.csv", GOOD2.replace("d,1,2,5", "e,1,2,5"))
-    code, _, err = run_cli(["fit", src, other], capsys)
+    code, _, err = cli(["fit", src, other])
     assert code == 2 and "2 unmatched id(s): d (only in" in err
-    code, out, err = run_cli(["fit", src, other, "--allow-unmatched", "--json"], capsys)
+    code, out, err = cli(["fit", src, other, "--allow-unmatched", "--json"])
     assert code == 0
     d = json.loads(out)
     assert d["ids"] == ["a", "b", "c"] and len(d["unmatched_ids"]) == 2
 
 
-def test_cli_fit_json_keys_and_ids_matching(tmp_path, capsys):
+def test_cli_fit_json_keys_and_ids_matching(cli, tmp_path):
     src = write(tmp_path, "src.csv", GOOD)
     # the same points, rows shuffled: id matching must undo the shuffle
     lines = GOOD2.strip().split("\n")
     dst = write(tmp_path, "dst.csv", "\n".join([lines[0]] + lines[1:][::-1]) + "\n")
-    code, out, err = run_cli(["fit", src, dst, "--json"], capsys)
+    code, out, err = cli(["fit", src, dst, "--json"])
     assert code == 0, err
     d = json.loads(out)
     for key in ("R", "t", "s", "cost", "dof", "noise_level", "covariance", "covariance_apriori",
@@ -152,16 +145,16 @@ def test_cli_fit_json_keys_and_ids_matching(tmp_path, capsys):
         assert key in d
     assert d["s"] == pytest.approx(2.0)
     np.testing.assert_allclose(d["t"], [1, 2, 3], atol=1e-12)
-    code, out, err = run_cli(["fit", src, dst, "--rigid"], capsys)
+    code, out, err = cli(["fit", src, dst, "--rigid"])
     assert code == 0 and "rigid" in out
 
 
-def test_cli_usage_errors_are_one_line(capsys):
-    code, _, err = run_cli(["fit", "a.csv"], capsys)
+def test_cli_usage_errors_are_one_line(cli):
+    code, _, err = cli(["fit", "a.csv"])
     assert code == 2 and err.count("\n") == 1
-    code, _, err = run_cli(["fit", "missing1.csv", "missing2.csv"], capsys)
+    code, _, err = cli(["fit", "missing1.csv", "missing2.csv"])
     assert code == 2 and "missing1.csv: no such file" in err
-    code, _, err = run_cli(["frobnicate"], capsys)
+    code, _, err = cli(["frobnicate"])
     assert code == 2 and err.count("\n") == 1
 
 
@@ -204,9 +197,9 @@ def test_mirrored_data_warn_and_stay_a_rotation():
     assert np.linalg.det(g.R) == pytest.approx(1.0)
 
 
-def test_cli_degenerate_geometry_exits_1(tmp_path, capsys):
+def test_cli_degenerate_geometry_exits_1(cli, tmp_path):
     src = write(tmp_path, "s.csv", "x,y,z\n0,0,0\n1,1,1\n2,2,2\n3,3,3\n")
-    code, _, err = run_cli(["fit", src, write(tmp_path, "d.csv", GOOD2.replace("id,", "").replace("a,", "").replace("b,", "").replace("c,", "").replace("d,", ""))], capsys)
+    code, _, err = cli(["fit", src, write(tmp_path, "d.csv", GOOD2.replace("id,", "").replace("a,", "").replace("b,", "").replace("c,", "").replace("d,", ""))])
     assert code == 1 and err.startswith("sim3fit: degenerate geometry: src: the points lie on a line")
 
 

@@ -155,3 +155,13 @@ def test_ragged_batch_checks_its_sizes():
     # sizes as floats that are integers are taken; a batch of N < 3 is fine when its sizes say so
     r = sim3fit.fit_similarity_batch(src[:, :2], dst[:, :2], n_points=np.full(4, 2.0))
     assert (r.status == sim3fit.batch.BAD_INPUT).all()
+
+
+def test_a_huge_problem_size_is_reported_as_given_and_failed_rows_have_no_nan_statistics():
+    src = np.zeros((2, 4, 3))
+    with pytest.raises(ValueError, match=r"n_points\[0\] = 9223372036854775808 is outside"):
+        sim3fit.fit_similarity_batch(src, src, n_points=np.array([2**63, 3], dtype=np.uint64))
+    r = sim3fit.fit_similarity_batch(src, src, n_points=[2, 0])
+    assert np.all(r.noise_level == np.inf) and np.all(r.p_value == 0.0)
+    assert r[0].noise_level == np.inf and r[0].p_value == 0.0
+    assert not r.noise_level.flags.writeable and not r.std_errors.flags.writeable

@@ -3,7 +3,6 @@ file's layout kept. The malformed transforms and point files are in test_corpus.
 
 from __future__ import annotations
 
-import io
 import json
 import subprocess
 import sys
@@ -13,17 +12,10 @@ import numpy as np
 import pytest
 
 import sim3fit
-from sim3fit.cli import main
 from sim3fit.io import read_points_csv
 
 CORPUS = Path(__file__).parent / "corpus"
 T = sim3fit.Similarity.from_rotvec([0.3, -0.2, 0.5], [100.0, -20.0, 3.0], 2.5)
-
-
-def run(args, capsys):
-    code = main(args)
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 @pytest.fixture
@@ -39,9 +31,9 @@ def read_csv_text(text, tmp_path):
     return read_points_csv(p)
 
 
-def test_points_and_covariances_are_transformed(transform_json, tmp_path, capsys):
+def test_points_and_covariances_are_transformed(cli, transform_json, tmp_path):
     source = read_points_csv(CORPUS / "good_dst_cov.csv")
-    code, out, err = run(["apply", transform_json, str(CORPUS / "good_dst_cov.csv")], capsys)
+    code, out, err = cli(["apply", transform_json, str(CORPUS / "good_dst_cov.csv")])
     assert code == 0 and err == ""
     back = read_csv_text(out, tmp_path)
     np.testing.assert_allclose(back.points, T.apply(source.points), rtol=1e-15, atol=1e-12)
@@ -50,25 +42,25 @@ def test_points_and_covariances_are_transformed(transform_json, tmp_path, capsys
     assert back.columns == source.columns
 
 
-def test_inverse_undoes_the_transform(transform_json, tmp_path, capsys):
+def test_inverse_undoes_the_transform(cli, transform_json, tmp_path):
     source = read_points_csv(CORPUS / "good_dst_cov.csv")
     out1 = tmp_path / "there.csv"
-    code, out, err = run(["apply", transform_json, str(CORPUS / "good_dst_cov.csv"), "-o", str(out1)], capsys)
+    code, out, err = cli(["apply", transform_json, str(CORPUS / "good_dst_cov.csv"), "-o", str(out1)])
     assert code == 0 and err == ""
     assert out == f"wrote {out1}: 6 point(s), covariances propagated\n"
-    code, out, err = run(["apply", transform_json, str(out1), "--inverse"], capsys)
+    code, out, err = cli(["apply", transform_json, str(out1), "--inverse"])
     back = read_csv_text(out, tmp_path)
     np.testing.assert_allclose(back.points, source.points, rtol=1e-14, atol=1e-12)
     np.testing.assert_allclose(back.cov, source.cov, rtol=1e-12, atol=1e-16)  # entries ~1e-4
     # the inverse's covariance is (1/s)²·Rᵀ·V·R
-    code, out, err = run(["apply", transform_json, str(CORPUS / "good_dst_cov.csv"), "--inverse"], capsys)
+    code, out, err = cli(["apply", transform_json, str(CORPUS / "good_dst_cov.csv"), "--inverse"])
     inv = read_csv_text(out, tmp_path)
     np.testing.assert_allclose(inv.cov, [T.R.T @ V @ T.R / T.s**2 for V in source.cov], rtol=1e-12, atol=1e-20)
 
 
-def test_ids_columns_and_delimiter_are_kept(transform_json, tmp_path, capsys):
+def test_ids_columns_and_delimiter_are_kept(cli, transform_json, tmp_path):
     # semicolons, an id column called Station, a sigma column copied as it is
-    code, out, err = run(["apply", transform_json, str(CORPUS / "ok_station_dst.csv"), "--id-column", "station"], capsys)
+    code, out, err = cli(["apply", transform_json, str(CORPUS / "ok_station_dst.csv"), "--id-column", "station"])
     assert code == 0 and err == ""
     lines = out.splitlines()
     assert lines[0] == "Station;x;y;z;sigma"
@@ -80,12 +72,12 @@ def test_ids_columns_and_delimiter_are_kept(transform_json, tmp_path, capsys):
     assert back.cov is None
 
 
-def test_fit_then_apply_maps_src_onto_dst(tmp_path, capsys, monkeypatch):
+def test_fit_then_apply_maps_src_onto_dst(cli, tmp_path, monkeypatch):
     monkeypatch.chdir(CORPUS)
-    code, out, err = run(["fit", "good_src_ids.csv", "good_dst_ids.csv", "--json"], capsys)
+    code, out, err = cli(["fit", "good_src_ids.csv", "good_dst_ids.csv", "--json"])
     fit_json = tmp_path / "fit.json"
     fit_json.write_text(out)
-    code, out, err = run(["apply", str(fit_json), "good_src_ids.csv"], capsys)
+    code, out, err = cli(["apply", str(fit_json), "good_src_ids.csv"])
     assert code == 0 and err == ""
     mapped = read_csv_text(out, tmp_path)
     dst = read_points_csv("good_dst_ids.csv")
@@ -93,13 +85,13 @@ def test_fit_then_apply_maps_src_onto_dst(tmp_path, capsys, monkeypatch):
     assert np.abs(mapped.points - dst.points[order]).max() < 0.02  # the residuals of the fit (~1 cm)
 
 
-def test_transformed_points_beyond_float64_are_refused(tmp_path, capsys):
+def test_transformed_points_beyond_float64_are_refused(cli, tmp_path):
     big = sim3fit.Similarity(np.eye(3), np.zeros(3), 1e200)
     tj = tmp_path / "big.json"
     tj.write_text(json.dumps({"R": big.R.tolist(), "t": big.t.tolist(), "s": big.s}))
     pts = tmp_path / "p.csv"
     pts.write_text("x,y,z\n1,2,3\n# c\n1e200,0,0\n")
-    code, out, err = run(["apply", str(tj), str(pts)], capsys)
+    code, out, err = cli(["apply", str(tj), str(pts)])
     assert code == 2 and out == ""
     assert err == f"sim3fit: error: {pts}: line 4: the transformed point or covariance is beyond float64's range\n"
 

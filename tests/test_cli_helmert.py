@@ -31,12 +31,6 @@ CSV_A, CSV_B = str(DATA / "istanbul_1997.csv"), str(DATA / "istanbul_1998.csv")
 SINEX_CORPUS = Path(__file__).parent / "corpus" / "sinex"
 
 
-def run(argv, capsys):
-    code = main(argv)
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
 @pytest.fixture(scope="module")
 def sinex_pair(tmp_path_factory):
     """Two SINEX solutions of a 7-station, ~60-km network, the second moved by a known similarity
@@ -67,7 +61,7 @@ def _library_fit(pa, pb, **kw):
     return src, sim3fit.fit_similarity(src, dst, src_cov, dst_cov, **kw)
 
 
-def test_sinex_pair_through_a_real_subprocess(sinex_pair, capsys):
+def test_sinex_pair_through_a_real_subprocess(cli, sinex_pair):
     pa, pb = sinex_pair
     base = [sys.executable, "-m", "sim3fit.cli", "helmert", pa, pb, "--convention", "coordinate_frame",
             "--allow-unmatched"]
@@ -84,7 +78,7 @@ def test_sinex_pair_through_a_real_subprocess(sinex_pair, capsys):
     assert [parse_proj_helmert(p) for p in proj] == [est.parameters, mb.parameters]
     assert "S000 A" in out and "χ²_h" in out
     # --json (in process): the same numbers
-    code, out, err = run(base[3:] + ["--json"], capsys)
+    code, out, err = cli(base[3:] + ["--json"])
     assert code == 0, err
     d = json.loads(out)
     assert d["format"] == "sinex" and d["n_stations"] == 7 and d["molodensky_badekas"] is None
@@ -95,9 +89,9 @@ def test_sinex_pair_through_a_real_subprocess(sinex_pair, capsys):
     assert [s["id"] for s in d["residuals"]["stations"]] == [f"S{i:03d} A" for i in range(7)]
 
 
-def test_csv_pair_in_process_with_the_centroid_and_json(capsys):
-    code, out, err = run(["helmert", CSV_A, CSV_B, "--convention", "position_vector", "--centroid", "--cov-unit",
-                          "m2", "--json"], capsys)
+def test_csv_pair_in_process_with_the_centroid_and_json(cli):
+    code, out, err = cli(["helmert", CSV_A, CSV_B, "--convention", "position_vector", "--centroid", "--cov-unit",
+                          "m2", "--json"])
     assert code == 0 and err == ""
     d = json.loads(out)
     src, src_cov, dst, dst_cov, ids, _ = match_points(read_points_csv(CSV_A), read_points_csv(CSV_B))
@@ -113,7 +107,7 @@ def test_csv_pair_in_process_with_the_centroid_and_json(capsys):
     np.testing.assert_allclose(east, res.enu[:, 0], rtol=0, atol=1e-12)
 
 
-def test_the_covariance_unit_is_the_chi2_test(tmp_path, capsys):
+def test_the_covariance_unit_is_the_chi2_test(cli, tmp_path):
     """The same covariances written in mm²: read as mm² they give the m² file's fit; read as m²
     (the trap) the χ² test says p ≈ 1 instead of 2e-271."""
     a, b = read_points_csv(CSV_A), read_points_csv(CSV_B)
@@ -121,24 +115,23 @@ def test_the_covariance_unit_is_the_chi2_test(tmp_path, capsys):
         write_points_csv(tmp_path / name, ps.points, ps.cov * 1e6, ps.ids)
     args = ["helmert", str(tmp_path / "a_mm2.csv"), str(tmp_path / "b_mm2.csv"), "--convention", "position_vector",
             "--json", "--cov-unit"]
-    right = json.loads(run(args + ["mm2"], capsys)[1])
-    m2 = json.loads(run(["helmert", CSV_A, CSV_B, "--convention", "position_vector", "--json", "--cov-unit", "m2"],
-                        capsys)[1])
+    right = json.loads(cli(args + ["mm2"])[1])
+    m2 = json.loads(cli(["helmert", CSV_A, CSV_B, "--convention", "position_vector", "--json", "--cov-unit", "m2"])[1])
     assert right["fit"]["p_value"] == pytest.approx(m2["fit"]["p_value"], rel=1e-6)
     np.testing.assert_allclose(right["fit"]["t"], m2["fit"]["t"], rtol=0, atol=1e-7)
-    wrong = json.loads(run(args + ["m2"], capsys)[1])
+    wrong = json.loads(cli(args + ["m2"])[1])
     assert m2["fit"]["p_value"] < 1e-270 and wrong["fit"]["p_value"] > 0.99999
     np.testing.assert_allclose(wrong["fit"]["t"], m2["fit"]["t"], rtol=0, atol=1e-6)  # the estimate does not see it
-    factor = json.loads(run(args + ["1e-6"], capsys)[1])
+    factor = json.loads(cli(args + ["1e-6"])[1])
     assert factor["fit"]["p_value"] == pytest.approx(m2["fit"]["p_value"], rel=1e-6)
 
 
-def test_parameter_sets_and_small_angle_mode(capsys):
+def test_parameter_sets_and_small_angle_mode(cli):
     common = ["helmert", CSV_A, CSV_B, "--convention", "coordinate_frame", "--cov-unit", "m2"]
-    code, out, _ = run(common + ["--parameters", "translation"], capsys)
+    code, out, _ = cli(common + ["--parameters", "translation"])
     assert code == 0 and "translation only (3 parameters, R = I, s = 1)" in out and "dof = 12" in out
     assert out.count("(fixed: translation-only fit)") == 4
-    code, out, _ = run(common + ["--parameters", "rigid", "--small-angle"], capsys)
+    code, out, _ = cli(common + ["--parameters", "rigid", "--small-angle"])
     assert code == 0 and "dof = 9" in out and "(coordinate_frame, small-angle)" in out
     src, src_cov, dst, dst_cov, _, _ = match_points(read_points_csv(CSV_A), read_points_csv(CSV_B))
     fit = sim3fit.fit_similarity(src, dst, src_cov, dst_cov, parameters="rigid")
@@ -148,12 +141,12 @@ def test_parameter_sets_and_small_angle_mode(capsys):
     assert "+exact" not in [line for line in out.splitlines() if line.startswith("+proj=")][0]
 
 
-def test_without_covariances_there_is_no_chi2_test(tmp_path, capsys):
+def test_without_covariances_there_is_no_chi2_test(cli, tmp_path):
     a, b = read_points_csv(CSV_A), read_points_csv(CSV_B)
     write_points_csv(tmp_path / "a.csv", a.points, ids=a.ids)
     write_points_csv(tmp_path / "b.csv", b.points, ids=b.ids)
-    code, out, err = run(["helmert", str(tmp_path / "a.csv"), str(tmp_path / "b.csv"), "--convention",
-                          "position_vector", "--json"], capsys)
+    code, out, err = cli(["helmert", str(tmp_path / "a.csv"), str(tmp_path / "b.csv"), "--convention",
+                          "position_vector", "--json"])
     d = json.loads(out)
     assert code == 0 and d["fit"]["p_value"] is None and "so there is no χ² p-value (p_value is null)" in d["notes"][0]
     assert "cov_enu" not in d["residuals"]["stations"][0]
@@ -234,15 +227,15 @@ def bad_files(tmp_path_factory):
 
 
 @pytest.mark.parametrize("case", sorted(BAD))
-def test_bad_invocations(case, bad_files, capsys):
+def test_bad_invocations(cli, case, bad_files):
     argv, pattern = BAD[case]
-    code, out, err = run(["helmert"] + [bad_files.get(a, a) for a in argv], capsys)
+    code, out, err = cli(["helmert"] + [bad_files.get(a, a) for a in argv])
     assert code == 2 and out == ""
     assert err.count("\n") == 1 and "Traceback" not in err
     assert re.match(pattern, err.strip()), err
 
 
-def test_degenerate_geometry_exits_1_through_a_real_subprocess(tmp_path, capsys):
+def test_degenerate_geometry_exits_1_through_a_real_subprocess(cli, tmp_path):
     pts = geodetic_to_ecef([40.0, 40.1, 40.2, 40.3], [29.0, 29.1, 29.2, 29.3], 0.0)
     line = pts[0] + np.outer(np.arange(4.0), pts[1] - pts[0])  # collinear stations
     write_points_csv(tmp_path / "a.csv", line, ids=list("abcd"))
@@ -254,7 +247,7 @@ def test_degenerate_geometry_exits_1_through_a_real_subprocess(tmp_path, capsys)
     assert proc.stderr.startswith("sim3fit: degenerate geometry: src: the points lie on a line")
     assert proc.stderr.count("\n") == 1
     # the translation needs no geometry
-    code, out, err = run(cmd[3:] + ["--parameters", "translation", "--json"], capsys)
+    code, out, err = cli(cmd[3:] + ["--parameters", "translation", "--json"])
     assert code == 0 and json.loads(out)["fit"]["t"] == pytest.approx([0.01] * 3, abs=1e-9)
 
 
@@ -292,34 +285,34 @@ def test_any_invocation_exits_0_1_or_2_with_one_line_errors(bad_files, capsys, w
 
 # --- messages name the command line's flags, not the library's keywords ----------------------------
 
-def test_a_sinex_file_without_a_matrix_names_the_flag_that_reads_it(sinex_pair, tmp_path, capsys):
+def test_a_sinex_file_without_a_matrix_names_the_flag_that_reads_it(cli, sinex_pair, tmp_path):
     pa, pb = sinex_pair
     text = Path(pb).read_text()
     start, end = text.index("+SOLUTION/MATRIX_ESTIMATE"), text.index("%ENDSNX")
     no_matrix = tmp_path / "no_matrix.snx"
     no_matrix.write_text(text[:start] + text[end:])
     argv = ["helmert", pa, str(no_matrix), "--convention", "position_vector", "--allow-unmatched"]
-    code, out, err = run(argv, capsys)
+    code, out, err = cli(argv)
     assert code == 2 and out == ""
     assert err == (f"sim3fit: error: {no_matrix}: no +SOLUTION/MATRIX_ESTIMATE block, so no covariance of the "
                    "stations (give --allow-no-matrix to use the standard deviations of SOLUTION/ESTIMATE alone, "
                    "without correlations)\n")
-    code, out, err = run(argv + ["--allow-no-matrix"], capsys)
+    code, out, err = cli(argv + ["--allow-no-matrix"])
     assert code == 0 and "no SOLUTION/MATRIX_ESTIMATE block: the covariance is diagonal" in err
     with pytest.raises(ValueError, match=r"\(pass allow_no_matrix=True to use the standard deviations"):
         read_sinex(no_matrix)  # the library names its keyword
 
 
-def test_a_sinex_fit_says_how_to_get_the_station_test_and_station_blocks_give_it(sinex_pair, capsys):
+def test_a_sinex_fit_says_how_to_get_the_station_test_and_station_blocks_give_it(cli, sinex_pair):
     pa, pb = sinex_pair
     argv = ["helmert", pa, pb, "--convention", "position_vector", "--allow-unmatched"]
-    code, out, err = run(argv, capsys)
+    code, out, err = cli(argv)
     assert code == 0
     note = ("note: no per-station outlier test (p(tau)): it takes each station's own covariance, and the SINEX "
             "covariance correlates the stations; --station-blocks fits with each station's 3×3 block (dropping "
             "the correlations between stations) and gives the test")
     assert note in out and "src_cov" not in out + err and "p(tau)" not in out.split("note:")[0]
-    code, out, err = run(argv + ["--station-blocks"], capsys)
+    code, out, err = cli(argv + ["--station-blocks"])
     assert code == 0 and err == ""
     assert "covariances: SINEX, each station's 3×3 block (m²; the correlations between stations dropped)" in out
     assert "p(tau): Pope's tau-test of each station" in out
@@ -328,7 +321,7 @@ def test_a_sinex_fit_says_how_to_get_the_station_test_and_station_blocks_give_it
     fit = sim3fit.fit_similarity(src, dst, diagonal_blocks(src_cov), diagonal_blocks(dst_cov))
     test = fit.diagnostics(src, dst, diagonal_blocks(src_cov), diagonal_blocks(dst_cov)).tau_test(alpha=0.05)
     assert float(out.split("S000 A", 1)[1].splitlines()[0].split()[-1]) == pytest.approx(test.p_value[0], abs=0.005)
-    code, out, err = run(["helmert", CSV_A, CSV_B, "--convention", "position_vector", "--cov-unit", "m2",
-                          "--station-blocks"], capsys)
+    code, out, err = cli(["helmert", CSV_A, CSV_B, "--convention", "position_vector", "--cov-unit", "m2",
+                          "--station-blocks"])
     assert code == 2 and err == "sim3fit: error: --station-blocks is for SINEX files; CSV covariances are per " \
                                 "station already\n"

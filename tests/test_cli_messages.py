@@ -13,15 +13,9 @@ import pytest
 
 import sim3fit
 from sim3fit._validate import OptionError
-from sim3fit.cli import OPTION_FLAGS, main
+from sim3fit.cli import OPTION_FLAGS
 
 SRC = Path(sim3fit.__file__).parent
-
-
-def run(argv, capsys):
-    code = main(argv)
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def test_every_option_error_of_the_library_has_a_command_line_flag():
@@ -44,17 +38,17 @@ def test_the_message_names_python_keyword_or_flag_by_who_asks():
     assert err.naming("--orthonormalize") == "R is off a rotation; give --orthonormalize to project it"
 
 
-def test_apply_with_a_rounded_rotation_names_its_flag(tmp_path, capsys):
+def test_apply_with_a_rounded_rotation_names_its_flag(cli, tmp_path):
     T = sim3fit.Similarity.from_rotvec([0.3, -0.2, 0.5], [1.0, 2.0, 3.0], 2.0)
     p = tmp_path / "T.json"
     p.write_text(json.dumps({"R": np.round(T.R, 6).tolist(), "t": T.t.tolist(), "s": T.s}))  # 6 printed digits
     pts = tmp_path / "p.csv"
     pts.write_text("x,y,z\n1,2,3\n4,5,6\n")
-    code, out, err = run(["apply", str(p), str(pts)], capsys)
+    code, out, err = cli(["apply", str(p), str(pts)])
     assert code == 2 and out == ""
     assert re.fullmatch(rf"sim3fit: error: {re.escape(str(p))}: R is not orthonormal \(max \|RᵀR - I\| = \S+, "
                         r"expected <= 1e-09\); give --orthonormalize to project it onto the nearest rotation\n", err)
-    code, out, err = run(["apply", str(p), str(pts), "--orthonormalize"], capsys)
+    code, out, err = cli(["apply", str(p), str(pts), "--orthonormalize"])
     assert code == 0 and err == ""
     got = np.loadtxt(out.splitlines()[1:], delimiter=",")
     np.testing.assert_allclose(got, T.apply(np.array([[1.0, 2, 3], [4, 5, 6]])), atol=1e-5)

@@ -12,17 +12,10 @@ import numpy as np
 import pytest
 
 import sim3fit
-from sim3fit.cli import main
 from sim3fit.io import read_points_csv
 
 CORPUS = Path(__file__).parent / "corpus"
 GPS = Path(sim3fit.__file__).parent / "experiments" / "data"
-
-
-def run(args, capsys):
-    code = main(args)
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def expected_residuals(src, dst, src_cov, dst_cov, fit):
@@ -32,9 +25,9 @@ def expected_residuals(src, dst, src_cov, dst_cov, fit):
     return e, m
 
 
-def test_gps_residuals_and_their_mahalanobis_size(capsys):
+def test_gps_residuals_and_their_mahalanobis_size(cli):
     a, b = read_points_csv(GPS / "istanbul_1997.csv"), read_points_csv(GPS / "istanbul_1998.csv")
-    code, out, err = run(["fit", str(GPS / "istanbul_1997.csv"), str(GPS / "istanbul_1998.csv"), "--residuals", "--json"], capsys)
+    code, out, err = cli(["fit", str(GPS / "istanbul_1997.csv"), str(GPS / "istanbul_1998.csv"), "--residuals", "--json"])
     assert code == 0 and err == ""
     d = json.loads(out)
     fit = sim3fit.fit_similarity(a.points, b.points, a.cov, b.cov)
@@ -49,8 +42,8 @@ def test_gps_residuals_and_their_mahalanobis_size(capsys):
     assert sum(r["mahalanobis_sq"] for r in res) == pytest.approx(2 * d["cost"], rel=1e-6)
 
 
-def test_residual_table_in_text(capsys):
-    code, out, err = run(["fit", str(GPS / "istanbul_1997.csv"), str(GPS / "istanbul_1998.csv"), "--residuals"], capsys)
+def test_residual_table_in_text(cli):
+    code, out, err = cli(["fit", str(GPS / "istanbul_1997.csv"), str(GPS / "istanbul_1998.csv"), "--residuals"])
     assert code == 0
     lines = out.splitlines()
     start = lines.index("residuals e = r' − (s·R·r + t), and eᵀWe with W = (s²·R·V0[r]·Rᵀ + V0[r'])⁻¹:")
@@ -61,9 +54,9 @@ def test_residual_table_in_text(capsys):
     assert lines[start + 7].startswith("    Σ eᵀWe = 1281.8") and lines[start + 7].endswith("(= 2J)")
 
 
-def test_residuals_follow_the_id_matching(capsys, monkeypatch):
+def test_residuals_follow_the_id_matching(cli, monkeypatch):
     monkeypatch.chdir(CORPUS)
-    code, out, err = run(["fit", "good_src_ids.csv", "good_dst_ids.csv", "--residuals", "--json"], capsys)
+    code, out, err = cli(["fit", "good_src_ids.csv", "good_dst_ids.csv", "--residuals", "--json"])
     d = json.loads(out)
     a, b = read_points_csv("good_src_ids.csv"), read_points_csv("good_dst_ids.csv")
     res = {r["id"]: r for r in d["residuals"]}
@@ -74,14 +67,14 @@ def test_residuals_follow_the_id_matching(capsys, monkeypatch):
         np.testing.assert_allclose(res[ident]["e"], b.points[j] - fit.apply(a.points[k]), rtol=0, atol=1e-12)
         # no covariances in the files: no weighted size
         assert res[ident]["mahalanobis_sq"] is None
-    code, out, err = run(["fit", "good_src_ids.csv", "good_dst_ids.csv", "--residuals"], capsys)
+    code, out, err = cli(["fit", "good_src_ids.csv", "good_dst_ids.csv", "--residuals"])
     assert "eᵀWe" not in out and "Σ" not in out
     assert "residuals e = r' − (s·R·r + t):" in out
 
 
-def test_residuals_with_exact_points(capsys, monkeypatch):
+def test_residuals_with_exact_points(cli, monkeypatch):
     monkeypatch.chdir(CORPUS)
-    code, out, err = run(["fit", "good_src.csv", "good_dst_cov.csv", "--exact", "src", "--residuals", "--json"], capsys)
+    code, out, err = cli(["fit", "good_src.csv", "good_dst_cov.csv", "--exact", "src", "--residuals", "--json"])
     assert code == 0, err
     d = json.loads(out)
     a, b = read_points_csv("good_src.csv"), read_points_csv("good_dst_cov.csv")
@@ -92,10 +85,10 @@ def test_residuals_with_exact_points(capsys, monkeypatch):
     assert [r["src_line"] for r in d["residuals"]] == [3, 4, 5, 6, 7, 8]  # after good_src.csv's comment line
 
 
-def test_residuals_of_the_other_methods(capsys, monkeypatch):
+def test_residuals_of_the_other_methods(cli, monkeypatch):
     monkeypatch.chdir(CORPUS)
     for method in ("isotropic", "ml-rotation"):
-        code, out, err = run(["fit", "good_src.csv", "good_dst.csv", "--method", method, "--rigid", "--residuals", "--json"], capsys)
+        code, out, err = cli(["fit", "good_src.csv", "good_dst.csv", "--method", method, "--rigid", "--residuals", "--json"])
         d = json.loads(out)
         a, b = read_points_csv("good_src.csv"), read_points_csv("good_dst.csv")
         T = sim3fit.Similarity(d["R"], d["t"], d["s"])

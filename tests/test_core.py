@@ -8,6 +8,7 @@ from scipy.spatial.transform import Rotation
 
 import sim3fit
 from sim3fit import _core
+from sim3fit._validate import covariance_defects
 from twins import unpack
 from sim3fit.problems import random_problem
 from sim3fit.transform import rotation_angle
@@ -524,3 +525,18 @@ def test_compiled_fit_from_init_equals_stepwise_reference():
     assert rotation_angle(a.R @ b.R.T) < 1e-12
     assert a.cost == pytest.approx(b.cost, rel=1e-11)
     np.testing.assert_allclose(a.covariance_apriori, b.covariance_apriori, rtol=1e-9)
+
+
+def test_a_small_negative_eigenvalue_is_refused_by_the_core_and_its_twin():
+    # eigenvalues (1, 1e-5, −7e-8): every principal minor was above −1e-10 (det = −7e-13)
+    Q = Rotation.from_rotvec([0.3, -0.8, 0.5]).as_matrix()
+    C = Q @ np.diag([1.0, 1e-5, -7e-8]) @ Q.T
+    C = 0.5 * (C + C.T)
+    assert covariance_defects(C[None])[0] != 0
+    assert _core.covariance_defect(C) == _core.DefectKind.NOT_PSD and not _core.covariance_ok(C)
+    ok = Q @ np.diag([1.0, 1e-5, -1e-11]) @ Q.T  # within the tolerance, and exact rank 2 and 1
+    for M in (0.5 * (ok + ok.T), np.diag([1.0, 1.0, 0.0]), np.outer([1.0, 2, 3], [1.0, 2, 3])):
+        assert covariance_defects(M[None])[0] == 0 and _core.covariance_ok(M)
+    p = random_problem(2, n=6)
+    with pytest.raises(ValueError, match=r"src_cov\[0\] is not positive semi-definite"):
+        sim3fit.fit_similarity(p.src, p.dst, np.broadcast_to(C * 1e-4, (6, 3, 3)), p.dst_cov)

@@ -18,7 +18,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim3fit.cli import main
 
 CORPUS = Path(__file__).parent / "corpus"
 GOOD_SRC, GOOD_DST = "good_src.csv", "good_dst.csv"
@@ -174,12 +173,6 @@ def case_id(case):
     return f"{src}|{dst}{'|' + ' '.join(extra) if extra else ''}->{code}"
 
 
-def run_main(args, capsys):
-    code = main(args)
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
 def check(code, out, err, expected_code, pattern):
     assert "Traceback" not in out and "Traceback" not in err, err
     assert code == expected_code, (code, err)
@@ -194,10 +187,10 @@ def check(code, out, err, expected_code, pattern):
 
 
 @pytest.mark.parametrize("case", EXPECTED, ids=[case_id(c) for c in EXPECTED])
-def test_corpus_through_main(case, capsys, monkeypatch):
+def test_corpus_through_main(cli, case, monkeypatch):
     src, dst, extra, expected_code, pattern = case
     monkeypatch.chdir(CORPUS)  # messages name the files as given
-    code, out, err = run_main(["fit", src, dst, *extra], capsys)
+    code, out, err = cli(["fit", src, dst, *extra])
     check(code, out, err, expected_code, pattern)
 
 
@@ -207,40 +200,40 @@ def test_corpus_through_main(case, capsys, monkeypatch):
                                  "ok_trailing_semicolon.csv", "ok_trailing_comma_rows_only.csv",
                                  "ok_extra_columns.csv", "ok_unnamed_index_column.csv",
                                  "ok_repeated_ignored_columns.csv"])
-def test_valid_variants_give_the_same_fit(src, capsys, monkeypatch):
+def test_valid_variants_give_the_same_fit(cli, src, monkeypatch):
     # CRLF, BOM, quotes, comments, padding, other delimiters, extra columns: the same numbers as
     # the plain file, so the same fit
     monkeypatch.chdir(CORPUS)
     fits = []
     for name in (GOOD_SRC, src):
-        code, out, err = run_main(["fit", name, GOOD_DST, "--json"], capsys)
+        code, out, err = cli(["fit", name, GOOD_DST, "--json"])
         assert code == OK, err
         fits.append(json.loads(out))
     assert fits[0]["R"] == fits[1]["R"] and fits[0]["t"] == fits[1]["t"] and fits[0]["s"] == fits[1]["s"]
 
 
-def test_json_output_is_complete_and_errors_stay_on_stderr(capsys, monkeypatch):
+def test_json_output_is_complete_and_errors_stay_on_stderr(cli, monkeypatch):
     monkeypatch.chdir(CORPUS)
-    code, out, err = run_main(["fit", "good_src_ids.csv", "ids_unmatched_dst.csv", "--allow-unmatched", "--json"], capsys)
+    code, out, err = cli(["fit", "good_src_ids.csv", "ids_unmatched_dst.csv", "--allow-unmatched", "--json"])
     assert code == OK and err == ""
     d = json.loads(out)
     assert d["converged"] is True and d["n_points"] == 5 and len(d["unmatched_ids"]) == 2
     assert len(d["covariance"]) == 7 and d["parameter_names"][-1] == "s" and d["warnings"] == []
-    code, out, err = run_main(["fit", "nan.csv", GOOD_DST, "--json"], capsys)
+    code, out, err = cli(["fit", "nan.csv", GOOD_DST, "--json"])
     assert code == BAD and out == "" and len(err.splitlines()) == 1
 
 
-def test_iteration_limit_is_reported_as_such(capsys, monkeypatch):
+def test_iteration_limit_is_reported_as_such(cli, monkeypatch):
     # Used to say "J is not finite at the initial estimate": _kernels.py rebound NONFINITE (LM
     # status 4) to the covariance defect code 1 (= MAX_ITER).
     monkeypatch.chdir(CORPUS)
-    code, out, err = run_main(["fit", GOOD_SRC, GOOD_DST, "--max-iter", "1"], capsys)
+    code, out, err = cli(["fit", GOOD_SRC, GOOD_DST, "--max-iter", "1"])
     assert code == FAILED and len(err.splitlines()) == 1
     assert re.search(r"^sim3fit: the fit did not converge: maximum number of iterations \(1\) reached", err), err
 
 
-def test_no_command_prints_help_and_fails(capsys):
-    code, out, err = run_main([], capsys)
+def test_no_command_prints_help_and_fails(cli):
+    code, out, err = cli([])
     assert code == BAD and "usage:" in out and "Traceback" not in err
 
 
@@ -512,10 +505,10 @@ def test_every_corpus_file_is_in_a_table():
 
 
 @pytest.mark.parametrize("case", APPLY_EXPECTED, ids=[case_id(c) for c in APPLY_EXPECTED])
-def test_apply_corpus_through_main(case, capsys, monkeypatch):
+def test_apply_corpus_through_main(cli, case, monkeypatch):
     transform, points, extra, expected_code, pattern = case
     monkeypatch.chdir(CORPUS)
-    code, out, err = run_main(["apply", transform, points, *extra], capsys)
+    code, out, err = cli(["apply", transform, points, *extra])
     assert "Traceback" not in out and "Traceback" not in err, err
     assert code == expected_code, (code, err)
     if pattern is None:

@@ -121,3 +121,43 @@ def test_the_in_memory_batch_given_dask_arrays_says_so_and_names_sim3fit_dask():
     with warnings.catch_warnings():
         warnings.simplefilter("error", sim3fit.DaskArrayWarning)
         sd.fit_similarity_batch(da.from_array(src, chunks=2), da.from_array(dst, chunks=2)).compute()
+
+
+def test_batch_shapes_that_are_ambiguous_at_three_problems_of_three_points_are_refused():
+    p = [random_problem(10 + b, n=3, noise=0.01) for b in range(3)]
+    src, dst = np.stack([q.src for q in p]), np.stack([q.dst for q in p])
+    for shape in ((3, 3), (3, 3, 3)):
+        with pytest.raises(ValueError, match=r"is ambiguous for a batch of 3 problems of 3 points"):
+            sim3fit.fit_similarity_batch(src, dst, np.ones(shape), 1.0)
+        with pytest.raises(ValueError, match=r"is ambiguous for a batch of 3 problems of 3 points"):
+            sd.fit_similarity_batch(src, dst, np.ones(shape), 1.0)
+    r = sim3fit.fit_similarity_batch(src, dst, np.broadcast_to(np.eye(3), (1, 1, 3, 3)), 1.0)  # unambiguous
+    assert r.converged.all()
+
+
+def test_dask_takes_a_shared_covariance_held_by_dask_as_one_matrix_for_every_block():
+    ps = [random_problem(20 + b, n=8, noise=0.01) for b in range(12)]
+    src, dst = np.stack([q.src for q in ps]), np.stack([q.dst for q in ps])
+    shared = ps[0].src_cov  # (N, 3, 3) shared by the problems
+    ref = sim3fit.fit_similarity_batch(src, dst, shared, ps[0].dst_cov)
+    for chunks in ((8, 3, 3), (2, 3, 3), (1, 3, 3)):
+        got = sd.fit_similarity_batch(src, dst, da.from_array(shared, chunks=chunks), ps[0].dst_cov,
+                                      chunks=4).compute(scheduler="sync")
+        assert np.array_equal(got.R, ref.R) and np.array_equal(got.covariance, ref.covariance)
+
+
+@pytest.mark.parametrize("kw, message", [
+    (dict(threads=0), "threads must be a positive integer"),
+    (dict(n_points=[3, 99, 3]), r"n_points\[1\] = 99 is outside \[0, 5\]"),
+    (dict(chunks=0), "chunks must be a positive integer"),
+])
+def test_dask_checks_options_when_called(kw, message):
+    src = np.zeros((3, 5, 3))
+    with pytest.raises(ValueError, match=message):
+        sd.fit_similarity_batch(src, src, **kw)
+
+
+@pytest.mark.parametrize("src, message", [(None, "src is required, got None"), ("abc", "src must be numeric")])
+def test_dask_names_a_bad_src(src, message):
+    with pytest.raises(ValueError, match=message):
+        sd.fit_similarity_batch(src, np.zeros((3, 5, 3)))

@@ -13,11 +13,9 @@ from scipy.optimize import minimize
 import sim3fit
 from sim3fit.problems import random_problem, sample_noise
 
+from reference import skew
 from twins import gauss_newton_hessian
 
-
-def hat(v):
-    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
 
 
 def twin_diagnostics(src, dst, Vs, Vd, R, t, s, npar, in_fit=None):
@@ -34,7 +32,7 @@ def twin_diagnostics(src, dst, Vs, Vd, R, t, s, npar, in_fit=None):
         Minv = s**2 * R @ Vs[a] @ R.T + Vd[a]
         W = np.linalg.inv(Minv)
         q = R @ src[a]
-        A = np.hstack([s * hat(q), -np.eye(3), -q[:, None]])[:, :npar]
+        A = np.hstack([s * skew(q), -np.eye(3), -q[:, None]])[:, :npar]
         B = A @ Hinv @ A.T
         Q = Minv - B if fit_mask[a] else Minv + B
         lam, E = np.linalg.eigh(W)

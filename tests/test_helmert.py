@@ -14,12 +14,10 @@ import sim3fit
 from sim3fit.geodesy import geodetic_to_ecef
 from sim3fit.helmert import (ARCSEC, CONVENTIONS, HELMERT_NAMES, HelmertEstimate, HelmertParameters,
                              helmert_from_similarity, helmert_jacobian, helmert_matrix)
+from reference import skew
 
 MODES = [(c, e) for c in CONVENTIONS for e in (True, False)]
 
-
-def _skew(v):
-    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
 
 
 def _transform(arcsec=(20.0, -35.0, 50.0), t=(100.0, -50.0, 30.0), ppm=8.0):
@@ -48,8 +46,8 @@ def test_exact_matrices_are_scipy_euler_rotations(r_arcsec):
 
 def test_small_angle_matrices():
     r = np.array([20.0, -35.0, 50.0]) * ARCSEC
-    np.testing.assert_array_equal(helmert_matrix(r, "position_vector", False), np.eye(3) + _skew(r))
-    np.testing.assert_array_equal(helmert_matrix(r, "coordinate_frame", False), np.eye(3) - _skew(r))
+    np.testing.assert_array_equal(helmert_matrix(r, "position_vector", False), np.eye(3) + skew(r))
+    np.testing.assert_array_equal(helmert_matrix(r, "coordinate_frame", False), np.eye(3) - skew(r))
 
 
 def test_scale_and_translation_definitions():

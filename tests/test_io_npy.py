@@ -133,17 +133,11 @@ def case_id(case):
     return f"{case[0]}|{case[1]}{'|' + ' '.join(case[2]) if case[2] else ''}->{case[3]}"
 
 
-def run_main(args, capsys):
-    code = main(args)
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
 @pytest.mark.parametrize("case", EXPECTED, ids=[case_id(c) for c in EXPECTED])
-def test_corpus_through_main(case, capsys, monkeypatch):
+def test_corpus_through_main(cli, case, monkeypatch):
     src, dst, extra, expected_code, pattern = case
     monkeypatch.chdir(CORPUS)
-    code, out, err = run_main(["fit", src, dst, *extra], capsys)
+    code, out, err = cli(["fit", src, dst, *extra])
     assert "Traceback" not in out + err
     assert code == expected_code, (code, err)
     if pattern is None:
@@ -160,13 +154,13 @@ def test_every_corpus_file_is_in_the_table():
     assert on_disk - listed == set(), "corpus files without an expected outcome"
 
 
-def test_arrays_give_the_fit_of_the_csv_files(capsys, monkeypatch):
+def test_arrays_give_the_fit_of_the_csv_files(cli, monkeypatch):
     monkeypatch.chdir(CORPUS)
-    fits = [json.loads(run_main(["fit", *pair, "--json"], capsys)[1])
+    fits = [json.loads(cli(["fit", *pair, "--json"])[1])
             for pair in (("../good_src.csv", "../good_dst.csv"), ("good_src.npy", "good_dst.npy"),
                          ("ok_int32.npy", "good_dst.npy"))]
     assert fits[0]["R"] == fits[1]["R"] == fits[2]["R"] and fits[0]["s"] == fits[1]["s"]
-    with_cov = json.loads(run_main(["fit", "good_src.npz", "good_dst.npz", "--json", "--residuals"], capsys)[1])
+    with_cov = json.loads(cli(["fit", "good_src.npz", "good_dst.npz", "--json", "--residuals"])[1])
     # good_dst.npz: rows reversed, covariances as six columns, ids matched
     assert with_cov["ids"] == ["a", "b", "c", "d", "e", "f"] and with_cov["point_covariances"] == {"src": "file", "dst": "file"}
     assert [r["src_line"] for r in with_cov["residuals"]] == [None] * 6  # arrays have rows, not lines
@@ -210,9 +204,9 @@ def test_object_arrays_are_never_unpickled(tmp_path):
     assert not (tmp_path / "pwned").exists()
 
 
-def test_apply_writes_csv_from_arrays(capsys, monkeypatch):
+def test_apply_writes_csv_from_arrays(cli, monkeypatch):
     monkeypatch.chdir(CORPUS)
-    code, out, err = run_main(["apply", "../transform_good.json", "good_src.npz"], capsys)
+    code, out, err = cli(["apply", "../transform_good.json", "good_src.npz"])
     assert code == OK and err == ""
     assert out.splitlines()[0] == "id,x,y,z," + ",".join(COV_COLUMNS) and len(out.splitlines()) == 7
 

@@ -39,6 +39,7 @@ import sim3fit
 from sim3fit import Similarity, fit_similarity, fit_similarity_batch, rotation_angle
 from sim3fit import _core
 from sim3fit.problems import random_problem
+from reference import skew
 
 EPS = np.finfo(float).eps
 ROUND_K = 30.0  # roundings per coordinate on the way through a fit: centring, products, sums
@@ -266,9 +267,6 @@ def dst_jacobian(f, T):
     Jac[6, 6] = T.s
     return Jac
 
-
-def skew(v):
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def relative_residual(f, src, dst):

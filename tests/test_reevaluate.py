@@ -143,3 +143,25 @@ def test_in_the_stereo_scene_it_reaches_the_oracle_and_never_loses_to_the_plain_
     assert ratio_plain[:, 1].max() < 0.99  # E_t, where evaluating at the noisy points costs most
     assert r.not_converged.sum() == 0 and r.reevaluations.max() <= 10
     assert "rounds: mean" in r.table()
+
+
+def test_the_model_gets_read_only_copies_and_its_defects_are_its_own():
+    p = random_problem(1, n=8, noise=0.01)
+    seen = []
+
+    def model(a, b):
+        seen.append((a, b))
+        return p.src_cov, p.dst_cov
+
+    src = p.src.copy()
+    sim3fit.fit_similarity(src, p.dst, p.src_cov, p.dst_cov, covariance_model=model)
+    a, b = seen[0]
+    assert not a.flags.writeable and not b.flags.writeable and not np.shares_memory(a, src)
+    bad = p.src_cov.copy()
+    bad[3] = -bad[3]
+    with pytest.raises(ValueError, match=r"^covariance_model returned a bad src_cov: src_cov\[3\] is not positive"):
+        sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov, covariance_model=lambda a, b: (bad, p.dst_cov))
+    nan = p.dst_cov.copy()
+    nan[2, 0, 0] = np.nan
+    with pytest.raises(ValueError, match=r"^covariance_model returned a bad dst_cov: dst_cov contains NaN"):
+        sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov, covariance_model=lambda a, b: (p.src_cov, nan))

@@ -10,17 +10,10 @@ import numpy as np
 import pytest
 
 import sim3fit
-from sim3fit.cli import main
 from sim3fit.io import read_points_csv, write_points_csv
 from sim3fit.problems import add_blunders, random_problem
 
 GPS = Path(sim3fit.__file__).parent / "experiments" / "data"
-
-
-def run(args, capsys):
-    code = main([str(a) for a in args])
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 @pytest.fixture
@@ -34,9 +27,9 @@ def blundered_files(tmp_path):
     return a, b, p, dst, out
 
 
-def test_robust_json_agrees_with_the_library(blundered_files, capsys):
+def test_robust_json_agrees_with_the_library(cli, blundered_files):
     a, b, p, dst, out = blundered_files
-    code, text, err = run(["fit", a, b, "--robust", "--json", "--noise-level", "0.01", "--seed", "3"], capsys)
+    code, text, err = cli(["fit", a, b, "--robust", "--json", "--noise-level", "0.01", "--seed", "3"])
     assert code == 0 and err == ""
     d = json.loads(text)
     pa, pb = read_points_csv(a), read_points_csv(b)
@@ -52,9 +45,9 @@ def test_robust_json_agrees_with_the_library(blundered_files, capsys):
     assert d["n_points"] == 24 and d["dof"] == 3 * 24 - 7
 
 
-def test_robust_text_table(blundered_files, capsys):
+def test_robust_text_table(cli, blundered_files):
     a, b, p, dst, out = blundered_files
-    code, text, err = run(["fit", a, b, "--robust"], capsys)
+    code, text, err = cli(["fit", a, b, "--robust"])
     assert code == 0, err
     lines = text.splitlines()
     summary = next(line for line in lines if line.startswith("robust "))
@@ -68,8 +61,8 @@ def test_robust_text_table(blundered_files, capsys):
     assert [r[-1] == "yes" for r in rows] == list(~out)
 
 
-def test_gps_the_robust_fit_keeps_the_five_stations(capsys):
-    code, text, err = run(["fit", GPS / "istanbul_1997.csv", GPS / "istanbul_1998.csv", "--robust", "--json"], capsys)
+def test_gps_the_robust_fit_keeps_the_five_stations(cli):
+    code, text, err = cli(["fit", GPS / "istanbul_1997.csv", GPS / "istanbul_1998.csv", "--robust", "--json"])
     assert code == 0
     d = json.loads(text)
     assert d["robust"]["n_inliers"] == 5 and [x["id"] for x in d["points"]] == ["P1", "P2", "P3", "P4", "P5"]
@@ -85,17 +78,17 @@ def test_gps_the_robust_fit_keeps_the_five_stations(capsys):
     (["--robust", "--noise-level", "nan"], "--noise-level must be a finite number > 0, got nan"),
     (["--robust", "--seed", "-2"], "--seed must be non-negative, got -2"),
 ])
-def test_option_errors_are_one_line(blundered_files, capsys, args, message):
+def test_option_errors_are_one_line(cli, blundered_files, args, message):
     a, b, *_ = blundered_files
-    code, text, err = run(["fit", a, b, *args], capsys)
+    code, text, err = cli(["fit", a, b, *args])
     assert code == 2 and text == ""
     assert err.count("\n") == 1 and message in err
 
 
-def test_robust_needs_four_points(tmp_path, capsys):
+def test_robust_needs_four_points(cli, tmp_path):
     p = random_problem(1, n=3, noise=0.01)
     a, b = tmp_path / "a.csv", tmp_path / "b.csv"
     write_points_csv(a, p.src)
     write_points_csv(b, p.dst)
-    code, text, err = run(["fit", a, b, "--robust"], capsys)
+    code, text, err = cli(["fit", a, b, "--robust"])
     assert code == 2 and f"{a} and {b} have 3 paired point(s); --robust needs at least 4" in err

@@ -5,7 +5,6 @@ Monte Carlo (a loop whose drift uncertainty grows along the path), and `sim3fit 
 import contextlib
 import io
 import json
-import os
 import tempfile
 from pathlib import Path
 
