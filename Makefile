@@ -1,5 +1,6 @@
 # Two commands do all set-up on a fresh machine (only Python, compilers and pip needed):
 #   make demo   - create .venv, install sim3fit, run the paper's experiments
+#   make docs   - build the docs site (docs/ and the API reference) into build/site, warnings as errors
 #   make test   - create .venv, install sim3fit with its dev extras, run the tests on the core this
 #                 CPU loads (x86-64-v3 on an AVX2 machine) and again on the base core every CPU runs
 PYTHON ?= python3
@@ -9,7 +10,7 @@ NATIVE_VENV ?= .venv-native
 NATIVE_PY := $(NATIVE_VENV)/bin/python
 OUT ?= out
 
-.PHONY: demo test test-native bench venv clean
+.PHONY: demo test test-native docs bench venv clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -40,6 +41,11 @@ test: $(PY)
 	@if [ "$$($(PY) -c 'import sim3fit._core as c; print(c.VARIANT)')" != base ]; then \
 	  echo "sim3fit: tests on the base core (SIM3FIT_CORE=base)"; \
 	  SIM3FIT_CORE=base $(PY) -m pytest -q -p no:cacheprovider; fi
+
+# the docs site: every warning (a broken link, a docstring that does not parse) is an error
+docs: $(PY)
+	$(PY) -c "import mkdocstrings, sim3fit" 2>/dev/null || $(PY) -m pip install --quiet -e ".[dev]"
+	NO_MKDOCS_2_WARNING=1 $(PY) -m mkdocs build --strict --quiet
 
 # the opt-in build for this machine's CPU only (SIM3FIT_NATIVE=ON), in its own venv and build dir
 test-native: $(NATIVE_PY)

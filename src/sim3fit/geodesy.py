@@ -334,8 +334,10 @@ def enu_residuals(fit_or_transform, src, dst, src_cov=None, dst_cov=None, *, ids
     ids : optional station names (N).
     ellipsoid : "GRS80" (default), "WGS84" or (a [m], 1/f).
 
-    Returns a :class:`StationResiduals` (metres, m², degrees; docs/helmert.md, "Station
-    residuals in east/north/up").
+    Returns
+    -------
+    StationResiduals
+        In metres, m² and degrees (docs/helmert.md, "Station residuals in east/north/up").
     """
     transform = getattr(fit_or_transform, "transform", fit_or_transform)
     if not isinstance(transform, Similarity):

@@ -248,8 +248,8 @@ def read_kitti(path) -> Trajectory:
 
 
 def read_euroc(path) -> Trajectory:
-    """Read EuRoC ground truth or an estimate in its layout (``timestamp, px, py, pz, qw, qx, qy, qz``
-    [, 9 ignored columns] [, cxx, ..., czz]; see the module docstring). Timestamps are integer
+    """Read EuRoC ground truth or an estimate in its layout (``timestamp, px, py, pz, qw, qx, qy, qz``,
+    optionally 9 ignored columns, optionally ``cxx, ..., czz``; see the module docstring). Timestamps are integer
     nanoseconds, returned in seconds (ns / 10⁹ correctly rounded)."""
     text = _text(path)
     lines, rows = _rows(path, text, "euroc")
