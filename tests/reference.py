@@ -15,10 +15,9 @@ import numpy as np
 from sim3fit import _core
 from sim3fit._core import LmStatus
 from sim3fit._fns import fns_rotation
-from sim3fit._validate import (NEAR_COLLINEAR_RATIO, GeometryError, GeometryWarning, as_covariances, as_points,
-                               coincident_message, collinear_message)
-from sim3fit.fit import (_DEFAULT_GTOL, _REFLECTION_WARNING, _STATUS_MESSAGES, _collinear_warning,
-                         _singular_start_message)
+from sim3fit._validate import (LM_STATUS_MESSAGES, NEAR_COLLINEAR_RATIO, GeometryError, GeometryWarning,
+                               as_covariances, as_points, coincident_message, collinear_message)
+from sim3fit.fit import _DEFAULT_GTOL, _REFLECTION_WARNING, _collinear_warning, _singular_start_message
 from twins import unpack
 from sim3fit.results import RotationFit, SimilarityFit
 from sim3fit.transform import Similarity
@@ -386,13 +385,13 @@ def fit_stepwise(src, dst, src_cov, dst_cov, method, fix_scale, init, max_iter, 
         s = 1.0
     Jm = P.jacobian(R, s, npar)
     Hinv = _inverse_hessian(H[:npar, :npar])
-    message = _STATUS_MESSAGES[status].format(max_iter=max_iter, nbad=nbad)
+    message = LM_STATUS_MESSAGES[status].format(max_iter=max_iter, nbad=nbad)
     converged = status == LmStatus.CONVERGED
     if Hinv is None:
         cov_ap = np.full((npar, npar), np.inf)
         if converged:
             converged = False
-            message = _STATUS_MESSAGES[LmStatus.SINGULAR_HESSIAN]
+            message = LM_STATUS_MESSAGES[LmStatus.SINGULAR_HESSIAN]
     else:
         cov_ap = Jm @ Hinv @ Jm.T
     gradient = np.linalg.solve(Jm.T, g[:npar])
@@ -450,12 +449,12 @@ def fit_rotation_reference(src, dst, src_cov=None, dst_cov=None, *, solver="lm",
         if status == LmStatus.SINGULAR_WEIGHT and iters == 0:
             raise ValueError(P.singular_point(nbad))
         converged = status == LmStatus.CONVERGED
-        message = _STATUS_MESSAGES[status].format(max_iter=max_iter, nbad=nbad)
+        message = LM_STATUS_MESSAGES[status].format(max_iter=max_iter, nbad=nbad)
     Hinv = _inverse_hessian(H[:3, :3])
     if Hinv is None:
         Hinv = np.full((3, 3), np.inf)
         converged = False
-        message = _STATUS_MESSAGES[LmStatus.SINGULAR_HESSIAN]
+        message = LM_STATUS_MESSAGES[LmStatus.SINGULAR_HESSIAN]
     dof = 3 * P.n - 3
     return RotationFit(R=orthonormalise(R), cost=J, dof=dof, covariance=2.0 * J / dof * Hinv,
                        covariance_apriori=Hinv, iterations=int(iters), converged=converged,

@@ -414,11 +414,11 @@ def test_closed_form_eigenvalues_against_lapack():
 
 
 def test_status_codes_are_distinct_and_all_have_messages():
-    from sim3fit.fit import _STATUS_MESSAGES
+    from sim3fit._validate import LM_STATUS_MESSAGES
 
     codes = list(_core.LmStatus)
     assert len({int(c) for c in codes}) == len(codes)
-    assert set(_STATUS_MESSAGES) == set(codes)
+    assert set(LM_STATUS_MESSAGES) == set(codes)
     p = random_problem(2, n=12, noise=0.05, condition=100.0)
     f = sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov, max_iter=1)
     assert not f.converged and f.message.startswith("maximum number of iterations (1)")

@@ -43,11 +43,11 @@ import numpy as np
 import scipy.linalg as sla
 
 from . import _core
-from ._validate import (RANGE_MAX, RANGE_MIN, GeometryError, GeometryWarning, _as_float_array, as_covariances,
-                        as_points)
+from ._validate import (GeometryError, GeometryWarning, LM_STATUS_MESSAGES, as_covariances, as_points,
+                        dense_covariance, is_dense_covariance)
 from .results import SimilarityFit
 
-__all__ = ["is_dense_covariance", "dense_covariance", "fit_similarity_correlated", "correlated_cost"]
+__all__ = ["fit_similarity_correlated", "correlated_cost"]
 
 # The core's constants (lm.hpp, cost.hpp, linalg.hpp), so that both LMs stop by the same rules.
 _EPS = float(np.finfo(float).eps)
@@ -70,66 +70,6 @@ _SINGULAR_START = ("src_cov/dst_cov: s²·(I⊗R)·V0[src]·(I⊗R)ᵀ + V0[dst]
 
 
 # --- input ---------------------------------------------------------------------------------------
-
-def is_dense_covariance(c) -> bool:
-    """True when c looks like one full (3N, 3N) matrix over all points (square, 2-D, side a
-    multiple of 3 and at least 9): the form fit_similarity hands to this module. Anything else
-    (None, scalars, (N,), (N, 3), (3, 3), (N, 3, 3), unconvertible input) is left to the
-    per-point checks."""
-    if c is None:
-        return False
-    shape = getattr(c, "shape", None)
-    if shape is None:
-        try:
-            shape = np.shape(c)
-        except Exception:  # ragged lists: the per-point path reports them
-            return False
-    return len(shape) == 2 and shape[0] == shape[1] and shape[0] % 3 == 0 and shape[0] >= 9
-
-
-def _point(i):
-    return f"point {i // 3}, {'xyz'[i % 3]}"
-
-
-def dense_covariance(c, name, n):
-    """c as a checked (3n, 3n) float64 array: finite, of a usable size, symmetric and positive
-    semi-definite to the per-point tolerances (relative to its largest entry: asymmetry ≤ 1e-9,
-    smallest eigenvalue ≥ −1e-10, tested by one Cholesky factorisation of C/max|C| + 1e-10·I)."""
-    a = _as_float_array(c, name)
-    if a.shape != (3 * n, 3 * n):
-        raise ValueError(f"{name} must be a scalar variance, (N,) variances, (N, 3) per-axis variances, (3, 3), "
-                         f"({n}, 3, 3) or, correlated, ({3 * n}, {3 * n}) for {n} points, got shape {a.shape}")
-    bad = ~np.isfinite(a)
-    if bad.any():
-        i, j = np.argwhere(bad)[0]
-        raise ValueError(f"{name} contains NaN or Inf (first at row {i}, column {j}: {_point(int(i))})")
-    big = float(np.abs(a).max())
-    if big == 0.0:
-        return a
-    if not (RANGE_MIN <= big <= RANGE_MAX):
-        raise ValueError(f"{name} has entries outside [{RANGE_MIN:g}, {RANGE_MAX:g}] in size, where float64 "
-                         "products and inverses over- or underflow; rescale the covariances (only their relative "
-                         "size matters for the estimate)")
-    scaled = a / big
-    asym = np.abs(scaled - scaled.T)
-    worst = float(asym.max())
-    if worst > _SYM_TOL:
-        i, j = np.unravel_index(int(np.argmax(asym)), asym.shape)
-        raise ValueError(f"{name} is not symmetric (|C - Cᵀ| = {worst:.3g} of its largest entry at row {i}, "
-                         f"column {j}: {_point(int(i))} with {_point(int(j))})")
-    sym = 0.5 * (scaled + scaled.T)
-    shifted = sym + _PSD_TOL * np.eye(3 * n)
-    # (the transpose of a symmetric C-ordered array: the Fortran order LAPACK reads without a copy)
-    _, info = _potrf(shifted.T, lower=1, clean=0, overwrite_a=1)
-    if info > 0:
-        k = int(info)  # the leading minor of order k is the first that is not positive
-        lead = sym[:k, :k]
-        ev = float(np.linalg.eigvalsh(lead)[0]) if k <= 1500 else None
-        detail = f" (smallest eigenvalue {ev:.3g} of its largest entry)" if ev is not None else ""
-        raise ValueError(f"{name} is not positive semi-definite: its leading {k}×{k} block, through "
-                         f"{_point(k - 1)}, has a negative eigenvalue beyond rounding{detail}")
-    return 0.5 * (a + a.T)
-
 
 class _Side:
     """One set's covariance in the normalising frame: zero, per-point blocks (N, 3, 3) or dense."""
@@ -462,11 +402,10 @@ def _frame(src, dst):
     return c, cp, a if a > 0 else 1.0, b if b > 0 else 1.0
 
 
-def _per_point_start(src, dst, src_side, dst_side, a, b, fix_scale, init, max_iter):
-    """The per-point ML fit with the diagonal blocks (symmetric, negative eigenvalues of rounding
-    clipped), which also checks the geometry; Method 1 where those blocks give no usable weight.
-    Returns (R, t, s, geometry warnings)."""
-    from .fit import fit_similarity
+def _per_point_start(fit_similarity, src, dst, src_side, dst_side, a, b, fix_scale, init, max_iter):
+    """The per-point ML fit (`fit_similarity`) with the diagonal blocks (symmetric, negative
+    eigenvalues of rounding clipped), which also checks the geometry; Method 1 where those blocks
+    give no usable weight. Returns (R, t, s, geometry warnings)."""
 
     def blocks(side, unit):
         B = side.blocks * unit
@@ -486,10 +425,11 @@ def _per_point_start(src, dst, src_side, dst_side, a, b, fix_scale, init, max_it
     return f.R, f.t, f.s, texts
 
 
-def fit_similarity_correlated(src, dst, src_cov, dst_cov, *, method="ml", fix_scale=False, init=None,
-                              max_iter=100, gtol=0.0) -> SimilarityFit:
+def fit_similarity_correlated(src, dst, src_cov, dst_cov, *, per_point_fit, method="ml", fix_scale=False,
+                              init=None, max_iter=100, gtol=0.0) -> SimilarityFit:
     """Method 3 (ML) with src_cov and/or dst_cov given as one (3N, 3N) matrix (point-major), the
-    other in any form of fit_similarity. Options as validated by fit_similarity. Returns the
+    other in any form of fit_similarity. Options as validated by fit_similarity; per_point_fit is
+    fit_similarity itself, which gives the start (passed in: this module sits below it). Returns the
     SimilarityFit of fit_similarity: J of the cost above, covariances ε̂²·H⁻¹ and H⁻¹ over (ω, t, s)
     [rad, user units, 1], dof = 3N − 7 (3N − 6 rigid), the same messages."""
     if method != "ml":
@@ -504,7 +444,7 @@ def fit_similarity_correlated(src, dst, src_cov, dst_cov, *, method="ml", fix_sc
     npar = 6 if fix_scale else 7
     prob = _prepared(src, dst, src_cov, dst_cov)
     c, cp, a, b = prob.c, prob.cp, prob.a, prob.b
-    R0, t0, s0, texts = _per_point_start(src, dst, prob.src_side, prob.dst_side, a, b, fix_scale, init, max_iter)
+    R0, t0, s0, texts = _per_point_start(per_point_fit, src, dst, prob.src_side, prob.dst_side, a, b, fix_scale, init, max_iter)
     for w in texts:
         _warnings.warn(w, GeometryWarning, stacklevel=3)
     sigma0 = s0 * a / b
@@ -526,13 +466,12 @@ def fit_similarity_correlated(src, dst, src_cov, dst_cov, *, method="ml", fix_sc
         cov_ap = 0.5 * (cov_ap + cov_ap.T)
         cov = (2.0 * J / (3 * n - npar)) * cov_ap
     grad = np.linalg.solve(Jm.T, cur["g"])  # Jmᵀ g_user = g_frame
-    from .fit import _STATUS_MESSAGES
     LmStatus = _core.LmStatus
-    messages = {_CONVERGED: _STATUS_MESSAGES[LmStatus.CONVERGED],
-                _MAX_ITER: _STATUS_MESSAGES[LmStatus.MAX_ITER].format(max_iter=max_iter),
-                _STALLED: _STATUS_MESSAGES[LmStatus.STALLED],
-                _SINGULAR_HESSIAN: _STATUS_MESSAGES[LmStatus.SINGULAR_HESSIAN],
-                "nonfinite": _STATUS_MESSAGES[LmStatus.NONFINITE]}
+    messages = {_CONVERGED: LM_STATUS_MESSAGES[LmStatus.CONVERGED],
+                _MAX_ITER: LM_STATUS_MESSAGES[LmStatus.MAX_ITER].format(max_iter=max_iter),
+                _STALLED: LM_STATUS_MESSAGES[LmStatus.STALLED],
+                _SINGULAR_HESSIAN: LM_STATUS_MESSAGES[LmStatus.SINGULAR_HESSIAN],
+                "nonfinite": LM_STATUS_MESSAGES[LmStatus.NONFINITE]}
     if not math.isfinite(J):
         J = math.inf
     return SimilarityFit(R=R, t=t, s=float(s), cost=float(J), dof=3 * n - npar, covariance=cov,

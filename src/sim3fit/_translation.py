@@ -30,7 +30,8 @@ import math
 
 import numpy as np
 
-from ._correlated import _PIVOT_TOL, _inverse_jacobi, _potrf, _potrs, dense_covariance, is_dense_covariance
+from ._correlated import _PIVOT_TOL, _inverse_jacobi, _potrf, _potrs
+from ._validate import dense_covariance, is_dense_covariance
 from ._validate import as_covariances, as_points
 from .results import SimilarityFit
 

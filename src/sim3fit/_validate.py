@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import numpy as np
+import scipy.linalg as sla
 
 from . import _core
 
-__all__ = ["as_points", "as_covariances", "GeometryError", "OptionError"]
+__all__ = ["as_points", "as_covariances", "GeometryError", "OptionError", "LM_STATUS_MESSAGES"]
 
 # Relative tolerances for symmetric / PSD tests of covariance matrices (as given, before scaling).
 _SYM_TOL = _core.SYM_TOL
@@ -38,6 +39,16 @@ class GeometryWarning(UserWarning):
     """The configuration determines the transformation only poorly (nearly collinear points,
     handedness mismatch); the result is still returned, with the warning in `fit.warnings`."""
 
+
+# The message of each way an LM run ends (the core's LmStatus), for every fit that reports one.
+LM_STATUS_MESSAGES = {
+    _core.LmStatus.CONVERGED: "converged",
+    _core.LmStatus.MAX_ITER: "maximum number of iterations ({max_iter}) reached before convergence",
+    _core.LmStatus.STALLED: "stalled: J cannot be decreased further, but the gradient is not negligible",
+    _core.LmStatus.SINGULAR_WEIGHT: "s²·R·V0[r]·Rᵀ + V0[r'] became singular for {nbad} point(s) during the iteration",
+    _core.LmStatus.NONFINITE: "J is not finite at the initial estimate",
+    _core.LmStatus.SINGULAR_HESSIAN: "the Gauss-Newton Hessian is singular: the parameters are not determined by the data",
+}
 
 # Whitened perpendicular/along-line spread below this: warn of near-collinearity.
 NEAR_COLLINEAR_RATIO = 1e-3
@@ -236,3 +247,68 @@ def as_covariances(c, name, n, other=None, other_given=False) -> np.ndarray:
             raise _point_error(f"{name}[{i}] is not symmetric (|C - Cᵀ| = {asym:.3g})", i)
         raise _point_error(not_psd_message(name, i, a[i]), i)
     return a
+
+
+# --- one (3N, 3N) covariance over all points (correlated points: the fit of _correlated.py) ------
+
+_potrf = sla.lapack.dpotrf
+
+
+def is_dense_covariance(c) -> bool:
+    """True when c looks like one full (3N, 3N) matrix over all points (square, 2-D, side a
+    multiple of 3 and at least 9): the form fit_similarity hands to this module. Anything else
+    (None, scalars, (N,), (N, 3), (3, 3), (N, 3, 3), unconvertible input) is left to the
+    per-point checks."""
+    if c is None:
+        return False
+    shape = getattr(c, "shape", None)
+    if shape is None:
+        try:
+            shape = np.shape(c)
+        except Exception:  # ragged lists: the per-point path reports them
+            return False
+    return len(shape) == 2 and shape[0] == shape[1] and shape[0] % 3 == 0 and shape[0] >= 9
+
+
+def _point(i):
+    return f"point {i // 3}, {'xyz'[i % 3]}"
+
+
+def dense_covariance(c, name, n):
+    """c as a checked (3n, 3n) float64 array: finite, of a usable size, symmetric and positive
+    semi-definite to the per-point tolerances (relative to its largest entry: asymmetry ≤ 1e-9,
+    smallest eigenvalue ≥ −1e-10, tested by one Cholesky factorisation of C/max|C| + 1e-10·I)."""
+    a = _as_float_array(c, name)
+    if a.shape != (3 * n, 3 * n):
+        raise ValueError(f"{name} must be a scalar variance, (N,) variances, (N, 3) per-axis variances, (3, 3), "
+                         f"({n}, 3, 3) or, correlated, ({3 * n}, {3 * n}) for {n} points, got shape {a.shape}")
+    bad = ~np.isfinite(a)
+    if bad.any():
+        i, j = np.argwhere(bad)[0]
+        raise ValueError(f"{name} contains NaN or Inf (first at row {i}, column {j}: {_point(int(i))})")
+    big = float(np.abs(a).max())
+    if big == 0.0:
+        return a
+    if not (RANGE_MIN <= big <= RANGE_MAX):
+        raise ValueError(f"{name} has entries outside [{RANGE_MIN:g}, {RANGE_MAX:g}] in size, where float64 "
+                         "products and inverses over- or underflow; rescale the covariances (only their relative "
+                         "size matters for the estimate)")
+    scaled = a / big
+    asym = np.abs(scaled - scaled.T)
+    worst = float(asym.max())
+    if worst > _SYM_TOL:
+        i, j = np.unravel_index(int(np.argmax(asym)), asym.shape)
+        raise ValueError(f"{name} is not symmetric (|C - Cᵀ| = {worst:.3g} of its largest entry at row {i}, "
+                         f"column {j}: {_point(int(i))} with {_point(int(j))})")
+    sym = 0.5 * (scaled + scaled.T)
+    shifted = sym + _PSD_TOL * np.eye(3 * n)
+    # (the transpose of a symmetric C-ordered array: the Fortran order LAPACK reads without a copy)
+    _, info = _potrf(shifted.T, lower=1, clean=0, overwrite_a=1)
+    if info > 0:
+        k = int(info)  # the leading minor of order k is the first that is not positive
+        lead = sym[:k, :k]
+        ev = float(np.linalg.eigvalsh(lead)[0]) if k <= 1500 else None
+        detail = f" (smallest eigenvalue {ev:.3g} of its largest entry)" if ev is not None else ""
+        raise ValueError(f"{name} is not positive semi-definite: its leading {k}×{k} block, through "
+                         f"{_point(k - 1)}, has a negative eigenvalue beyond rounding{detail}")
+    return 0.5 * (a + a.T)

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _core
+from ._provided import provided
 from ._core import DefectKind, LmStatus, ProblemCode
 from ._fns import fns_outcome
 from ._validate import COVARIANCE_FORMS, NEAR_COLLINEAR_RATIO, _as_float_array, covariance_array, points_shape_message
@@ -162,9 +163,7 @@ class SimilarityFitBatch:
     def diagnostics(self, src, dst, src_cov=None, dst_cov=None):
         """Per-point diagnostics of every problem (method "ml"), arrays with a leading B:
         :func:`sim3fit.diagnostics.batch_diagnostics`."""
-        from .diagnostics import batch_diagnostics
-
-        return batch_diagnostics(self, src, dst, src_cov, dst_cov)
+        return provided("SimilarityFitBatch.diagnostics")(self, src, dst, src_cov, dst_cov)
 
     def __getitem__(self, i) -> SimilarityFit:
         i = range(len(self))[i]

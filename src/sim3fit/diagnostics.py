@@ -30,8 +30,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _core
+from ._provided import provide
 from ._validate import _as_float_array, as_covariances, as_points
-from .results import _frozen
+from .batch import SimilarityFitBatch, _batch_covariances
+from .fit import _kernel_array, _threads, fit_similarity
+from .results import SimilarityFit, _frozen
 
 __all__ = ["PointDiagnostics", "OutlierTest", "SnoopingStep", "DataSnooping", "point_diagnostics",
            "data_snooping"]
@@ -212,7 +215,6 @@ def _from_core(out, in_fit, dof, cost, npar):
 
 
 def _check_fit(fit):
-    from .results import SimilarityFit
 
     if not isinstance(fit, SimilarityFit):
         raise ValueError(f"fit must be a sim3fit.SimilarityFit, got {type(fit).__name__}")
@@ -257,7 +259,6 @@ def point_diagnostics(fit, src, dst, src_cov=None, dst_cov=None, *, in_fit=None,
     ValueError when the data are not those of the fit (J over the fitted points differs from
     fit.cost), or when H is singular at the estimate (the parameters are not determined).
     """
-    from .fit import _threads
 
     _check_fit(fit)
     src, dst, Vs, Vd = checked_inputs(src, dst, src_cov, dst_cov)
@@ -288,8 +289,6 @@ def batch_diagnostics(fits, src, dst, src_cov=None, dst_cov=None, *, threads=Non
     """Per-point diagnostics of the B problems of a :class:`sim3fit.SimilarityFitBatch` (method
     "ml"), all points in each fit: arrays with a leading B (cost (B,)); rows of problems that did
     not converge are not meaningful."""
-    from .batch import SimilarityFitBatch, _batch_covariances
-    from .fit import _kernel_array, _threads
 
     if not isinstance(fits, SimilarityFitBatch):
         raise ValueError(f"fits must be a sim3fit.SimilarityFitBatch, got {type(fits).__name__}")
@@ -353,7 +352,6 @@ def data_snooping(src, dst, src_cov=None, dst_cov=None, *, alpha=0.001, test="ta
         τ-test, or 4 points for the w-test).
     Returns a :class:`DataSnooping`.
     """
-    from .fit import fit_similarity
 
     if test not in _TESTS:
         raise ValueError(f"test must be one of {_TESTS}, got {test!r}")
@@ -390,3 +388,8 @@ def data_snooping(src, dst, src_cov=None, dst_cov=None, *, alpha=0.001, test="ta
         removed.append(worst)
     return DataSnooping(fit=fit, inliers=_readonly(keep), removed=tuple(removed), steps=tuple(steps),
                         test=result, diagnostics=diag, kind=test, alpha=alpha)
+
+
+# the methods SimilarityFit.diagnostics and SimilarityFitBatch.diagnostics (_provided.py)
+provide("SimilarityFit.diagnostics", point_diagnostics)
+provide("SimilarityFitBatch.diagnostics", batch_diagnostics)

@@ -16,11 +16,12 @@ import numpy as np
 from . import _core
 from ._core import LmStatus, ProblemCode
 
-from ._correlated import fit_similarity_correlated, is_dense_covariance
+from ._correlated import fit_similarity_correlated
 from ._fns import fns_outcome
 from ._validate import (DEFECT_MESSAGES, NEAR_COLLINEAR_RATIO, RANGE_MAX, GeometryError, GeometryWarning,
                         _as_float_array, as_covariances, as_points, covariance_array, coincident_message,
-                        collinear_message, not_psd_message, range_message, points_shape_message)
+                        collinear_message, is_dense_covariance, not_psd_message, range_message,
+                        points_shape_message, LM_STATUS_MESSAGES)
 from .results import PARAMETER_SETS, RotationFit, SimilarityFit, _frozen
 from .transform import Similarity
 
@@ -30,14 +31,6 @@ METHODS = ("ml", "isotropic", "ml-rotation")
 
 _DEFAULT_GTOL = 0.0  # iterate to machine precision (the polish phase of lm_fit ends it)
 
-_STATUS_MESSAGES = {
-    LmStatus.CONVERGED: "converged",
-    LmStatus.MAX_ITER: "maximum number of iterations ({max_iter}) reached before convergence",
-    LmStatus.STALLED: "stalled: J cannot be decreased further, but the gradient is not negligible",
-    LmStatus.SINGULAR_WEIGHT: "s²·R·V0[r]·Rᵀ + V0[r'] became singular for {nbad} point(s) during the iteration",
-    LmStatus.NONFINITE: "J is not finite at the initial estimate",
-    LmStatus.SINGULAR_HESSIAN: "the Gauss-Newton Hessian is singular: the parameters are not determined by the data",
-}
 
 _REFLECTION_WARNING = (
     "dst looks like a mirror image of src: a reflection fits far better than any rotation "
@@ -223,7 +216,8 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
     if is_dense_covariance(src_cov) or is_dense_covariance(dst_cov):  # correlated points: _correlated.py
         if rotation_axis is not None:
             raise ValueError("rotation_axis is not available with a (3N, 3N) covariance; give per-point covariances")
-        return fit_similarity_correlated(src, dst, src_cov, dst_cov, method=method, fix_scale=fix_scale, init=init,
+        return fit_similarity_correlated(src, dst, src_cov, dst_cov, per_point_fit=fit_similarity, method=method,
+                                         fix_scale=fix_scale, init=init,
                                          max_iter=max_iter, gtol=gtol)
     if rotation_axis is not None:
         if method != "ml":
@@ -498,9 +492,9 @@ def pipeline_status(info, max_iter):
     status = info.status
     if status == LmStatus.CONVERGED:
         if info.singular_h:
-            return False, _STATUS_MESSAGES[LmStatus.SINGULAR_HESSIAN]
-        return True, _STATUS_MESSAGES[LmStatus.CONVERGED]
-    return False, _STATUS_MESSAGES[status].format(max_iter=max_iter, nbad=int(info.nbad))
+            return False, LM_STATUS_MESSAGES[LmStatus.SINGULAR_HESSIAN]
+        return True, LM_STATUS_MESSAGES[LmStatus.CONVERGED]
+    return False, LM_STATUS_MESSAGES[status].format(max_iter=max_iter, nbad=int(info.nbad))
 
 
 _GEOMETRY_CODES = (ProblemCode.SRC_COINCIDENT, ProblemCode.DST_COINCIDENT, ProblemCode.SRC_COLLINEAR,
@@ -596,7 +590,7 @@ def fit_rotation(src, dst, src_cov=None, dst_cov=None, *, solver="lm", max_iter=
     else:
         converged, message = pipeline_status(info, max_iter)
     if info.singular_h:
-        converged, message = False, _STATUS_MESSAGES[LmStatus.SINGULAR_HESSIAN]
+        converged, message = False, LM_STATUS_MESSAGES[LmStatus.SINGULAR_HESSIAN]
     return RotationFit(R=R, cost=J, dof=3 * n - 3, covariance=cov, covariance_apriori=cov_ap,
                        iterations=info.iterations, converged=converged, message=message, solver=solver,
                        n_points=n, warnings=geometry_warnings)

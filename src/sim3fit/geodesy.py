@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._validate import RANGE_MAX, _as_float_array, as_covariances, as_points, range_message
+from ._validate import RANGE_MAX, _as_float_array, as_covariances, as_points, dense_covariance, is_dense_covariance, range_message
 from .results import SimilarityFit, _frozen
 from .transform import Similarity
 
@@ -309,7 +309,6 @@ def _mahalanobis(e, C):
 
 def _marginal_blocks(c, name, n):
     """The (N, 3, 3) diagonal blocks of a (3N, 3N) covariance (checked), or c as it is."""
-    from ._correlated import dense_covariance, is_dense_covariance
 
     if not is_dense_covariance(c):
         return c

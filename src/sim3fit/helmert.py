@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._provided import provide
 from ._validate import RANGE_MAX, OptionError, _as_float_array, range_message
 from .results import SimilarityFit, _frozen
 from .transform import Similarity
@@ -802,3 +803,9 @@ def parse_proj_helmert(text, *, epoch=None) -> HelmertParameters:
         raise ValueError(f"proj={projs[0]} is not a Helmert transformation: expected +proj=helmert, "
                          "+proj=molobadekas or +proj=pipeline")
     return _helmert_step(pairs, "helmert", epoch)
+
+
+# the methods Similarity.to_helmert / from_helmert and SimilarityFit.helmert (_provided.py)
+provide("Similarity.to_helmert", helmert_from_similarity)
+provide("Similarity.from_helmert", similarity_from_helmert)
+provide("SimilarityFit.helmert", helmert_estimate)

@@ -6,6 +6,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ._provided import provided
+from ._validate import as_covariances, as_points, dense_covariance, is_dense_covariance
 from .transform import Similarity
 
 __all__ = ["SimilarityFit", "RotationFit", "PARAMETER_NAMES", "PARAMETER_SETS"]
@@ -154,9 +156,7 @@ class SimilarityFit(_FitStatistics):
         adjusted coordinates, the residuals' covariance given the estimate, redundancy numbers,
         and the w- and τ-tests: :func:`sim3fit.diagnostics.point_diagnostics` (computed on
         request; the fit does not keep its data)."""
-        from .diagnostics import point_diagnostics
-
-        return point_diagnostics(self, src, dst, src_cov, dst_cov, in_fit=in_fit)
+        return provided("SimilarityFit.diagnostics")(self, src, dst, src_cov, dst_cov, in_fit=in_fit)
     def helmert(self, *, convention=None, exact=None, apriori=False, reference_point=None):
         """Helmert parameters (m, arcsec, ppm) with standard errors and correlations in mm, mas,
         ppb, propagated from ``covariance`` (``apriori=True``: ``covariance_apriori``) through the
@@ -164,9 +164,8 @@ class SimilarityFit(_FitStatistics):
         ``reference_point`` (3,) [m], e.g. the centroid ``src.mean(axis=0)``: the
         Molodensky–Badekas form about that point, X_B = T_P + P + scale·M·(X_A − P)
         (docs/geodesy.md)."""
-        from .helmert import helmert_estimate
-
-        return helmert_estimate(self, convention, exact, apriori=apriori, reference_point=reference_point)
+        return provided("SimilarityFit.helmert")(self, convention, exact, apriori=apriori,
+                                                 reference_point=reference_point)
 
     def apply_with_covariance(self, points, cov=None, *, apriori=False, full=False):
         """Transform further points by the estimate, y = s·R·x + t, with their covariance.
@@ -231,9 +230,6 @@ def _skew_rows(v):
 
 def _transformed_with_covariance(fit, points, cov, apriori, full):
     """SimilarityFit.apply_with_covariance (see there)."""
-    from ._correlated import dense_covariance, is_dense_covariance
-    from ._validate import as_covariances, as_points
-
     if not isinstance(apriori, (bool, np.bool_)) or not isinstance(full, (bool, np.bool_)):
         raise ValueError(f"apriori and full must be True or False, got {apriori!r}, {full!r}")
     x = as_points(points, "points", 1)

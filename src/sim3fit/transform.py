@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ._provided import provided
 from ._validate import OptionError, _as_float_array
 
 __all__ = ["Similarity", "rotation_from_rotvec", "rotation_angle"]
@@ -254,9 +255,7 @@ class Similarity:
         string): R = M, t = (tx, ty, tz) [m], s = 1 + s_ppm·1e-6 (docs/helmert.md); a
         Molodensky–Badekas set about P gives t = T + P − s·R·P (docs/geodesy.md). A small-angle
         set (no +exact) is refused unless orthonormalize=True, which takes the nearest rotation."""
-        from .helmert import similarity_from_helmert
-
-        return similarity_from_helmert(helmert, orthonormalize=orthonormalize)
+        return provided("Similarity.from_helmert")(helmert, orthonormalize=orthonormalize)
 
     def to_helmert(self, *, convention=None, exact=None, reference_point=None):
         """The Helmert parameters tx, ty, tz [m], rx, ry, rz [arcsec], s [ppm] of this similarity
@@ -264,9 +263,7 @@ class Similarity:
         True: +exact; False: PROJ's small-angle default); both must be given (docs/helmert.md).
         ``reference_point`` (px, py, pz) [m]: the Molodensky–Badekas form about that point,
         T = t + s·R·P − P (PROJ's +proj=molobadekas; docs/geodesy.md)."""
-        from .helmert import helmert_from_similarity
-
-        return helmert_from_similarity(self, convention, exact, reference_point)
+        return provided("Similarity.to_helmert")(self, convention, exact, reference_point)
 
     # --- operations ------------------------------------------------------
     def apply(self, points) -> np.ndarray:

@@ -12,7 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .results import no_p_value_note
+from ..results import no_p_value_note
+from ._common import add_reader_options
 
 _EPILOG = """\
 Inputs: two SINEX files (plain or .gz; SOLUTION/ESTIMATE STAX/STAY/STAZ with SOLUTION/MATRIX_ESTIMATE,
@@ -39,7 +40,6 @@ _FORMATS = ("auto", "sinex", "csv")
 
 def add_helmert_parser(sub):
     """Register the ``helmert`` sub-command on an argparse sub-parsers object."""
-    from .cli import _add_reader_options
 
     h = sub.add_parser("helmert", help="Helmert parameters between two station solutions (SINEX or CSV)",
                        description="Estimate the 7-parameter Helmert transformation B ≈ s·R·A + t between two "
@@ -79,7 +79,7 @@ def add_helmert_parser(sub):
                    "between stations; this gives the per-station outlier test (p(tau)), which the full (3N, 3N) "
                    "covariance does not have")
     h.add_argument("--json", action="store_true", help="print the result as JSON")
-    _add_reader_options(h)
+    add_reader_options(h)
     return h
 
 
@@ -127,14 +127,14 @@ class _Input:
                                  "takes geocentric (ECEF) coordinates in metres (for other data use sim3fit fit)")
 
     def _sinex(self, args):
-        from .sinex import SinexWarning, diagonal_blocks, match_sinex, read_sinex
+        from ..sinex import SinexWarning, diagonal_blocks, match_sinex, read_sinex
 
         if args.cov_unit is not None:
             raise ValueError("--cov-unit is for CSV files: SINEX covariances are in m² by the format")
         if args.delimiter != "auto" or args.id_column is not None:
             raise ValueError("--delimiter and --id-column are for CSV files; SINEX stations are paired by site")
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore", SinexWarning)  # reported from .warnings, once
+            warnings.simplefilter("ignore", SinexWarning)  # reported from ..warnings, once
             a = read_sinex(args.a, allow_no_matrix=args.allow_no_matrix)
             b = read_sinex(args.b, allow_no_matrix=args.allow_no_matrix)
         self.warnings += list(a.warnings) + list(b.warnings)
@@ -149,7 +149,7 @@ class _Input:
         self.real_covariances = True
 
     def _csv(self, args):
-        from .io import cov_unit_factor, id_column_argument, pair_rows, read_points_csv, with_cov_unit
+        from ..io import cov_unit_factor, id_column_argument, pair_rows, read_points_csv, with_cov_unit
 
         id_column_argument(args.id_column, "--id-column")
         for flag, given in (("--allow-no-matrix", args.allow_no_matrix), ("--station-blocks", args.station_blocks)):
@@ -211,8 +211,8 @@ def _chi2_sentence(fit):
 
 def run_helmert(args, out):
     """Run ``sim3fit helmert``; returns the exit code (errors raise ValueError / GeometryError)."""
-    from .fit import fit_similarity
-    from .geodesy import enu_residuals
+    from ..fit import fit_similarity
+    from ..geodesy import enu_residuals
 
     inp = _Input(args)
     for w in inp.warnings:

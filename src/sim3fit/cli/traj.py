@@ -62,7 +62,7 @@ def add_traj_parser(sub):
 
 def run_traj(args, out):
     """Run ``sim3fit traj``; returns the exit code (errors raise ValueError / GeometryError)."""
-    from .trajectory import TrajectoryWarning, evaluate, plot, read_trajectory
+    from ..trajectory import TrajectoryWarning, evaluate, plot, read_trajectory
 
     if args.n_align is not None and args.n_align < 3:
         raise ValueError(f"--n-align must be an integer >= 3, got {args.n_align}")
@@ -70,7 +70,7 @@ def run_traj(args, out):
         raise ValueError("--scale is for --align posyaw (sim3 always fits the scale, se3 never)")
     ref_format, est_format = (_file_format(args, "ref"), _file_format(args, "est"))
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", TrajectoryWarning)  # printed below from .warnings, one line each
+        warnings.simplefilter("ignore", TrajectoryWarning)  # printed below from ..warnings, one line each
         ref = read_trajectory(args.ref, ref_format)
         est = read_trajectory(args.est, est_format)
     for w in ref.warnings + est.warnings:

@@ -1,8 +1,4 @@
-"""The ``sim3fit`` command line.
-
-Exit codes: 0 success; 1 the fit ran but did not converge (or the geometry is degenerate);
-2 bad input (files, arguments, data). Errors are one line on stderr, never a traceback.
-"""
+"""``sim3fit fit SRC DST``: the fit of two point files, its report, JSON, residuals and the robust fit."""
 
 from __future__ import annotations
 
@@ -15,12 +11,9 @@ import warnings
 
 import numpy as np
 
-from ._cli_helmert import add_helmert_parser, run_helmert
-from ._cli_traj import add_traj_parser, run_traj
-from ._validate import RANGE_MAX, GeometryError, OptionError
-from .results import no_p_value_note
-
-EXIT_OK, EXIT_FIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
+from .._validate import RANGE_MAX, GeometryError
+from ..results import no_p_value_note
+from ._common import EXIT_FIT_FAILED, EXIT_OK, add_reader_options, read_points_of
 
 _CSV_FORMAT = """\
 CSV format: a header row, then one point per row. Columns x,y,z are required; an id column
@@ -47,41 +40,9 @@ them, the other's points must be declared exact with --exact.
 exit status: 0 success, 1 no convergence or degenerate fit, 2 bad input
 """
 
-_APPLY_EPILOG = """\
-TRANSFORM is the JSON written by 'sim3fit fit --json' (its R, t and s are used). POINTS is a CSV
-file in the format of 'sim3fit fit' (see 'sim3fit fit --help'); the output has the same columns,
-delimiter and ids, with x,y,z transformed, covariances propagated as s²·R·V·Rᵀ and the other
-columns copied unchanged.
 
-exit status: 0 success, 2 bad input
-"""
-
-_DELIMITER_CHOICES = ["auto", "comma", "semicolon", "tab", "whitespace", ",", ";"]
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse that reports usage errors in one line with exit status 2."""
-
-    def error(self, message):
-        raise _UsageError(f"{self.prog}: error: {message}")
-
-
-class _UsageError(Exception):
-    pass
-
-
-def _build_parser():
-    from . import __version__
-
-    p = _Parser(
-        prog="sim3fit",
-        description="Maximum-likelihood 3-D similarity (dst ≈ s·R·src + t) from points with "
-        "per-point anisotropic covariances (Hara, Niitsuma & Kanatani 2011).",
-        epilog="Run 'sim3fit COMMAND --help' for each command's options.",
-    )
-    p.add_argument("--version", action="version", version=f"sim3fit {__version__}")
-    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-
+def add_fit_parser(sub):
+    """Register the ``fit`` sub-command on an argparse sub-parsers object."""
     f = sub.add_parser("fit", help="fit a similarity between two point files",
                        description="Fit DST ≈ s·R·SRC + t to two point files (CSV, .npy or .npz).",
                        epilog=_FIT_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -112,75 +73,18 @@ def _build_parser():
                    help="with --robust: the noise level ε of the covariances (1: they are absolute); "
                    "default: estimated from the data")
     f.add_argument("--seed", type=int, default=0, help="with --robust: the seed of the sampler (default 0)")
-    _add_reader_options(f)
-
-    a = sub.add_parser("apply", help="transform points by a similarity written by 'sim3fit fit --json'",
-                       description="Transform the points of a CSV file by the similarity of TRANSFORM\n"
-                       "(x -> s·R·x + t, or its inverse), propagating their covariances.",
-                       epilog=_APPLY_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    a.add_argument("transform", metavar="TRANSFORM", help="JSON file with R, t and s ('sim3fit fit --json')")
-    a.add_argument("points", metavar="POINTS", help="point file (CSV, .npy or .npz) of the points to transform")
-    a.add_argument("-o", "--output", metavar="OUT", default=None,
-                   help="write the transformed points to this CSV file (default: standard output)")
-    a.add_argument("--orthonormalize", action="store_true",
-                   help="take the nearest rotation of an R printed with few digits (up to 1e-2 off a rotation)")
-    a.add_argument("--inverse", action="store_true",
-                   help="apply the inverse, x -> (1/s)·Rᵀ·(x - t): from DST's frame back to SRC's")
-    _add_reader_options(a)
-
-    r = sub.add_parser("reproduce", help="reproduce the paper's experiments",
-                       description="Reproduce the experiments of Hara, Niitsuma & Kanatani (2011).")
-    rsub = r.add_subparsers(dest="experiment", metavar="EXPERIMENT", parser_class=_Parser)
-    t2 = rsub.add_parser("table2", help="§7: the GPS data of Table 1, all methods beside the printed Table 2",
-                         description="Fit the paper's GPS data (Table 1 with its covariances, shipped "
-                         "with sim3fit) and print our results beside the printed Table 2.")
-    t2.add_argument("--json", action="store_true", help="print the comparison as JSON")
-    f2 = rsub.add_parser("fig2", help="§6: Monte Carlo of the stereo simulation, RMS errors vs σ with the KCR bound",
-                         description="Run the stereo simulation of §6 (scene: sim3fit.experiments.simulation.StereoScene) "
-                         "and write the RMS errors of eq. (34) for Methods 1-3 and the KCR lower bound as "
-                         "fig2.csv, fig2.json, fig2.png and fig2.svg.")
-    f2.add_argument("--trials", type=int, default=None, help="trials per σ (default 1000, as in the paper)")
-    f2.add_argument("--sigmas", type=float, nargs="+", default=None, metavar="SIGMA",
-                    help="image noise levels in pixels (default: the scene's 10 values)")
-    f2.add_argument("--seed", type=int, default=0, help="random seed (default 0); results do not depend on --workers")
-    f2.add_argument("--workers", type=int, default=None, help="parallel worker processes (default: all cores)")
-    f2.add_argument("--out", default="out", help="output folder (default ./out)")
-    f2.add_argument("--json", action="store_true", help="also print the table as JSON on stdout")
-    f2.add_argument("--no-plot", action="store_true", help="skip the figure (no matplotlib needed)")
-    f1 = rsub.add_parser("fig1", help="§6: the grid in both epochs with its error ellipsoids, and the stereo images",
-                         description="Draw the simulated scene like the paper's Fig. 1: fig1.png and fig1.svg.")
-    f1.add_argument("--out", default="out", help="output folder (default ./out)")
-    f1.add_argument("--sigma", type=float, default=1.0, help="image noise (px) for the ellipsoids (default 1)")
-    add_traj_parser(sub)
-    add_helmert_parser(sub)
-    return p, r
-
-
-def _add_reader_options(parser):
-    parser.add_argument("--delimiter", choices=_DELIMITER_CHOICES, default="auto",
-                        metavar="{auto,comma,semicolon,tab,whitespace}",
-                        help="the CSV files' delimiter (also ',' or ';'); whitespace: runs of spaces "
-                        "and tabs; default auto: found from each file's header line")
-    parser.add_argument("--id-column", default=None, metavar="NAME",
-                        help="the column holding the point ids (default: id, if the file has one)")
-
-
-def _read(path, args):
-    from .io import cov_unit_factor, read_points
-
-    unit = getattr(args, "cov_unit", None)  # sim3fit fit --cov-unit
-    return read_points(path, delimiter=args.delimiter, id_column=args.id_column,
-                       cov_unit=None if unit is None else cov_unit_factor(unit, "--cov-unit"))
+    add_reader_options(f)
+    return f
 
 
 class _FitInput:
     """The two files, which of their rows are paired, and the covariances given to the fit."""
 
     def __init__(self, args):
-        from .io import id_column_argument, pair_rows
+        from ..io import id_column_argument, pair_rows
 
         id_column_argument(args.id_column, "--id-column")  # names the option, not the function's argument
-        self.a, self.b = _read(args.src, args), _read(args.dst, args)
+        self.a, self.b = read_points_of(args.src, args), read_points_of(args.dst, args)
         self.rows_a, self.rows_b, self.ids, self.unmatched = pair_rows(self.a, self.b, args.allow_unmatched)
         n = len(self.rows_a)
         if n < 3:
@@ -272,6 +176,8 @@ def _take(array, rows, in_order):
 # "src contains NaN or Inf (first at point 3)"), and one that names none but is caused by one.
 _INDEXED_POINT = (re.compile(r"^(?P<side>src|dst)(?:_cov)?(?P<index>\[(?P<i>\d+)\]) "),
                   re.compile(r"^(?P<side>src|dst)(?:_cov)? contains NaN or Inf(?P<index> \(first at point (?P<i>\d+)\))$"))
+
+
 _MAGNITUDE = re.compile(r"^(?P<side>src|dst) has coordinates of magnitude ")
 
 
@@ -359,8 +265,8 @@ def _residuals_json(fit, inp):
             for k in range(e.shape[0])]
 
 
-def _cmd_fit(args, out):
-    from .fit import fit_similarity
+def run_fit(args, out):
+    from ..fit import fit_similarity
 
     if args.max_iter < 1:
         raise ValueError(f"--max-iter must be a positive integer, got {args.max_iter}")
@@ -435,7 +341,7 @@ def robust_options(args):
 
 def robust_fit(args, inp):
     """fit_similarity_robust of the paired points, with at least 4 of them."""
-    from .robust import fit_similarity_robust
+    from ..robust import fit_similarity_robust
 
     n = len(inp.src)
     if n < 4:
@@ -484,154 +390,3 @@ def robust_json(robust, inp):
                "statistic": finite_or_none(test.statistic[k]), "p_value": float(test.p_value[k]),
                "inlier": bool(robust.inliers[k])} for k in range(len(inp.src))]
     return summary, points
-
-
-def _cmd_apply(args, out):
-    from .io import id_column_argument, read_similarity_json, write_points_csv
-
-    id_column_argument(args.id_column, "--id-column")
-    transform = read_similarity_json(args.transform, orthonormalize=args.orthonormalize)
-    ps = _read(args.points, args)
-    if args.inverse:
-        transform = transform.inverse()
-    R, s = transform.R, transform.s
-    with np.errstate(over="ignore", invalid="ignore"):  # overflow is reported below, per line
-        points = transform.apply(ps.points)
-        cov = None
-        if ps.cov is not None:
-            cov = s * s * (R @ ps.cov @ R.T)
-            cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))  # exactly symmetric, as written
-    bad = ~np.isfinite(points).all(axis=1)
-    if cov is not None:
-        bad |= ~np.isfinite(cov).all(axis=(1, 2))
-    if bad.any():
-        r = int(np.argmax(bad))
-        where = f"line {ps.lines[r]}" if ps.lines is not None else f"row {r}"
-        raise ValueError(f"{ps.source}: {where}: the transformed point or covariance is beyond "
-                         "float64's range")
-    if args.output is None:
-        write_points_csv(out, points, cov, ps.ids, like=ps)
-        return EXIT_OK
-    try:
-        f = open(args.output, "w", newline="", encoding="utf-8")
-    except OSError as exc:
-        raise ValueError(f"-o {args.output}: cannot write ({exc.strerror or exc})") from None
-    with f:
-        write_points_csv(f, points, cov, ps.ids, like=ps)
-    out.write(f"wrote {args.output}: {len(ps)} point(s)"
-              + (", covariances propagated" if cov is not None else "") + "\n")
-    return EXIT_OK
-
-
-def _cmd_reproduce(args, out, parser):
-    from .experiments import reproduce
-
-    if args.experiment == "table2":
-        result = reproduce.table2()
-        if args.json:
-            out.write(json.dumps(result, indent=2) + "\n")
-        else:
-            out.write(reproduce.format_table2(result) + "\n")
-        return EXIT_OK
-    if args.experiment == "fig2":
-        return _cmd_fig2(args, out)
-    if args.experiment == "fig1":
-        from .experiments.montecarlo import plot_fig1
-
-        if not (args.sigma > 0):
-            raise ValueError(f"--sigma must be positive, got {args.sigma}")
-        paths = plot_fig1(out_dir=_out_dir(args.out), sigma=args.sigma)
-        out.write("wrote " + ", ".join(str(p) for p in paths) + "\n")
-        return EXIT_OK
-    parser.print_help(out)
-    return EXIT_BAD_INPUT
-
-
-def _out_dir(path):
-    from pathlib import Path
-
-    d = Path(path)
-    try:
-        d.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ValueError(f"--out {path}: cannot create the folder ({exc.strerror})") from None
-    return d
-
-
-def _cmd_fig2(args, out):
-    from .experiments import montecarlo
-
-    if args.trials is not None and args.trials < 1:
-        raise ValueError(f"--trials must be a positive integer, got {args.trials}")
-    if args.workers is not None and args.workers < 1:
-        raise ValueError(f"--workers must be a positive integer, got {args.workers}")
-    if args.seed < 0:
-        raise ValueError(f"--seed must be non-negative, got {args.seed}")
-    d = _out_dir(args.out)
-    result = montecarlo.run_fig2(sigmas=args.sigmas, trials=args.trials, seed=args.seed,
-                                 workers=args.workers, progress=montecarlo.TqdmProgress())
-    result.to_csv(d / "fig2.csv")
-    result.to_json(d / "fig2.json")
-    written = [d / "fig2.csv", d / "fig2.json"]
-    if not args.no_plot:
-        written += list(montecarlo.plot_fig2(result, d))
-    if args.json:
-        out.write(json.dumps(result.to_dict(), indent=2) + "\n")
-    else:
-        out.write(result.table() + "\n")
-    out.write("wrote " + ", ".join(str(p) for p in written) + "\n")
-    return EXIT_OK
-
-
-# The command line's flag for each option that an OptionError of the library names, by command
-# (tests/test_cli_messages.py: every OptionError the library raises has one where it can occur).
-OPTION_FLAGS = {
-    ("fit", "allow_unmatched"): "--allow-unmatched",
-    ("helmert", "allow_no_matrix"): "--allow-no-matrix",
-    ("helmert", "allow_unmatched"): "--allow-unmatched",
-    ("apply", "orthonormalize"): "--orthonormalize",
-}
-
-
-def main(argv=None) -> int:
-    parser, reproduce_parser = _build_parser()
-    out = sys.stdout
-    try:
-        args = parser.parse_args(argv)
-        if args.command == "fit":
-            return _cmd_fit(args, out)
-        if args.command == "apply":
-            return _cmd_apply(args, out)
-        if args.command == "reproduce":
-            return _cmd_reproduce(args, out, reproduce_parser)
-        if args.command == "traj":
-            return run_traj(args, out)
-        if args.command == "helmert":
-            return run_helmert(args, out)
-        parser.print_help(out)
-        return EXIT_BAD_INPUT
-    except _UsageError as exc:
-        print(str(exc), file=sys.stderr)
-        return EXIT_BAD_INPUT
-    except GeometryError as exc:
-        print(f"sim3fit: degenerate geometry: {exc}", file=sys.stderr)
-        return EXIT_FIT_FAILED
-    except OptionError as exc:  # the remedy named as this command line's flag
-        flag = OPTION_FLAGS.get((args.command, exc.option))
-        print(f"sim3fit: error: {exc.naming(flag) if flag else exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    except (ValueError, NotImplementedError) as exc:
-        print(f"sim3fit: error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    except KeyboardInterrupt:
-        print("sim3fit: interrupted", file=sys.stderr)
-        return 130
-    except BrokenPipeError:
-        return EXIT_OK
-    except Exception as exc:  # a bug: still one line, no traceback
-        print(f"sim3fit: internal error ({type(exc).__name__}: {exc}); please report it", file=sys.stderr)
-        return EXIT_INTERNAL
-
-
-if __name__ == "__main__":
-    sys.exit(main())
