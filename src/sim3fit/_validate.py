@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import scipy.linalg as sla
 
@@ -312,3 +314,30 @@ def dense_covariance(c, name, n):
         raise ValueError(f"{name} is not positive semi-definite: its leading {k}×{k} block, through "
                          f"{_point(k - 1)}, has a negative eigenvalue beyond rounding{detail}")
     return 0.5 * (a + a.T)
+
+
+# --- the options every fit shares ----------------------------------------------------------------
+
+_MAX_COUNT = 2**31 - 1  # what the core's int counts hold
+_MAX_THREADS = 4096
+
+
+def thread_count(threads):
+    """The thread count of one call: `threads` if given, else the process default."""
+    if threads is None:
+        return _core.get_num_threads()
+    if not (isinstance(threads, (int, np.integer)) and not isinstance(threads, bool) and threads >= 1):
+        raise ValueError(f"threads must be a positive integer or None, got {threads!r}")
+    return int(min(threads, _MAX_THREADS))
+
+
+def check_max_iter(max_iter):
+    if not (isinstance(max_iter, (int, np.integer)) and not isinstance(max_iter, bool) and max_iter >= 1):
+        raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+    return int(min(max_iter, _MAX_COUNT))
+
+
+def check_gtol(gtol):
+    if not (isinstance(gtol, (int, float, np.integer, np.floating)) and not isinstance(gtol, bool)
+            and math.isfinite(gtol) and gtol >= 0):
+        raise ValueError(f"gtol must be a finite number >= 0, got {gtol!r}")

@@ -17,9 +17,11 @@ from ._provided import provided
 from ._core import DefectKind, LmStatus, ProblemCode
 from ._fns import fns_outcome
 from ._validate import COVARIANCE_FORMS, NEAR_COLLINEAR_RATIO, _as_float_array, covariance_array, points_shape_message
-from .fit import (_GEOMETRY_CODES, METHODS, _check_gtol, _check_max_iter, _kernel_array, _threads,
-                  pipeline_problem, pipeline_status, pipeline_warnings)
-from .results import PARAMETER_NAMES, SimilarityFit, _frozen
+from .fit import _GEOMETRY_CODES, METHODS, pipeline_problem, pipeline_status, pipeline_warnings
+from ._arrays import core_array
+from ._validate import check_gtol, check_max_iter, thread_count
+from .results import PARAMETER_NAMES, SimilarityFit
+from ._arrays import read_only
 
 __all__ = ["fit_similarity_batch", "SimilarityFitBatch", "BAD_INPUT", "DEGENERATE"]
 
@@ -86,7 +88,7 @@ class SimilarityFitBatch:
 
     def __post_init__(self):
         for name in ("R", "t", "s", "cost", "covariance", "covariance_apriori"):
-            object.__setattr__(self, name, _frozen(getattr(self, name)))
+            object.__setattr__(self, name, read_only(getattr(self, name)))
         for name in ("iterations", "converged", "status", "dof", "n_points"):
             v = getattr(self, name)
             if name in ("dof", "n_points") and np.ndim(v) == 0:
@@ -113,11 +115,11 @@ class SimilarityFitBatch:
     def noise_level(self) -> np.ndarray:
         """ε̂ per problem; inf for a problem that could not be fitted (cost inf, also at dof 0)."""
         with np.errstate(divide="ignore"):
-            return _frozen(np.sqrt(2.0 * self.cost / self.dof))
+            return read_only(np.sqrt(2.0 * self.cost / self.dof))
 
     @property
     def std_errors(self) -> np.ndarray:
-        return _frozen(np.sqrt(np.clip(np.diagonal(self.covariance, axis1=1, axis2=2), 0.0, None)))
+        return read_only(np.sqrt(np.clip(np.diagonal(self.covariance, axis1=1, axis2=2), 0.0, None)))
 
     @property
     def p_value(self) -> np.ndarray:
@@ -127,7 +129,7 @@ class SimilarityFitBatch:
         dof = np.broadcast_to(self.dof, self.cost.shape)
         with np.errstate(invalid="ignore"):
             p = chdtrc(np.maximum(dof, 1), 2.0 * self.cost)
-        return _frozen(np.where(np.isfinite(self.cost), p, 0.0))
+        return read_only(np.where(np.isfinite(self.cost), p, 0.0))
 
     @property
     def parameter_names(self):
@@ -198,7 +200,7 @@ def _batch_covariances(c, name, B, N, other, other_given):
     if a is None or a.ndim == 0 or a.shape in ((1,), (3, 3), (N,), (N, 3), (N, 3, 3), (1, 3, 3)):
         return covariance_array(a, name, N, other, other_given)[None]  # one form for all problems
     if a.ndim == 4 and a.shape[2:] == (3, 3) and a.shape[0] in (1, B) and a.shape[1] in (1, N):
-        return _kernel_array(a)
+        return core_array(a)
     if a.shape in ((B, N), (B, N, 3)):
         out = np.zeros((B, N, 3, 3))
         for k in range(3):
@@ -271,12 +273,12 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    max_iter = _check_max_iter(max_iter)
-    _check_gtol(gtol)
-    nthreads = _threads(threads)
+    max_iter = check_max_iter(max_iter)
+    check_gtol(gtol)
+    nthreads = thread_count(threads)
     _warn_if_dask(src=src, dst=dst, src_cov=src_cov, dst_cov=dst_cov)
-    src = _kernel_array(_as_float_array(src, "src"))
-    dst = _kernel_array(_as_float_array(dst, "dst"))
+    src = core_array(_as_float_array(src, "src"))
+    dst = core_array(_as_float_array(dst, "dst"))
     if src.ndim != 3 or src.shape[2] != 3:
         raise ValueError(points_shape_message("src", src.shape, batch=True))
     if dst.shape != src.shape:

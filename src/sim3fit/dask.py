@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import batch as _batch
-from ._validate import _as_float_array
+from ._validate import _as_float_array, check_gtol, check_max_iter, thread_count
 
 __all__ = ["fit_similarity_batch", "DaskSimilarityFitBatch"]
 
@@ -199,9 +199,9 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
     _, da = _dask()
     if method not in _batch.METHODS:
         raise ValueError(f"method must be one of {_batch.METHODS}, got {method!r}")
-    max_iter = _batch._check_max_iter(max_iter)
-    _batch._check_gtol(gtol)
-    threads = _batch._threads(threads)
+    max_iter = check_max_iter(max_iter)
+    check_gtol(gtol)
+    threads = thread_count(threads)
     if chunks is not None and (isinstance(chunks, bool) or not isinstance(chunks, (int, np.integer)) or chunks < 1):
         raise ValueError(f"chunks must be a positive integer (problems per block) or None, got {chunks!r}")
     src = _as_dask(src, "src", chunks, da)

@@ -33,8 +33,11 @@ from . import _core
 from ._provided import provide
 from ._validate import _as_float_array, as_covariances, as_points
 from .batch import SimilarityFitBatch, _batch_covariances
-from .fit import _kernel_array, _threads, fit_similarity
-from .results import SimilarityFit, _frozen
+from .fit import fit_similarity
+from ._arrays import core_array
+from ._validate import thread_count
+from .results import SimilarityFit
+from ._arrays import read_only
 
 __all__ = ["PointDiagnostics", "OutlierTest", "SnoopingStep", "DataSnooping", "point_diagnostics",
            "data_snooping"]
@@ -209,7 +212,7 @@ _FIELDS = {"residual": "residuals", "mahalanobis": "mahalanobis_sq", "src_adjust
 
 
 def _from_core(out, in_fit, dof, cost, npar):
-    fields = {name: _frozen(out[key]) for key, name in _FIELDS.items()}
+    fields = {name: read_only(out[key]) for key, name in _FIELDS.items()}
     fields["test_dof"] = _readonly(out["rank"], np.int64)
     return PointDiagnostics(**fields, in_fit=_readonly(in_fit, bool), dof=int(dof), cost=cost, n_params=npar)
 
@@ -270,7 +273,7 @@ def point_diagnostics(fit, src, dst, src_cov=None, dst_cov=None, *, in_fit=None,
                          + (" (in_fit selects them)" if mask is not None else ""))
     npar = 6 if fit.fix_scale else 7
     out = _core.point_diagnostics(src, dst, Vs, Vd, np.ascontiguousarray(fit.R), np.ascontiguousarray(fit.t),
-                                  float(fit.s), npar, mask, _threads(threads))
+                                  float(fit.s), npar, mask, thread_count(threads))
     status = out["status"]
     if status == _core.DiagnosticsStatus.SINGULAR_HESSIAN:
         raise ValueError("the Gauss-Newton Hessian is singular at the estimate: the parameters are not "
@@ -294,8 +297,8 @@ def batch_diagnostics(fits, src, dst, src_cov=None, dst_cov=None, *, threads=Non
         raise ValueError(f"fits must be a sim3fit.SimilarityFitBatch, got {type(fits).__name__}")
     if fits.method != "ml":
         raise ValueError(f"diagnostics need the ML estimate (method='ml'), got {fits.method!r}")
-    src = _kernel_array(_as_float_array(src, "src"))
-    dst = _kernel_array(_as_float_array(dst, "dst"))
+    src = core_array(_as_float_array(src, "src"))
+    dst = core_array(_as_float_array(dst, "dst"))
     B, N = len(fits), fits.n_points
     if src.shape != (B, N, 3) or dst.shape != (B, N, 3):
         raise ValueError(f"src and dst must have the batch's shape ({B}, {N}, 3), got {src.shape} and {dst.shape}")
@@ -303,7 +306,7 @@ def batch_diagnostics(fits, src, dst, src_cov=None, dst_cov=None, *, threads=Non
     Vd = _batch_covariances(dst_cov, "dst_cov", B, N, "src_cov", src_cov is not None)
     npar = 6 if fits.fix_scale else 7
     out = _core.point_diagnostics_batch(src, dst, Vs, Vd, np.ascontiguousarray(fits.R), np.ascontiguousarray(fits.t),
-                                        np.ascontiguousarray(fits.s), npar, _threads(threads))
+                                        np.ascontiguousarray(fits.s), npar, thread_count(threads))
     return _from_core(out, np.ones((B, N), bool), fits.dof, _readonly(np.array(fits.cost)), npar)
 
 

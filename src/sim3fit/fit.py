@@ -8,7 +8,6 @@ radians, the user's units, and 1.
 
 from __future__ import annotations
 
-import math
 import warnings as _warnings
 
 import numpy as np
@@ -16,13 +15,14 @@ import numpy as np
 from . import _core
 from ._core import LmStatus, ProblemCode
 
+from ._arrays import read_only
 from ._correlated import fit_similarity_correlated
 from ._fns import fns_outcome
 from ._validate import (DEFECT_MESSAGES, NEAR_COLLINEAR_RATIO, RANGE_MAX, GeometryError, GeometryWarning,
                         _as_float_array, as_covariances, as_points, covariance_array, coincident_message,
                         collinear_message, is_dense_covariance, not_psd_message, range_message,
-                        points_shape_message, LM_STATUS_MESSAGES)
-from .results import PARAMETER_SETS, RotationFit, SimilarityFit, _frozen
+                        points_shape_message, LM_STATUS_MESSAGES, check_gtol, check_max_iter, thread_count)
+from .results import PARAMETER_SETS, RotationFit, SimilarityFit
 from .transform import Similarity
 
 __all__ = ["fit_similarity", "fit_rotation", "kcr_bound", "METHODS", "set_num_threads", "get_num_threads"]
@@ -73,37 +73,20 @@ def get_num_threads():
 
 # Counts beyond these are the same as these (the core takes C ints): an iteration limit of 2³¹ − 1
 # never binds, and no machine has more threads than this.
-_MAX_COUNT = 2**31 - 1
-_MAX_THREADS = 4096
 
 
-def _threads(threads):
-    """The thread count of one call: `threads` if given, else the process default."""
-    if threads is None:
-        return _core.get_num_threads()
-    if not (isinstance(threads, (int, np.integer)) and not isinstance(threads, bool) and threads >= 1):
-        raise ValueError(f"threads must be a positive integer or None, got {threads!r}")
-    return int(min(threads, _MAX_THREADS))
 
 
 def _check_options(method, max_iter, gtol=0.0):
     """The options every fit shares; returns max_iter as the core takes it."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    _check_gtol(gtol)
-    return _check_max_iter(max_iter)
+    check_gtol(gtol)
+    return check_max_iter(max_iter)
 
 
-def _check_max_iter(max_iter):
-    if not (isinstance(max_iter, (int, np.integer)) and not isinstance(max_iter, bool) and max_iter >= 1):
-        raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
-    return int(min(max_iter, _MAX_COUNT))
 
 
-def _check_gtol(gtol):
-    if not (isinstance(gtol, (int, float, np.integer, np.floating)) and not isinstance(gtol, bool)
-            and math.isfinite(gtol) and gtol >= 0):
-        raise ValueError(f"gtol must be a finite number >= 0, got {gtol!r}")
 
 
 def _check_init(init):
@@ -212,7 +195,7 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
                          "closed form (or starts from Method 1 by definition) and takes none")
     if init is not None:
         _check_init(init)
-    nthreads = _threads(threads)
+    nthreads = thread_count(threads)
     if is_dense_covariance(src_cov) or is_dense_covariance(dst_cov):  # correlated points: _correlated.py
         if rotation_axis is not None:
             raise ValueError("rotation_axis is not available with a (3N, 3N) covariance; give per-point covariances")
@@ -268,7 +251,7 @@ def _fit_translation_only(src, dst, src_cov, dst_cov, method, init, rotation_axi
                          "form and takes none")
     if rotation_axis is not None:
         raise ValueError("rotation_axis restricts the rotation, which parameters='translation' fixes at R = I")
-    _threads(threads)
+    thread_count(threads)
     return fit_translation(src, dst, src_cov, dst_cov)
 
 
@@ -336,7 +319,7 @@ def _fit_about_axis(src, dst, src_cov, dst_cov, axis, fix_scale, init, max_iter,
                        for C in (cov_ap, cov))
     fit = _compiled_result(info, R, t, s, J, cov_ap, cov, grad, Vs, Vd, "ml", max_iter, fix_scale, npar, n,
                            nfit=npar - 2)
-    object.__setattr__(fit, "rotation_axis", _frozen(axis))
+    object.__setattr__(fit, "rotation_axis", read_only(axis))
     return fit
 
 
@@ -439,10 +422,6 @@ def _light_points(x, name):
 _F64 = np.dtype(np.float64)
 
 
-def _kernel_array(a):
-    """a as the core reads it: C-contiguous and aligned float64 (copied only if it is not)."""
-    f = a.flags
-    return a if f.c_contiguous and f.aligned else np.array(a, order="C")
 
 
 def pipeline_problem(info, Vs, Vd, names=("src", "dst"), centred=True):
@@ -538,7 +517,7 @@ def _compiled_result(info, R, t, s, J, cov_ap, cov, grad, Vs, Vd, method, max_it
     else:
         converged, message = pipeline_status(info, max_iter)
     if nfit is not None:  # arrays computed here (a change of frame): read-only like the core's
-        R, t, cov, cov_ap, grad = (_frozen(a) for a in (R, t, cov, cov_ap, grad))
+        R, t, cov, cov_ap, grad = (read_only(a) for a in (R, t, cov, cov_ap, grad))
     return SimilarityFit._trusted(
         R=R, t=t, s=s, cost=J, dof=3 * n - (npar if nfit is None else nfit), covariance=cov, covariance_apriori=cov_ap,
         iterations=info.iterations, converged=converged, message=message, method=method, n_points=n,
@@ -574,9 +553,9 @@ def fit_rotation(src, dst, src_cov=None, dst_cov=None, *, solver="lm", max_iter=
     """
     if solver not in ("lm", "fns"):
         raise ValueError(f"solver must be 'lm' or 'fns', got {solver!r}")
-    max_iter = _check_max_iter(max_iter)
-    _check_gtol(gtol)
-    nthreads = _threads(threads)
+    max_iter = check_max_iter(max_iter)
+    check_gtol(gtol)
+    nthreads = thread_count(threads)
     src, dst, Vs, Vd = _compiled_inputs(src, dst, src_cov, dst_cov)
     n = src.shape[0]
     fields, run = _core.fit_rotation(src, dst, Vs, Vd, 0 if solver == "lm" else 1, int(max_iter), float(gtol),

@@ -20,7 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._validate import RANGE_MAX, _as_float_array, as_covariances, as_points, dense_covariance, is_dense_covariance, range_message
-from .results import SimilarityFit, _frozen
+from .results import SimilarityFit
+from ._arrays import read_only
 from .transform import Similarity
 
 __all__ = ["ELLIPSOIDS", "geodetic_to_ecef", "ecef_to_geodetic", "enu_rotation", "enu_residuals",
@@ -197,7 +198,7 @@ class StationResiduals:
     def __post_init__(self):
         for name in ("ecef", "enu", "latitude", "longitude", "height", "cov_ecef", "cov_enu", "outlier_test"):
             if getattr(self, name) is not None:
-                object.__setattr__(self, name, _frozen(getattr(self, name)))
+                object.__setattr__(self, name, read_only(getattr(self, name)))
         if self.outlier_test is not None and self.outlier_test.shape != (len(self.enu),):
             raise ValueError(f"outlier_test must have one value per station ({len(self.enu)}), got shape "
                              f"{self.outlier_test.shape}")
@@ -205,19 +206,19 @@ class StationResiduals:
     @property
     def horizontal(self) -> np.ndarray:
         """(N,) horizontal length sqrt(east² + north²) [m]."""
-        return _frozen(np.hypot(self.enu[:, 0], self.enu[:, 1]))
+        return read_only(np.hypot(self.enu[:, 0], self.enu[:, 1]))
 
     @property
     def vertical(self) -> np.ndarray:
         """(N,) up component [m]."""
-        return _frozen(self.enu[:, 2])
+        return read_only(self.enu[:, 2])
 
     @property
     def sigma_enu(self) -> np.ndarray:
         """(N, 3) standard deviations of east, north, up [m] (None without covariances)."""
         if self.cov_enu is None:
             return None
-        return _frozen(np.sqrt(np.clip(np.diagonal(self.cov_enu, axis1=1, axis2=2), 0.0, None)))
+        return read_only(np.sqrt(np.clip(np.diagonal(self.cov_enu, axis1=1, axis2=2), 0.0, None)))
 
     @property
     def horizontal_chi2(self) -> np.ndarray:
@@ -225,7 +226,7 @@ class StationResiduals:
         the true one); inf where C_hh is singular, None without covariances."""
         if self.cov_enu is None:
             return None
-        return _frozen(_mahalanobis(self.enu[:, :2], self.cov_enu[:, :2, :2]))
+        return read_only(_mahalanobis(self.enu[:, :2], self.cov_enu[:, :2, :2]))
 
     @property
     def vertical_z(self) -> np.ndarray:
@@ -236,7 +237,7 @@ class StationResiduals:
         sd = self.sigma_enu[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             z = np.where(sd > 0, self.enu[:, 2] / np.where(sd > 0, sd, 1.0), np.inf)
-        return _frozen(z)
+        return read_only(z)
 
     def table(self) -> str:
         """A text table: station, latitude, longitude, east, north, up [mm] (with σ), horizontal

@@ -32,7 +32,8 @@ import numpy as np
 
 from ._provided import provide
 from ._validate import RANGE_MAX, OptionError, _as_float_array, range_message
-from .results import SimilarityFit, _frozen
+from .results import SimilarityFit
+from ._arrays import read_only
 from .transform import Similarity
 
 __all__ = ["HelmertParameters", "HelmertEstimate", "parse_proj_helmert", "helmert_from_similarity",
@@ -478,11 +479,11 @@ class HelmertEstimate:
     fixed_rotation: bool = False
 
     def __post_init__(self):
-        object.__setattr__(self, "covariance", _frozen(self.covariance))
+        object.__setattr__(self, "covariance", read_only(self.covariance))
 
     @property
     def std_errors(self) -> np.ndarray:
-        return _frozen(np.sqrt(np.clip(np.diag(self.covariance), 0.0, None)))
+        return read_only(np.sqrt(np.clip(np.diag(self.covariance), 0.0, None)))
 
     @property
     def correlation(self) -> np.ndarray:
@@ -490,7 +491,7 @@ class HelmertEstimate:
         inv = np.divide(1.0, sd, out=np.zeros_like(sd), where=sd > 0)
         corr = self.covariance * np.outer(inv, inv)
         np.fill_diagonal(corr, 1.0)
-        return _frozen(np.clip(corr, -1.0, 1.0))
+        return read_only(np.clip(corr, -1.0, 1.0))
 
     def to_dict(self) -> dict:
         """JSON-ready: the parameters (as :meth:`HelmertParameters.to_dict`), ``std_errors`` by

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ._arrays import read_only
 from ._provided import provided
 from ._validate import as_covariances, as_points, dense_covariance, is_dense_covariance
 from .transform import Similarity
@@ -25,11 +26,6 @@ def no_p_value_note(why):
             "estimated noise level ε̂")
 
 
-def _frozen(a, dtype=float):
-    """A read-only copy of a (as dtype; None keeps a's): the arrays of the immutable results."""
-    a = np.array(a, dtype=dtype)
-    a.setflags(write=False)
-    return a
 
 
 def _jsonable(v):
@@ -50,7 +46,7 @@ class _FitStatistics:
 
     @property
     def std_errors(self) -> np.ndarray:
-        return _frozen(np.sqrt(np.clip(np.diag(self.covariance), 0.0, None)))
+        return read_only(np.sqrt(np.clip(np.diag(self.covariance), 0.0, None)))
 
     @property
     def p_value(self) -> float:
@@ -121,7 +117,7 @@ class SimilarityFit(_FitStatistics):
         for name in _ARRAY_FIELDS:
             v = getattr(self, name)
             if v is not None:
-                object.__setattr__(self, name, _frozen(v))
+                object.__setattr__(self, name, read_only(v))
         if self.parameters is None:
             object.__setattr__(self, "parameters", "rigid" if self.fix_scale else "similarity")
 
@@ -274,7 +270,7 @@ def _transformed_with_covariance(fit, points, cov, apriori, full):
     out = 0.5 * (out + np.swapaxes(out, -1, -2))
     if not (np.all(np.isfinite(y)) and np.all(np.isfinite(out))):
         raise ValueError("points: the transformed points or their covariances are beyond float64's range")
-    return _frozen(y), _frozen(out)
+    return read_only(y), read_only(out)
 
 
 @dataclass(frozen=True, eq=False)
@@ -299,7 +295,7 @@ class RotationFit(_FitStatistics):
 
     def __post_init__(self):
         for name in ("R", "covariance", "covariance_apriori"):
-            object.__setattr__(self, name, _frozen(getattr(self, name)))
+            object.__setattr__(self, name, read_only(getattr(self, name)))
 
     @property
     def axis_angle(self):

@@ -23,7 +23,8 @@ import numpy as np
 
 from . import _core
 from ._validate import GeometryError
-from .results import SimilarityFit, _frozen
+from .results import SimilarityFit
+from ._arrays import read_only
 
 __all__ = ["RobustFit", "RobustFitBatch", "fit_similarity_robust", "fit_similarity_robust_batch"]
 
@@ -54,7 +55,7 @@ def _options(noise_level, inlier_probability, confidence, max_trials, min_trials
     """The checked options as the core takes them (after fix_scale's npar)."""
     from scipy.special import chdtri  # the χ² quantile without importing scipy.stats (~1 s)
 
-    from .fit import _check_max_iter
+    from ._validate import check_max_iter
 
     if noise_level is not None:
         if not (isinstance(noise_level, (int, float, np.integer, np.floating)) and not isinstance(noise_level, bool)
@@ -67,7 +68,7 @@ def _options(noise_level, inlier_probability, confidence, max_trials, min_trials
     if not (isinstance(seed, (int, np.integer)) and not isinstance(seed, bool) and 0 <= seed < 2**64):
         raise ValueError(f"seed must be an integer in [0, 2**64), got {seed!r}")
     kappa = _number(min_inlier_ratio, "min_inlier_ratio", 0.0, 1.0, hi_open=False)
-    max_iter = _check_max_iter(max_iter)
+    max_iter = check_max_iter(max_iter)
     c = float(chdtri(3, 1.0 - p))  # χ²₃(p)
     return dict(noise_level=0.0 if noise_level is None else float(noise_level), chi2=c,
                 confidence=confidence, max_trials=max_trials, min_trials=min_trials, min_inlier_ratio=kappa,
@@ -261,7 +262,7 @@ def fit_similarity_robust(src, dst, src_cov=None, dst_cov=None, *, noise_level=N
     fields, mask, n_in, trials, lo, stop, eps, refinements, refined = _core.fit_robust(src, dst, Vs, Vd, npar, **opts)
     if stop in (_core.RobustStop.NO_MODEL, _core.RobustStop.FEW_INLIERS):
         _raise_no_model(stop, n)
-    inliers = _frozen(mask.view(bool), None)
+    inliers = read_only(mask.view(bool), None)
     sub = lambda V: V if V.shape[0] == 1 else V[inliers]
     try:
         fit = _compiled_result(*fields, sub(Vs), sub(Vd), "ml", opts["max_iter"], fix_scale, npar, int(n_in),
@@ -306,14 +307,15 @@ def fit_similarity_robust_batch(src, dst, src_cov=None, dst_cov=None, *, noise_l
     sampled with seed + b. Points must be finite (checked); a problem whose inliers are
     degenerate or whose fit fails has converged False."""
     from .batch import _batch_covariances
-    from .fit import _kernel_array, _threads
+    from ._arrays import core_array
+    from ._validate import thread_count
     from ._validate import _as_float_array, covariance_defects
 
     opts, _ = _options(noise_level, inlier_probability, confidence, max_trials, min_trials, seed, min_inlier_ratio,
                        max_iter)
-    nthreads = _threads(threads)
-    src = _kernel_array(_as_float_array(src, "src"))
-    dst = _kernel_array(_as_float_array(dst, "dst"))
+    nthreads = thread_count(threads)
+    src = core_array(_as_float_array(src, "src"))
+    dst = core_array(_as_float_array(dst, "dst"))
     if src.ndim != 3 or src.shape[2] != 3 or src.shape[1] < 4:
         raise ValueError(f"src must have shape (B, N, 3) with N >= 4, got {src.shape}")
     if dst.shape != src.shape:
@@ -333,9 +335,9 @@ def fit_similarity_robust_batch(src, dst, src_cov=None, dst_cov=None, *, noise_l
     stop = info[:, 0].astype(int)
     converged = ((info[:, 1] == 0) & (info[:, 2] == _core.LmStatus.CONVERGED) & (info[:, 3] != 0)
                  & (stop <= int(_core.RobustStop.MAX_TRIALS)))
-    return RobustFitBatch(R=_frozen(out["R"]), t=_frozen(out["t"]), s=_frozen(out["s"]), cost=_frozen(out["cost"]),
-                          inliers=_frozen(out["inliers"].view(bool), None),
-                          n_inliers=_frozen(out["counts"][:, 0], np.int64),
-                          trials=_frozen(out["counts"][:, 1], np.int64), noise_level=_frozen(out["noise_level"]),
+    return RobustFitBatch(R=read_only(out["R"]), t=read_only(out["t"]), s=read_only(out["s"]), cost=read_only(out["cost"]),
+                          inliers=read_only(out["inliers"].view(bool), None),
+                          n_inliers=read_only(out["counts"][:, 0], np.int64),
+                          trials=read_only(out["counts"][:, 1], np.int64), noise_level=read_only(out["noise_level"]),
                           stop_reason=tuple(_STOP_NAMES[_core.RobustStop(k)] for k in stop),
-                          converged=_frozen(converged, None))
+                          converged=read_only(converged, None))

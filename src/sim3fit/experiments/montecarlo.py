@@ -38,7 +38,7 @@ from dataclasses import asdict, dataclass, field, fields
 import numpy as np
 
 from ..fit import METHODS, fit_similarity, kcr_bound
-from ..results import _frozen as _ro
+from .._arrays import read_only as _ro
 from .simulation import (StereoScene, covariance_model, default_scene, simulate_trial, true_covariances,
                          true_image_points, true_points)
 from ..transform import rotation_angle

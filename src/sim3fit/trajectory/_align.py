@@ -15,7 +15,8 @@ import numpy as np
 
 from .. import fit as _fit
 from .._validate import GeometryError
-from ..results import SimilarityFit, _frozen
+from ..results import SimilarityFit
+from .._arrays import read_only
 from ..transform import Similarity
 from ._trajectory import Trajectory, _check_trajectory
 
@@ -187,5 +188,5 @@ def _least_squares_fit(src, dst, R, t, s, with_scale, axis, kind):
                         message="closed form (Umeyama 1991)" if kind != "posyaw" else "closed form (yaw Procrustes)",
                         method="isotropic", n_points=n, fix_scale=not with_scale)
     if axis is not None:
-        object.__setattr__(fit, "rotation_axis", _frozen(axis))
+        object.__setattr__(fit, "rotation_axis", read_only(axis))
     return fit

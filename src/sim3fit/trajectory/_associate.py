@@ -8,7 +8,7 @@ import bisect
 
 import numpy as np
 
-from ..results import _frozen
+from .._arrays import read_only
 from ._trajectory import Trajectory, _check_trajectory
 
 __all__ = ["Association", "associate"]
@@ -76,13 +76,13 @@ def associate(ref: Trajectory, est: Trajectory, *, max_diff=0.01, offset=0.0) ->
             raise ValueError(f"{which} has no timestamps, so poses are matched by index, but the trajectories "
                              f"have {len(ref)} and {len(est)} poses")
         idx = np.arange(len(ref))
-        return Association(_frozen(idx, np.intp), _frozen(idx, np.intp), _frozen(np.zeros(len(ref))), None, None,
+        return Association(read_only(idx, np.intp), read_only(idx, np.intp), read_only(np.zeros(len(ref))), None, None,
                            len(ref), len(est))
     i, j, dt = _candidates(ref.timestamps, est.timestamps + offset, max_diff)
     keep = _greedy_matching(i, j, np.abs(dt), len(ref), len(est))
     i, j, dt = i[keep], j[keep], dt[keep]
     order = np.argsort(i, kind="stable")
-    return Association(_frozen(i[order], np.intp), _frozen(j[order], np.intp), _frozen(dt[order]), max_diff, offset,
+    return Association(read_only(i[order], np.intp), read_only(j[order], np.intp), read_only(dt[order]), max_diff, offset,
                        len(ref), len(est))
 
 

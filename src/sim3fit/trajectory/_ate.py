@@ -6,7 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..results import SimilarityFit, _frozen, no_p_value_note
+from ..results import SimilarityFit, no_p_value_note
+from .._arrays import read_only
 from ..transform import Similarity
 from ._align import align, align_robust
 from ._associate import Association, associate
@@ -67,10 +68,10 @@ def ate(ref: Trajectory, est: Trajectory) -> ATE:
     if len(ref) != len(est):
         raise ValueError(f"ref and est must be associated pose by pose (same length), got {len(ref)} and {len(est)}")
     d = est.positions - ref.positions
-    trans = _frozen(np.sqrt(np.sum(d * d, axis=1)))
+    trans = read_only(np.sqrt(np.sum(d * d, axis=1)))
     rot = rot_stats = None
     if ref.orientations is not None and est.orientations is not None and len(ref):
-        rot = _frozen(np.degrees((ref.orientations.inv() * est.orientations).magnitude()))
+        rot = read_only(np.degrees((ref.orientations.inv() * est.orientations).magnitude()))
         rot_stats = ErrorStatistics.of(rot)
     return ATE(trans, ErrorStatistics.of(trans), rot, rot_stats)
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .._validate import DEFECT_MESSAGES, RANGE_MAX, _as_float_array, covariance_defects, points_shape_message
-from ..results import _frozen
+from .._arrays import read_only
 
 
 class TrajectoryWarning(UserWarning):
@@ -53,7 +53,7 @@ class Trajectory:
         if p.size and np.abs(p).max() > RANGE_MAX:
             raise ValueError(f"{name}: positions of magnitude {np.abs(p).max():.3g} > {RANGE_MAX:g}")
         n = p.shape[0]
-        object.__setattr__(self, "positions", _frozen(p))
+        object.__setattr__(self, "positions", read_only(p))
         if self.timestamps is not None:
             t = _as_float_array(self.timestamps, f"{name}: timestamps")
             if t.shape != (n,):
@@ -65,7 +65,7 @@ class Trajectory:
                 i = int(bad[0]) + 1
                 raise ValueError(f"{name}: timestamps must increase strictly; pose {i} ({float(t[i])!r} s) is "
                                  f"not after pose {i - 1} ({float(t[i - 1])!r} s)")
-            object.__setattr__(self, "timestamps", _frozen(t))
+            object.__setattr__(self, "timestamps", read_only(t))
         if self.orientations is not None:
             from scipy.spatial.transform import Rotation
 
@@ -80,7 +80,7 @@ class Trajectory:
             if np.any(codes):
                 i = int(np.argmax(codes > 0))
                 raise ValueError(f"{name}: covariances[{i}] {DEFECT_MESSAGES[int(codes[i])]}")
-            object.__setattr__(self, "covariances", _frozen(c))
+            object.__setattr__(self, "covariances", read_only(c))
 
     def __len__(self):
         return self.positions.shape[0]
