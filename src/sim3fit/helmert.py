@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._numbers import parse_number
 from ._provided import provide
 from ._validate import RANGE_MAX, OptionError, _as_float_array, range_message
 from .results import SimilarityFit
@@ -555,7 +556,6 @@ def helmert_estimate(fit, convention=None, exact=None, *, apriori=False, referen
 
 # --- PROJ strings ----------------------------------------------------------------------------
 
-_NUMBER = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")  # C's strtod, ASCII only
 _HELMERT_NUMERIC = ("x", "y", "z", "rx", "ry", "rz", "s")
 _HELMERT_RATES = ("dx", "dy", "dz", "drx", "dry", "drz", "ds")
 _HELMERT_KEYS = ("proj", *_HELMERT_NUMERIC, *_HELMERT_RATES, "t_epoch", "convention", "exact", "inv")
@@ -624,9 +624,9 @@ def _given_convention(d, where):
 def _float(key, value, where):
     if value is None or value == "":
         raise ValueError(f"{where}: {key} needs a numeric value ({key}=...), got none")
-    if not _NUMBER.fullmatch(value):
+    v = parse_number(value, nonfinite=False)  # the readers' grammar: strtod's decimal forms, ASCII
+    if v is None:
         raise ValueError(f"{where}: {key}={value!r} is not a number")
-    v = float(value)
     if not math.isfinite(v):
         raise ValueError(f"{where}: {key}={value} is beyond float64's range")
     return v

@@ -33,7 +33,8 @@ How the CSV reader is fast: the rows after the header are cut into blocks of who
 1 MB); a block whose rows all have the header's field count, and whose quotes (if any) each
 enclose a whole field on one line, goes to numpy's C parser (``np.loadtxt``). A block that is not
 so plain, that the parser refuses, or that holds a value that is not finite or an empty id, is
-read by the exact row-by-row reader (``csv`` and ``float()``), which raises the precise message.
+read by the exact row-by-row reader (``csv`` and the number grammar of ``_numbers``: what
+``np.loadtxt`` reads too), which raises the precise message.
 A file with other quotes after its header (a field spanning lines, a quote inside a field), bare
 \r line ends or lines over 100 000 bytes is read by the exact reader throughout. Both readers
 give the same result for every file (tests/test_io_csv.py checks it).
@@ -58,6 +59,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._numbers import parse_number
 from ._validate import ASYMMETRIC, DEFECT_MESSAGES, NOT_PSD, OUT_OF_RANGE, OptionError, covariance_defects, points_shape_message
 from .transform import Similarity
 
@@ -480,11 +482,7 @@ def _ends_in_open_quote(last_record, delimiter):
 
 
 def _is_number(text):
-    try:
-        float(text)
-        return True
-    except ValueError:
-        return False
+    return parse_number(text) is not None
 
 
 def _number_error(path, lineno, column, text):
@@ -580,10 +578,9 @@ def _convert_records(path, records, layout):
             raise ValueError(f"{path}: line {lineno}: {len(fields)} fields, but the header has {width}")
         for i, column in numeric_at:
             text = fields[i]
-            try:
-                v = float(text)
-            except ValueError:
-                raise _number_error(path, lineno, column, text) from None
+            v = parse_number(text)
+            if v is None:
+                raise _number_error(path, lineno, column, text)
             if not math.isfinite(v):
                 raise ValueError(f"{path}: line {lineno}, column {column}: {text!r} is not finite")
             values.append(v)
@@ -828,7 +825,7 @@ def _fast_block(arr, newline, layout):
             texts = [table[:, k] for k in range(table.shape[1])] if table is not None else []
             if table is not None and table.shape != (rows.size, len(layout.text)):
                 return None
-    except ValueError:  # the parser refuses a value ('1_000' and '١٢' are numbers to float()) or a row
+    except ValueError:  # the parser refuses a value or a row: the exact reader says which
         return None
     if values.shape != (rows.size, len(layout.numeric)) or not np.isfinite(values).all():
         return None

@@ -53,6 +53,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from . import _core
+from ._numbers import parse_number
 from ._validate import RANGE_MAX, RANGE_MIN, OptionError, _as_float_array
 
 __all__ = ["SinexSolution", "SinexParameter", "SinexWarning", "read_sinex", "parse_sinex", "match_sinex",
@@ -168,9 +169,8 @@ def _decode(data, source):
 
 
 _LINE = re.compile(r"[^\r\n]*(?:\r\n|\r|\n)|[^\r\n]+\Z")
-_NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[EeDd][+-]?\d+)?\Z")
-_EPOCH = re.compile(r"(\d\d|\d\d\d\d):(\d\d\d):(\d\d\d\d\d)\Z")
-_EPOCH_4 = re.compile(r"\d\d\d\d:\d\d\d:\d\d\d\d\d")  # SINEX 2.10+: YYYY:DDD:SSSSS
+_EPOCH = re.compile(r"(\d\d|\d\d\d\d):(\d\d\d):(\d\d\d\d\d)\Z", re.ASCII)  # ASCII digits only
+_EPOCH_4 = re.compile(r"\d\d\d\d:\d\d\d:\d\d\d\d\d", re.ASCII)  # SINEX 2.10+: YYYY:DDD:SSSSS
 
 
 def _lines(text):
@@ -271,10 +271,10 @@ def _structure(lines, source):
 
 def _number(field, source, no, columns, what, minimum=None):
     text = field.strip()
-    if not _NUMBER.match(text):
+    v = parse_number(text, fortran_exponent=True, nonfinite=False)
+    if v is None:
         shown = f"{text!r}" if text else "an empty field"
         raise ValueError(f"{source}: line {no}, columns {columns} ({what}): {shown} is not a number")
-    v = float(text.replace("D", "E").replace("d", "e"))
     if not math.isfinite(v):
         raise ValueError(f"{source}: line {no}, columns {columns} ({what}): {text!r} is beyond float64's range")
     if minimum is not None and v < minimum:

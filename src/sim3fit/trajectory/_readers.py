@@ -31,6 +31,7 @@ import warnings as _warnings
 
 import numpy as np
 
+from .._numbers import parse_number
 from .._validate import DEFECT_MESSAGES, RANGE_MAX, covariance_defects
 from ..io import _PHYSICAL_LINE, read_text
 from ._trajectory import Trajectory, TrajectoryWarning
@@ -51,8 +52,7 @@ _LAYOUTS = {
 }
 # a unit quaternion / rotation matrix is accepted up to this deviation (rounded files), then made exact
 _UNIT_TOL = 1e-2
-_NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|[+-]?(?:inf|infinity|nan)", re.IGNORECASE)
-_INTEGER = re.compile(r"[+-]?\d+")
+_INTEGER = re.compile(r"[+-]?[0-9]+")
 
 
 def _text(path):
@@ -110,7 +110,7 @@ def _numbers(path, lines, rows, names):
     if values is None:
         for lineno, r in zip(lines, rows):
             for name, f in zip(names, r):
-                if not _NUMBER.fullmatch(f):
+                if parse_number(f) is None:
                     raise ValueError(f"{path}: line {lineno}, column {name}: {f!r} is not a number")
         values = np.array(rows, dtype=str).astype(np.float64)
     bad = ~np.isfinite(values)
