@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 import sim3fit
+from sim3fit._validate import nonfinite_error, point_error, range_error
 from sim3fit.cli import main
 from sim3fit.io import read_points_csv
 
@@ -99,22 +100,28 @@ def test_ignored_columns_are_listed(capsys, monkeypatch):
 # --- fit errors that name a point: mapped to the file line -----------------------------------
 
 
-@pytest.mark.parametrize("message,expected", [
+@pytest.mark.parametrize("error,expected", [
     # dst row 3 (0-based, id d) is line 4 of good_dst_ids.csv (rows reversed); src's d is on line 5
-    ("dst_cov[3] is not positive semi-definite (eigenvalues [-1. 1. 1.])",
+    (point_error("dst_cov", 3, "is not positive semi-definite (eigenvalues [-1. 1. 1.])"),
      "good_dst_ids.csv: line 4: dst_cov is not positive semi-definite (eigenvalues [-1. 1. 1.])"),
-    ("src_cov[3] has entries outside [1e-150, 1e+150] in size, where ...",
+    (point_error("src_cov", 3, "has entries outside [1e-150, 1e+150] in size, where ..."),
      "good_src_ids.csv: line 5: src_cov has entries outside [1e-150, 1e+150] in size, where ..."),
-    ("src contains NaN or Inf (first at point 0)", "good_src_ids.csv: line 2: src contains NaN or Inf"),
-    ("dst_cov contains NaN or Inf (first at point 5)", "good_dst_ids.csv: line 2: dst_cov contains NaN or Inf"),
-    # messages that name no point pass unchanged
-    ("src_cov/dst_cov: s²·R·V0[r]·Rᵀ + V0[r'] is singular for 2 point(s) at the initial estimate",
+    (nonfinite_error("src", 0), "good_src_ids.csv: line 2: src contains NaN or Inf"),
+    (nonfinite_error("dst_cov", 5), "good_dst_ids.csv: line 2: dst_cov contains NaN or Inf"),
+    (range_error("dst", 1e200, 3), "good_dst_ids.csv: line 4: dst has coordinates of magnitude 1e+200 > 1e+150, "
+                                   "beyond what float64 can square safely; rescale the data (the estimate is "
+                                   "equivariant under scaling)"),
+    # errors that name no point, or a point beyond the paired ones, pass unchanged
+    (ValueError("src_cov/dst_cov: s²·R·V0[r]·Rᵀ + V0[r'] is singular for 2 point(s) at the initial estimate"),
      "src_cov/dst_cov: s²·R·V0[r]·Rᵀ + V0[r'] is singular for 2 point(s) at the initial estimate"),
-    ("src[9] is beyond the paired points", "src[9] is beyond the paired points"),
+    (ValueError("src[3] reads like a point, but this error carries no place"),
+     "src[3] reads like a point, but this error carries no place"),
+    (point_error("src", 9, "is beyond the paired points"), "src[9] is beyond the paired points"),
 ])
-def test_fit_errors_naming_a_point_give_its_file_line(message, expected, capsys, monkeypatch):
+def test_fit_errors_naming_a_point_give_its_file_line(error, expected, capsys, monkeypatch):
+    # the place comes from the PointError's fields (argument, index), not from its text
     def refuse(*args, **kwargs):
-        raise ValueError(message)
+        raise error
 
     monkeypatch.setattr(sim3fit.fit, "fit_similarity", refuse)
     code, out, err = run(["fit", "good_src_ids.csv", "good_dst_ids.csv"], capsys, monkeypatch)

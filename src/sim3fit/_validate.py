@@ -9,7 +9,7 @@ import scipy.linalg as sla
 
 from . import _core
 
-__all__ = ["as_points", "as_covariances", "GeometryError", "OptionError", "LM_STATUS_MESSAGES"]
+__all__ = ["as_points", "as_covariances", "GeometryError", "OptionError", "PointError", "LM_STATUS_MESSAGES"]
 
 # Relative tolerances for symmetric / PSD tests of covariance matrices (as given, before scaling).
 _SYM_TOL = _core.SYM_TOL
@@ -56,11 +56,31 @@ LM_STATUS_MESSAGES = {
 NEAR_COLLINEAR_RATIO = 1e-3
 
 
-def _point_error(message, index):
-    """A ValueError that also carries the index of the offending point (for file line numbers)."""
-    err = ValueError(message)
-    err.index = index
-    return err
+class PointError(ValueError):
+    """Bad input at one point: ``argument`` ("src", "dst", "src_cov", "dst_cov", ...), ``index``
+    (0-based) and ``located``, the message without its 0-based index, for a caller that knows
+    where the point came from — the command line prefixes the file and line — so that nobody
+    reads the place back out of the text."""
+
+    def __init__(self, message, argument, index, located=None):
+        super().__init__(message)
+        self.argument, self.index = argument, int(index)
+        self.located = message if located is None else located
+
+
+def point_error(name, i, problem):
+    """PointError "{name}[{i}] {problem}" (located: "{name} {problem}")."""
+    return PointError(f"{name}[{i}] {problem}", name, i, f"{name} {problem}")
+
+
+def nonfinite_error(name, i):
+    """PointError "{name} contains NaN or Inf (first at point {i})"."""
+    return PointError(f"{name} contains NaN or Inf (first at point {i})", name, i, f"{name} contains NaN or Inf")
+
+
+def range_error(name, magnitude, i):
+    """PointError of a coordinate beyond RANGE_MAX at point i (the message names no index)."""
+    return PointError(range_message(name, magnitude), name, i)
 
 
 def _as_float_array(x, name):
@@ -106,11 +126,10 @@ def as_points(x, name, min_points=3) -> np.ndarray:
         raise ValueError(f"{name} has {a.shape[0]} points; at least {min_points} are needed")
     bad = ~np.isfinite(a)
     if bad.any():
-        i = int(np.argwhere(bad)[0, 0])
-        raise ValueError(f"{name} contains NaN or Inf (first at point {i})")
+        raise nonfinite_error(name, int(np.argwhere(bad)[0, 0]))
     big = max(float(a.max()), -float(a.min()))
     if big > RANGE_MAX:
-        raise ValueError(range_message(name, big))
+        raise range_error(name, big, int(np.argmax(np.abs(a).max(axis=1) > RANGE_MAX)))
     return a
 
 
@@ -139,9 +158,13 @@ def collinear_message(name, ratio, centred=True):
             "rotation about that line is undetermined")
 
 
-def not_psd_message(name, i, C):
+def not_psd_problem(C):
     ev = np.linalg.eigvalsh(0.5 * (C + C.T))
-    return f"{name}[{i}] is not positive semi-definite (eigenvalues {np.array2string(ev, precision=4)})"
+    return f"is not positive semi-definite (eigenvalues {np.array2string(ev, precision=4)})"
+
+
+def not_psd_message(name, i, C):
+    return f"{name}[{i}] {not_psd_problem(C)}"
 
 
 def range_message(name, magnitude):
@@ -241,13 +264,13 @@ def as_covariances(c, name, n, other=None, other_given=False) -> np.ndarray:
     if codes.any():
         i = int(np.argmax(codes > 0))
         if codes[i] == NONFINITE:
-            raise _point_error(f"{name} contains NaN or Inf (first at point {i})", i)
+            raise nonfinite_error(name, i)
         if codes[i] == OUT_OF_RANGE:
-            raise _point_error(f"{name}[{i}] {DEFECT_MESSAGES[OUT_OF_RANGE]}", i)
+            raise point_error(name, i, DEFECT_MESSAGES[OUT_OF_RANGE])
         if codes[i] == ASYMMETRIC:
             asym = np.abs(a[i] - a[i].T).max()
-            raise _point_error(f"{name}[{i}] is not symmetric (|C - Cᵀ| = {asym:.3g})", i)
-        raise _point_error(not_psd_message(name, i, a[i]), i)
+            raise point_error(name, i, f"is not symmetric (|C - Cᵀ| = {asym:.3g})")
+        raise point_error(name, i, not_psd_problem(a[i]))
     return a
 
 

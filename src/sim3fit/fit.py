@@ -20,7 +20,8 @@ from ._correlated import fit_similarity_correlated
 from ._fns import fns_outcome
 from ._validate import (DEFECT_MESSAGES, NEAR_COLLINEAR_RATIO, RANGE_MAX, GeometryError, GeometryWarning,
                         _as_float_array, as_covariances, as_points, covariance_array, coincident_message,
-                        collinear_message, is_dense_covariance, not_psd_message, range_message,
+                        collinear_message, is_dense_covariance, nonfinite_error, not_psd_message, not_psd_problem,
+                        point_error, range_error, range_message,
                         points_shape_message, LM_STATUS_MESSAGES, check_gtol, check_max_iter, thread_count)
 from .results import PARAMETER_SETS, RotationFit, SimilarityFit
 from .transform import Similarity
@@ -491,15 +492,27 @@ def _compiled_inputs(src, dst, src_cov, dst_cov):
 
 
 def _raise_problem(info, Vs, Vd, names=("src", "dst"), centred=True):
-    """Raise the ValueError (GeometryError for geometry) of a problem code, if there is one."""
-    if info.code == ProblemCode.OK:
+    """Raise the error of a problem code, if there is one: GeometryError for the geometry, a
+    PointError (argument, index) for a bad point or covariance, else a ValueError."""
+    code = info.code
+    if code == ProblemCode.OK:
         return
-    problem = pipeline_problem(info, Vs, Vd, names, centred)
-    if info.code in _GEOMETRY_CODES:
-        raise GeometryError(problem)
-    err = ValueError(problem)
-    err.index = max(int(info.index), 0)
-    raise err
+    i = max(int(info.index), 0)
+    if code in _GEOMETRY_CODES:
+        raise GeometryError(pipeline_problem(info, Vs, Vd, names, centred))
+    if code in (ProblemCode.SRC_NONFINITE, ProblemCode.DST_NONFINITE):
+        raise nonfinite_error(names[0] if code == ProblemCode.SRC_NONFINITE else names[1], i)
+    if code in (ProblemCode.SRC_RANGE, ProblemCode.DST_RANGE):
+        raise range_error(names[0] if code == ProblemCode.SRC_RANGE else names[1], info.ratio, i)
+    if code in (ProblemCode.SRC_COV_DEFECT, ProblemCode.DST_COV_DEFECT):
+        name, V = ("src_cov", Vs) if code == ProblemCode.SRC_COV_DEFECT else ("dst_cov", Vd)
+        kind = int(info.defect)
+        if kind == _core.DefectKind.NONFINITE:
+            raise nonfinite_error(name, i)
+        if kind == _core.DefectKind.NOT_PSD and np.all(np.isfinite(V[i])):
+            raise point_error(name, i, not_psd_problem(V[i]))
+        raise point_error(name, i, DEFECT_MESSAGES[kind])
+    raise ValueError(pipeline_problem(info, Vs, Vd, names, centred))
 
 
 def _compiled_result(info, R, t, s, J, cov_ap, cov, grad, Vs, Vd, method, max_iter, fix_scale, npar, n,

@@ -5,13 +5,12 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import re
 import sys
 import warnings
 
 import numpy as np
 
-from .._validate import RANGE_MAX, GeometryError
+from .._validate import GeometryError, PointError
 from ..results import no_p_value_note
 from ._common import EXIT_FIT_FAILED, EXIT_OK, add_reader_options, read_points_of
 
@@ -139,29 +138,19 @@ class _FitInput:
                                        "(equal isotropic noise)"))
         return out
 
-    def locate(self, message):
-        """message prefixed with the file and line of the point it names (None if it names none).
-
-        The library counts points of the paired arrays from 0; the files' lines are 1-based."""
-        sides = {"src": (self.a, self.rows_a, self.src), "dst": (self.b, self.rows_b, self.dst)}
-        for pattern in _INDEXED_POINT:
-            m = pattern.match(message)
-            if m:
-                side, i = m["side"], int(m["i"])
-                message = message[:m.start("index")] + message[m.end("index"):]  # the 0-based count
-                break
-        else:
-            m = _MAGNITUDE.match(message)
-            if not m:
-                return None
-            side = m["side"]
-            i = int(np.argmax(np.abs(sides[side][2]).max(axis=1) > RANGE_MAX))
-        ps, rows, _ = sides[side]
+    def locate(self, exc):
+        """exc's message with the file and line of the point it names in front (None if it names
+        none): a PointError of src, dst or their covariances carries the 0-based index of the
+        paired arrays; the files' lines are 1-based."""
+        if not isinstance(exc, PointError) or exc.argument not in ("src", "dst", "src_cov", "dst_cov"):
+            return None
+        ps, rows = (self.a, self.rows_a) if exc.argument.startswith("src") else (self.b, self.rows_b)
+        i = exc.index
         if not 0 <= i < len(rows):
             return None
         if ps.lines is None:  # an array file: its 0-based row
-            return f"{ps.source}: row {rows[i]}: {message}"
-        return f"{ps.source}: line {ps.lines[rows[i]]}: {message}"
+            return f"{ps.source}: row {rows[i]}: {exc.located}"
+        return f"{ps.source}: line {ps.lines[rows[i]]}: {exc.located}"
 
 
 def _take(array, rows, in_order):
@@ -170,15 +159,6 @@ def _take(array, rows, in_order):
     if in_order or (rows.shape[0] == array.shape[0] and (rows == np.arange(rows.shape[0])).all()):
         return np.ascontiguousarray(array)
     return np.ascontiguousarray(array[rows])
-
-
-# Messages of fit_similarity that name a point by its 0-based index ("dst_cov[3] is not ...",
-# "src contains NaN or Inf (first at point 3)"), and one that names none but is caused by one.
-_INDEXED_POINT = (re.compile(r"^(?P<side>src|dst)(?:_cov)?(?P<index>\[(?P<i>\d+)\]) "),
-                  re.compile(r"^(?P<side>src|dst)(?:_cov)? contains NaN or Inf(?P<index> \(first at point (?P<i>\d+)\))$"))
-
-
-_MAGNITUDE = re.compile(r"^(?P<side>src|dst) has coordinates of magnitude ")
 
 
 def _residuals(fit, inp):
@@ -285,7 +265,7 @@ def run_fit(args, out):
     except GeometryError:
         raise
     except ValueError as exc:
-        located = inp.locate(str(exc))
+        located = inp.locate(exc)
         if located is None:
             raise
         raise ValueError(located) from None
