@@ -165,3 +165,26 @@ def test_a_huge_problem_size_is_reported_as_given_and_failed_rows_have_no_nan_st
     assert np.all(r.noise_level == np.inf) and np.all(r.p_value == 0.0)
     assert r[0].noise_level == np.inf and r[0].p_value == 0.0
     assert not r.noise_level.flags.writeable and not r.std_errors.flags.writeable
+
+
+def test_to_dict_is_the_single_fits_to_dict_problem_by_problem_and_json_ready():
+    import json
+
+    p = [random_problem(60 + b, n=7, noise=0.01) for b in range(4)]
+    src, dst = np.stack([q.src for q in p]), np.stack([q.dst for q in p])
+    src[2, 1, 0] = np.nan  # a problem that is not fitted: its row says so
+    r = sim3fit.fit_similarity_batch(src, dst, np.stack([q.src_cov for q in p]), np.stack([q.dst_cov for q in p]))
+    d = r.to_dict()
+    json.dumps(d)
+    single_keys = set(r[0].to_dict()) - {"reevaluations", "parameters", "rotation_axis"}
+    assert set(d) == single_keys | {"status"}
+    for b in range(4):
+        one = r[b].to_dict()
+        for k in single_keys - {"dof", "n_points", "method", "fix_scale", "parameter_names"}:
+            assert d[k][b] == one[k], (b, k)
+    assert d["status"][2] == sim3fit.batch.BAD_INPUT and d["converged"] == [True, True, False, True]
+    assert d["noise_level"][2] == np.inf and d["p_value"][2] == 0.0
+    # the statistics are the single fit's, computed by the same code
+    np.testing.assert_array_equal(r.noise_level, [r[b].noise_level for b in range(4)])
+    np.testing.assert_array_equal(r.p_value, [r[b].p_value for b in range(4)])
+    np.testing.assert_array_equal(r.std_errors, [r[b].std_errors for b in range(4)])

@@ -20,7 +20,7 @@ from ._validate import COVARIANCE_FORMS, NEAR_COLLINEAR_RATIO, _as_float_array, 
 from .fit import _GEOMETRY_CODES, METHODS, pipeline_problem, pipeline_status, pipeline_warnings
 from ._arrays import core_array
 from ._validate import check_gtol, check_max_iter, thread_count
-from .results import PARAMETER_NAMES, SimilarityFit
+from .results import PARAMETER_NAMES, SimilarityFit, _FitStatistics, _jsonable
 from ._arrays import read_only
 
 __all__ = ["fit_similarity_batch", "SimilarityFitBatch", "BAD_INPUT", "DEGENERATE"]
@@ -57,7 +57,7 @@ class _RowInfo:
 
 
 @dataclass(frozen=True, eq=False)
-class SimilarityFitBatch:
+class SimilarityFitBatch(_FitStatistics):
     """Results of B problems as arrays (the fields of :class:`SimilarityFit`, stacked).
 
     R (B, 3, 3), t (B, 3), s (B,), cost (B,), dof (int; (B,) for a ragged batch), covariance and
@@ -112,28 +112,19 @@ class SimilarityFitBatch:
         return self.R.shape[0]
 
     @property
-    def noise_level(self) -> np.ndarray:
-        """ε̂ per problem; inf for a problem that could not be fitted (cost inf, also at dof 0)."""
-        with np.errstate(divide="ignore"):
-            return read_only(np.sqrt(2.0 * self.cost / self.dof))
-
-    @property
-    def std_errors(self) -> np.ndarray:
-        return read_only(np.sqrt(np.clip(np.diagonal(self.covariance, axis1=1, axis2=2), 0.0, None)))
-
-    @property
-    def p_value(self) -> np.ndarray:
-        """P(χ²_dof ≥ 2J) per problem; 0 for a problem that could not be fitted."""
-        from scipy.special import chdtrc  # what scipy.stats.chi2.sf computes, without importing scipy.stats
-
-        dof = np.broadcast_to(self.dof, self.cost.shape)
-        with np.errstate(invalid="ignore"):
-            p = chdtrc(np.maximum(dof, 1), 2.0 * self.cost)
-        return read_only(np.where(np.isfinite(self.cost), p, 0.0))
-
-    @property
     def parameter_names(self):
         return PARAMETER_NAMES[:6] if self.fix_scale else PARAMETER_NAMES
+
+    def to_dict(self) -> dict:
+        """Plain-Python dictionary (JSON-ready): the keys of SimilarityFit.to_dict, each a list over
+        the problems (dof and n_points a number unless the batch is ragged), and the status."""
+        keys = ("R", "t", "s", "cost", "dof", "noise_level", "covariance", "covariance_apriori", "std_errors",
+                "p_value", "iterations", "converged", "status", "message", "method", "n_points", "fix_scale")
+        d = {k: _jsonable(getattr(self, k)) for k in keys}
+        d["message"] = list(self.message)
+        d["warnings"] = [list(w) for w in self.warnings] if self.warnings else [[] for _ in range(len(self))]
+        d["parameter_names"] = list(self.parameter_names)
+        return d
 
     def __repr__(self):
         """A summary: B, the converged count, the status codes' counts and, over the converged

@@ -37,24 +37,38 @@ def _jsonable(v):
 
 
 class _FitStatistics:
-    """ε̂, standard errors and the χ² test, from cost, dof and covariance (shared by the results)."""
+    """ε̂, standard errors and the χ² test from cost, dof and covariance: one implementation for
+    a fit (numbers) and a batch (arrays with a leading B), shared by the results."""
 
     @property
-    def noise_level(self) -> float:
-        # dof is 0 only for a problem of a ragged batch that could not be fitted (cost inf)
-        return float(np.sqrt(2.0 * self.cost / self.dof)) if self.dof > 0 else float("inf")
+    def noise_level(self):
+        """ε̂ = sqrt(2J/dof); inf where there is no fit (dof 0 or cost inf: a problem of a batch
+        that could not be fitted)."""
+        cost, dof = np.asarray(self.cost, dtype=float), np.asarray(self.dof)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            eps = np.where(dof > 0, np.sqrt(2.0 * cost / np.maximum(dof, 1)), np.inf)
+        return _number_or_read_only(eps)
 
     @property
     def std_errors(self) -> np.ndarray:
-        return read_only(np.sqrt(np.clip(np.diag(self.covariance), 0.0, None)))
+        return read_only(np.sqrt(np.clip(np.diagonal(self.covariance, axis1=-2, axis2=-1), 0.0, None)))
 
     @property
-    def p_value(self) -> float:
+    def p_value(self):
+        """P(χ²_dof ≥ 2J); 0 where there is no fit."""
         # scipy.stats.chi2.sf is this function; scipy.special imports in a fraction of the time
         # scipy.stats takes (~1 s on a busy machine), which every CLI run would pay
         from scipy.special import chdtrc
 
-        return float(chdtrc(self.dof, 2.0 * self.cost)) if np.isfinite(self.cost) and self.dof > 0 else 0.0
+        cost, dof = np.asarray(self.cost, dtype=float), np.asarray(self.dof)
+        fitted = np.isfinite(cost) & (dof > 0)
+        with np.errstate(invalid="ignore"):
+            p = np.where(fitted, chdtrc(np.maximum(dof, 1), np.where(fitted, 2.0 * cost, 0.0)), 0.0)
+        return _number_or_read_only(p)
+
+
+def _number_or_read_only(a):
+    return float(a) if a.ndim == 0 else read_only(a)
 
 
 _ARRAY_FIELDS = ("R", "t", "covariance", "covariance_apriori", "gradient", "rotation_axis")
