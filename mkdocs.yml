@@ -30,6 +30,8 @@ plugins:
             merge_init_into_class: true
 nav:
   - Home: index.md
+  - The command line: cli.md
+  - Point files (sim3fit.io): io.md
   - Architecture: architecture.md
   - Guide:
       - Conventions: conventions.md
