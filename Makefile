@@ -10,7 +10,7 @@ NATIVE_VENV ?= .venv-native
 NATIVE_PY := $(NATIVE_VENV)/bin/python
 OUT ?= out
 
-.PHONY: demo test test-native docs bench venv clean
+.PHONY: demo test test-native docs wheel bench venv clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -46,6 +46,15 @@ test: $(PY)
 docs: $(PY)
 	$(PY) -c "import mkdocstrings, sim3fit" 2>/dev/null || $(PY) -m pip install --quiet -e ".[dev]"
 	NO_MKDOCS_2_WARNING=1 $(PY) -m mkdocs build --strict --quiet
+
+# the wheel of this machine (as cibuildwheel builds it elsewhere), installed in a fresh venv and run
+wheel: $(PY)
+	$(PY) -m pip install --quiet build
+	rm -rf dist build/wheel-venv
+	$(PY) -m build --wheel --outdir dist
+	$(PYTHON) -m venv build/wheel-venv
+	build/wheel-venv/bin/pip install --quiet dist/*.whl
+	cd build && wheel-venv/bin/python ../tests/wheel_smoke.py
 
 # the opt-in build for this machine's CPU only (SIM3FIT_NATIVE=ON), in its own venv and build dir
 test-native: $(NATIVE_PY)
