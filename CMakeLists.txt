@@ -51,6 +51,13 @@ endfunction()
 nanobind_add_module(_cpu NOMINSIZE cpp/bindings/cpu.cpp)
 install(TARGETS _cpu LIBRARY DESTINATION sim3fit)
 
+# The core's building blocks for the tests (3x3 SVD and eigen, the covariance check, the robust
+# fit's pieces), apart so that the cores carry only what the package calls.
+nanobind_add_module(_core_testing NOMINSIZE NB_DOMAIN _core_testing cpp/bindings/testing.cpp)
+target_link_libraries(_core_testing PRIVATE sim3fit_core)
+target_compile_options(_core_testing PRIVATE $<$<CXX_COMPILER_ID:GNU,Clang>:-O2>)
+install(TARGETS _core_testing LIBRARY DESTINATION sim3fit)
+
 include(CheckCXXCompilerFlag)
 if(SIM3FIT_NATIVE)
   check_cxx_compiler_flag(-march=native SIM3FIT_HAS_MARCH_NATIVE)

@@ -7,7 +7,7 @@ from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
 import sim3fit
-from sim3fit import _core
+from sim3fit import _core, _core_testing
 from sim3fit._validate import covariance_defects
 from twins import unpack
 from sim3fit.problems import random_problem
@@ -382,7 +382,7 @@ def test_compiled_method_1_equals_stepwise_reference(case):
 
 
 def test_eigh3_against_lapack():
-    from sim3fit._core import eigh3
+    from sim3fit._core_testing import eigh3
 
     rng = np.random.default_rng(0)
     for cond in (1.0, 1e3, 1e8, 1e14):
@@ -407,10 +407,10 @@ def test_closed_form_eigenvalues_against_lapack():
             lam = np.sort(np.array([1.0, rng.uniform(1 / cond, 1), 1 / cond]) * 10.0 ** rng.uniform(-100, 100))
             S = Q @ np.diag(lam) @ Q.T
             S = 0.5 * (S + S.T)
-            w = _core.eigvalsh3(S)
+            w = _core_testing.eigvalsh3(S)
             np.testing.assert_allclose(w, np.linalg.eigvalsh(S), rtol=0, atol=2e-13 * lam[-1])
     for S in (np.eye(3) * 7.0, np.diag([1.0, 1.0, 2.0]), np.zeros((3, 3))):
-        np.testing.assert_allclose(_core.eigvalsh3(S), np.linalg.eigvalsh(S), atol=1e-15)
+        np.testing.assert_allclose(_core_testing.eigvalsh3(S), np.linalg.eigvalsh(S), atol=1e-15)
 
 
 def test_status_codes_are_distinct_and_all_have_messages():
@@ -451,7 +451,7 @@ def test_svd3_against_lapack():
         return U @ np.diag([1.0, 1.0, d]) @ Vt
 
     for kind, A in _svd_cases(rng):
-        U, s, Vt = _core.svd3(A)
+        U, s, Vt = _core_testing.svd3(A)
         U2, s2, Vt2 = np.linalg.svd(A)
         assert np.all(np.diff(s) <= 0)
         np.testing.assert_allclose(s, s2, rtol=0, atol=4e-15 * s2[0])
@@ -460,7 +460,7 @@ def test_svd3_against_lapack():
         np.testing.assert_allclose((U * s) @ Vt, A, rtol=0, atol=4e-15 * s2[0])
         np.testing.assert_allclose(rotation(U, Vt), rotation(U2, Vt2), atol=1e-12)
     for A in (np.zeros((3, 3)), np.outer([1.0, 2.0, 3.0], [0.0, 1.0, 1.0]), np.eye(3), np.diag([3.0, 2.0, 2.0])):
-        U, s, Vt = _core.svd3(A)     # rank < 2 and repeated values: still a valid factorisation
+        U, s, Vt = _core_testing.svd3(A)     # rank < 2 and repeated values: still a valid factorisation
         np.testing.assert_allclose(U @ U.T, np.eye(3), atol=1e-15)
         np.testing.assert_allclose((U * s) @ Vt, A, atol=1e-15)
 
@@ -533,10 +533,10 @@ def test_a_small_negative_eigenvalue_is_refused_by_the_core_and_its_twin():
     C = Q @ np.diag([1.0, 1e-5, -7e-8]) @ Q.T
     C = 0.5 * (C + C.T)
     assert covariance_defects(C[None])[0] != 0
-    assert _core.covariance_defect(C) == _core.DefectKind.NOT_PSD and not _core.covariance_ok(C)
+    assert _core_testing.covariance_defect(C) == _core.DefectKind.NOT_PSD and not _core_testing.covariance_ok(C)
     ok = Q @ np.diag([1.0, 1e-5, -1e-11]) @ Q.T  # within the tolerance, and exact rank 2 and 1
     for M in (0.5 * (ok + ok.T), np.diag([1.0, 1.0, 0.0]), np.outer([1.0, 2, 3], [1.0, 2, 3])):
-        assert covariance_defects(M[None])[0] == 0 and _core.covariance_ok(M)
+        assert covariance_defects(M[None])[0] == 0 and _core_testing.covariance_ok(M)
     p = random_problem(2, n=6)
     with pytest.raises(ValueError, match=r"src_cov\[0\] is not positive semi-definite"):
         sim3fit.fit_similarity(p.src, p.dst, np.broadcast_to(C * 1e-4, (6, 3, 3)), p.dst_cov)

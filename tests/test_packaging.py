@@ -33,3 +33,6 @@ def test_the_package_is_typed_and_the_core_has_stubs():
     text = stub.read_text()
     for name in ("def fit_ml(", "def fit_isotropic(", "class FitInfo", "VARIANT: str"):
         assert name in text, name
+    # the functions the tests alone call are in sim3fit._core_testing, not in the cores
+    for name in ("svd3", "eigh3", "covariance_ok", "robust_minimal", "xoshiro_below"):
+        assert f"def {name}(" not in text, name

@@ -15,7 +15,7 @@ from scipy import stats
 from scipy.spatial.transform import Rotation
 
 import sim3fit
-from sim3fit import _core
+from sim3fit import _core_testing
 from sim3fit.problems import add_blunders, random_problem
 
 MASK64 = (1 << 64) - 1
@@ -62,10 +62,10 @@ def test_the_rng_is_xoshiro256starstar_seeded_by_splitmix64():
     for seed, bound in ((0, 10), (1, 121), (2**63 + 5, 3), (12345, 2**62 + 1), (7, 1)):
         twin = XoshiroTwin(seed)
         expected = [twin.below(bound) for _ in range(200)]
-        got = _core.xoshiro_below(seed, bound, 200)
+        got = _core_testing.xoshiro_below(seed, bound, 200)
         assert [int(v) for v in got] == expected or bound > 2**53  # float64 holds the draw exactly below 2⁵³
     twin = XoshiroTwin(99)
-    assert [int(v) for v in _core.xoshiro_below(99, 1000, 50)] == [twin.below(1000) for _ in range(50)]
+    assert [int(v) for v in _core_testing.xoshiro_below(99, 1000, 50)] == [twin.below(1000) for _ in range(50)]
 
 
 def method1_numpy(x, y, rigid=False):
@@ -82,18 +82,18 @@ def method1_numpy(x, y, rigid=False):
 def test_minimal_solver_is_method1_on_three_points(npar):
     p = random_problem(8, n=20, noise=0.05)
     for idx in ((0, 1, 2), (5, 11, 17), (19, 3, 8)):
-        ok, R, t, s = _core.robust_minimal(p.src, p.dst, *idx, npar)
+        ok, R, t, s = _core_testing.robust_minimal(p.src, p.dst, *idx, npar)
         Rn, tn, sn = method1_numpy(p.src[list(idx)], p.dst[list(idx)], rigid=npar == 6)
         assert ok
         np.testing.assert_allclose(R, Rn, atol=1e-12)
         np.testing.assert_allclose(t, tn, atol=1e-11)
         assert s == pytest.approx(sn, rel=1e-13)
     exact = random_problem(9, n=5, noise=0.0)
-    ok, R, t, s = _core.robust_minimal(exact.src, exact.dst, 0, 1, 2, 7)
+    ok, R, t, s = _core_testing.robust_minimal(exact.src, exact.dst, 0, 1, 2, 7)
     np.testing.assert_allclose(R, exact.truth.R, atol=1e-12)
     assert s == pytest.approx(exact.truth.s, rel=1e-12)
     line = np.outer(np.arange(4.0), [1.0, 2.0, 3.0])
-    assert not _core.robust_minimal(line, line + 1, 0, 1, 2, 7)[0]
+    assert not _core_testing.robust_minimal(line, line + 1, 0, 1, 2, 7)[0]
 
 
 def test_inlier_sizes_equal_their_numpy_twin():
@@ -102,14 +102,14 @@ def test_inlier_sizes_equal_their_numpy_twin():
     Vs, Vd = p.src_cov.copy(), p.dst_cov.copy()
     Vs[4] = 0.0
     Vd[4] = 0.0  # both exact: W singular, never an inlier
-    m = _core.robust_sizes(p.src, p.dst, Vs, Vd, np.ascontiguousarray(R), t, s)
+    m = _core_testing.robust_sizes(p.src, p.dst, Vs, Vd, np.ascontiguousarray(R), t, s)
     for a in range(30):
         if a == 4:
             assert m[a] == np.inf
             continue
         e = p.dst[a] - s * R @ p.src[a] - t
         assert m[a] == pytest.approx(e @ np.linalg.solve(s**2 * R @ Vs[a] @ R.T + Vd[a], e), rel=1e-9)
-    shared = _core.robust_sizes(p.src, p.dst, p.src_cov[:1], p.dst_cov[:1], np.ascontiguousarray(R), t, s)
+    shared = _core_testing.robust_sizes(p.src, p.dst, p.src_cov[:1], p.dst_cov[:1], np.ascontiguousarray(R), t, s)
     e = p.dst - s * p.src @ R.T - t
     W = np.linalg.inv(s**2 * R @ p.src_cov[0] @ R.T + p.dst_cov[0])
     np.testing.assert_allclose(shared, np.einsum("ni,ij,nj->n", e, W, e), rtol=1e-9)
@@ -143,7 +143,7 @@ def robust_scale_numpy(m, k, c):
 
 def test_truncated_chi2_mean_equals_scipy():
     for y in (1e-6, 1e-3 * 0.999, 1e-3, 0.01, 0.5, 2.0, 7.8, 16.27, 60.0):
-        assert _core.chi2_3_truncated_mean(y) == pytest.approx(truncated_mean(y), rel=1e-9)
+        assert _core_testing.chi2_3_truncated_mean(y) == pytest.approx(truncated_mean(y), rel=1e-9)
 
 
 def fixed_point_from_below(m, k, c):
@@ -166,7 +166,7 @@ def test_robust_scale_grows_through_the_inliers_and_stops_at_the_blunders():
         bad = rng.random(n) < outliers
         m[bad] = 0.04**2 * np.exp(rng.uniform(np.log(100), np.log(10_000), bad.sum()))  # 10σ to 100σ
         k = int(np.ceil(0.1 * n))
-        eps2 = _core.robust_scale(m, k, c)
+        eps2 = _core_testing.robust_scale(m, k, c)
         if outliers == 0.5:  # the twin is slow (a root per set size)
             assert eps2 == pytest.approx(robust_scale_numpy(m, k, c), rel=1e-9)
         # what the good points alone say (their plain mean), and none of the blunders inside
@@ -177,7 +177,7 @@ def test_robust_scale_grows_through_the_inliers_and_stops_at_the_blunders():
     good = np.sort(stats.chi2(3).rvs(size=25, random_state=5))
     good[:10] *= 0.2
     m = np.concatenate([good, [150.0, 400.0, 900.0]])
-    eps2 = _core.robust_scale(m, 3, c)
+    eps2 = _core_testing.robust_scale(m, 3, c)
     assert eps2 == pytest.approx(robust_scale_numpy(m, 3, c), rel=1e-9)
     assert (m <= c * eps2).sum() >= 24 and (m[25:] > c * eps2).all()
     assert (m <= c * fixed_point_from_below(m, 3, c)).sum() <= 12
@@ -186,9 +186,9 @@ def test_robust_scale_grows_through_the_inliers_and_stops_at_the_blunders():
 def test_needed_trials_is_the_hypergeometric_count():
     for n_in, n in ((50, 100), (20, 121), (10, 50)):
         p = n_in * (n_in - 1) * (n_in - 2) / (n * (n - 1) * (n - 2))
-        assert _core.robust_needed_trials(n_in, n, 0.999, 10**9) == int(np.ceil(np.log(0.001) / np.log1p(-p)))
-    assert _core.robust_needed_trials(100, 100, 0.999, 10**9) == 0
-    assert _core.robust_needed_trials(2, 100, 0.999, 777) == 777
+        assert _core_testing.robust_needed_trials(n_in, n, 0.999, 10**9) == int(np.ceil(np.log(0.001) / np.log1p(-p)))
+    assert _core_testing.robust_needed_trials(100, 100, 0.999, 10**9) == 0
+    assert _core_testing.robust_needed_trials(2, 100, 0.999, 777) == 777
 
 
 def contaminated(seed, n=50, fraction=0.5, placement="mixed", eps=0.01, sizes=(10.0, 100.0)):

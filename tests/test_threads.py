@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import sim3fit
-from sim3fit import _core
+from sim3fit import _core, _core_testing
 from sim3fit import fit as fit_module
 from sim3fit.problems import random_problem
 
@@ -141,9 +141,9 @@ def test_branch_free_covariance_check_agrees_with_defect():
     rng = np.random.default_rng(5)
     V = np.concatenate([_matrices(rng), _matrices(rng) * 7.3])
     V = np.ascontiguousarray(V)
-    kinds = [_core.covariance_defect(V[i]) for i in range(len(V))]
+    kinds = [_core_testing.covariance_defect(V[i]) for i in range(len(V))]
     expected = np.array([k == _core.DefectKind.NONE for k in kinds])
-    got = np.array([_core.covariance_ok(V[i]) for i in range(len(V))])
+    got = np.array([_core_testing.covariance_ok(V[i]) for i in range(len(V))])
     np.testing.assert_array_equal(got, expected)
     # both outcomes are exercised, and each defect kind is among the rejected
     assert set(kinds) == set(_core.DefectKind)

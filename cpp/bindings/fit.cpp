@@ -61,10 +61,7 @@ nb::tuple fit_fields(FitResult& r, int64_t n, int npar, bool with_gradient, int 
                         leading_block(r.cov, k), leading_block(post, k), grad);
 }
 
-void bind_fit_parts(nb::module_& m);
-
 void bind_fit(nb::module_& m) {
-  bind_fit_parts(m);
   nb::enum_<ProblemCode>(m, "ProblemCode", nb::is_arithmetic(), "What is wrong with a problem before fitting.")
       .value("OK", kOk)
       .value("SRC_NONFINITE", kSrcNonfinite)
@@ -350,39 +347,3 @@ void bind_fit(nb::module_& m) {
       "fns rows of Method 2's runs (iterations, reweighting, status, dq, J, best J, floor, mu).");
 }
 
-// The core's small documented building blocks, for tests against LAPACK and the numpy checks.
-void bind_fit_parts(nb::module_& m) {
-  m.def(
-      "svd3",
-      [](const CArray& A) {
-        double M[3][3], U[3][3], sv[3], Vt[3][3];
-        as_mat3(A, M);
-        svd3(M, U, sv, Vt);
-        return nb::make_tuple(new_array({3, 3}, &U[0][0]), new_array({3}, sv), new_array({3, 3}, &Vt[0][0]));
-      },
-      nb::arg("A"), "A = U diag(sv) Vt for a 3x3 A (one-sided Jacobi): (U, sv descending, Vt).");
-  m.def(
-      "eigh3",
-      [](const CArray& S) {
-        double M[3][3], w[3], E[3][3];
-        as_mat3(S, M);
-        eigh3(M, w, E);
-        return nb::make_tuple(new_array({3}, w), new_array({3, 3}, &E[0][0]));
-      },
-      nb::arg("S"), "Eigen-decomposition of a symmetric 3x3 S (cyclic Jacobi): (w ascending, E in columns).");
-  m.def(
-      "eigvalsh3",
-      [](const CArray& S) {
-        double M[3][3], w[3];
-        as_mat3(S, M);
-        eigvalsh3(M, w);
-        return new_array({3}, w);
-      },
-      nb::arg("S"), "Eigenvalues of a symmetric 3x3 S in closed form, ascending (accurate to eps of |S|).");
-  m.def(
-      "covariance_defect", [](const CArray& C) { return static_cast<DefectKind>(covariance_defect(C.data())); },
-      nb::arg("C"), "The defect of one 3x3 covariance (DefectKind.NONE if it is usable).");
-  m.def(
-      "covariance_ok", [](const CArray& C) { return covariance_ok(C.data()); }, nb::arg("C"),
-      "covariance_defect(C) == NONE, by the branch-free test of the check pass.");
-}
