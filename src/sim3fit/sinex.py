@@ -700,7 +700,6 @@ def parse_sinex(data, source="<data>", *, allow_no_matrix=False) -> SinexSolutio
     if not stations:
         raise ValueError(f"{source}: line {found[0].line}: SOLUTION/ESTIMATE has no station coordinates "
                          "(STAX, STAY, STAZ)")
-    n = len(stations)
     vf = _variance_factor(blocks, source)
     mats = blocks.get("SOLUTION/MATRIX_ESTIMATE", [])
     notes = []
