@@ -188,3 +188,27 @@ def test_to_dict_is_the_single_fits_to_dict_problem_by_problem_and_json_ready():
     np.testing.assert_array_equal(r.noise_level, [r[b].noise_level for b in range(4)])
     np.testing.assert_array_equal(r.p_value, [r[b].p_value for b in range(4)])
     np.testing.assert_array_equal(r.std_errors, [r[b].std_errors for b in range(4)])
+
+
+def test_parameters_names_the_scale_switch_here_as_in_fit_similarity():
+    # one name for the scale switch (docs/conventions.md, "Vocabulary"): parameters="rigid" is fix_scale=True
+    p = [random_problem(70 + b, n=9, noise=0.01) for b in range(3)]
+    src, dst = np.stack([q.src for q in p]), np.stack([q.dst for q in p])
+    rigid = sim3fit.fit_similarity_batch(src, dst, parameters="rigid")
+    assert np.array_equal(rigid.R, sim3fit.fit_similarity_batch(src, dst, fix_scale=True).R) and rigid.fix_scale
+    assert np.array_equal(sim3fit.fit_similarity_batch(src, dst, parameters="similarity").s,
+                          sim3fit.fit_similarity_batch(src, dst).s)
+    with pytest.raises(ValueError, match=r"^fit_similarity_batch estimates parameters 'similarity' or 'rigid'; "
+                                         r"parameters='translation' is fitted by sim3fit.fit_similarity$"):
+        sim3fit.fit_similarity_batch(src, dst, parameters="translation")
+    with pytest.raises(ValueError, match=r"^fix_scale=True fixes s = 1, but parameters='similarity' estimates it"):
+        sim3fit.fit_similarity_batch(src, dst, fix_scale=True, parameters="similarity")
+    with pytest.raises(ValueError, match=r"^parameters must be one of \('similarity', 'rigid', 'translation'\), "
+                                         r"got 'affine'$"):
+        sim3fit.fit_similarity_batch(src, dst, parameters="affine")
+    q = p[0]
+    a = sim3fit.fit_similarity_robust(q.src, q.dst, q.src_cov, q.dst_cov, parameters="rigid", seed=1)
+    b = sim3fit.fit_similarity_robust(q.src, q.dst, q.src_cov, q.dst_cov, fix_scale=True, seed=1)
+    assert np.array_equal(a.fit.R, b.fit.R) and a.fit.s == 1.0
+    with pytest.raises(ValueError, match=r"^fit_similarity_robust estimates parameters 'similarity' or 'rigid'"):
+        sim3fit.fit_similarity_robust(q.src, q.dst, parameters="translation")

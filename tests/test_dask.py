@@ -161,3 +161,11 @@ def test_dask_checks_options_when_called(kw, message):
 def test_dask_names_a_bad_src(src, message):
     with pytest.raises(ValueError, match=message):
         sd.fit_similarity_batch(src, np.zeros((3, 5, 3)))
+
+
+def test_parameters_rigid_is_fix_scale_on_dask_too():
+    ps = [random_problem(80 + b, n=8, noise=0.01) for b in range(4)]
+    src, dst = np.stack([q.src for q in ps]), np.stack([q.dst for q in ps])
+    got = sd.fit_similarity_batch(da.from_array(src, chunks=2), da.from_array(dst, chunks=2),
+                                  parameters="rigid").compute(scheduler="sync")
+    assert np.array_equal(got.R, sim3fit.fit_similarity_batch(src, dst, fix_scale=True).R) and got.fix_scale

@@ -364,3 +364,23 @@ def check_gtol(gtol):
     if not (isinstance(gtol, (int, float, np.integer, np.floating)) and not isinstance(gtol, bool)
             and math.isfinite(gtol) and gtol >= 0):
         raise ValueError(f"gtol must be a finite number >= 0, got {gtol!r}")
+
+
+#: The parameter sets of ``parameters=``: 7, 6 (s = 1) or 3 (R = I, s = 1) free parameters.
+PARAMETER_SETS = ("similarity", "rigid", "translation")
+
+
+def parameter_set(parameters, fix_scale, allowed=PARAMETER_SETS, where="fit_similarity"):
+    """The parameter set of ``parameters=`` and ``fix_scale`` (which must agree): "rigid" with
+    fix_scale, else "similarity", when parameters is None. `allowed`: the sets `where` fits."""
+    fix_scale = bool(fix_scale)
+    if parameters is None:
+        return "rigid" if fix_scale else "similarity"
+    if not isinstance(parameters, str) or parameters not in PARAMETER_SETS:
+        raise ValueError(f"parameters must be one of {PARAMETER_SETS}, got {parameters!r}")
+    if parameters not in allowed:
+        raise ValueError(f"{where} estimates parameters {' or '.join(map(repr, allowed))}; parameters={parameters!r} "
+                         "is fitted by sim3fit.fit_similarity")
+    if fix_scale and parameters == "similarity":
+        raise ValueError("fix_scale=True fixes s = 1, but parameters='similarity' estimates it; give one of them")
+    return parameters

@@ -16,7 +16,7 @@ from . import _core
 from ._provided import provided
 from ._core import DefectKind, LmStatus, ProblemCode
 from ._fns import fns_outcome
-from ._validate import COVARIANCE_FORMS, NEAR_COLLINEAR_RATIO, _as_float_array, covariance_array, points_shape_message
+from ._validate import COVARIANCE_FORMS, parameter_set, NEAR_COLLINEAR_RATIO, _as_float_array, covariance_array, points_shape_message
 from .fit import _GEOMETRY_CODES, METHODS, pipeline_problem, pipeline_status, pipeline_warnings
 from ._arrays import core_array
 from ._validate import check_gtol, check_max_iter, thread_count
@@ -237,7 +237,7 @@ def _warn_if_dask(**arrays):
 
 
 def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_scale=False,
-                         max_iter=100, gtol=0.0, threads=None, n_points=None) -> SimilarityFitBatch:
+                         max_iter=100, gtol=0.0, threads=None, n_points=None, parameters=None) -> SimilarityFitBatch:
     """Fit B independent problems dst[b] ≈ s_b·R_b·src[b] + t_b.
 
     Parameters
@@ -248,6 +248,8 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
         (B, N, 3) per-axis variances, (B, 1, 3, 3) one matrix per problem, (B, N, 3, 3).
     method, fix_scale, max_iter, gtol : as in :func:`sim3fit.fit_similarity`; every method runs
         the problems' compiled pipelines in parallel in one call.
+    parameters : {"similarity", "rigid"}, optional
+        As in :func:`sim3fit.fit_similarity` ("rigid" is fix_scale=True).
     threads : int, optional
         Threads over the problems (default: see :func:`sim3fit.set_num_threads`); the results do
         not depend on it.
@@ -267,6 +269,7 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
     max_iter = check_max_iter(max_iter)
     check_gtol(gtol)
     nthreads = thread_count(threads)
+    fix_scale = parameter_set(parameters, fix_scale, ("similarity", "rigid"), "fit_similarity_batch") == "rigid"
     _warn_if_dask(src=src, dst=dst, src_cov=src_cov, dst_cov=dst_cov)
     src = core_array(_as_float_array(src, "src"))
     dst = core_array(_as_float_array(dst, "dst"))

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import batch as _batch
-from ._validate import _as_float_array, check_gtol, check_max_iter, thread_count
+from ._validate import _as_float_array, check_gtol, check_max_iter, parameter_set, thread_count
 
 __all__ = ["fit_similarity_batch", "DaskSimilarityFitBatch"]
 
@@ -172,7 +172,7 @@ def _per_problem_covariance(c, B, N):
 
 
 def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_scale=False, max_iter=100,
-                         gtol=0.0, threads=1, n_points=None, chunks=None) -> DaskSimilarityFitBatch:
+                         gtol=0.0, threads=1, n_points=None, chunks=None, parameters=None) -> DaskSimilarityFitBatch:
     """:func:`sim3fit.fit_similarity_batch` over Dask arrays: B problems in blocks along B.
 
     Parameters
@@ -184,7 +184,7 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
         per problem ((B, N), (B, N, 3), (B, 1, 3, 3), (B, N, 3, 3); rechunked to src's blocks).
     n_points : (B,) ints, optional
         A ragged batch padded to N (see :func:`sim3fit.fit_similarity_batch`).
-    method, fix_scale, max_iter, gtol : as for the in-memory batch.
+    method, fix_scale, max_iter, gtol, parameters : as for the in-memory batch.
     threads : int
         Core threads per block (default 1: Dask runs the blocks in parallel).
     chunks : int, optional
@@ -212,6 +212,7 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
         raise ValueError(f"src and dst must have the same shape, got {src.shape} and {dst.shape}")
     B, N = src.shape[:2]
     dst = dst.rechunk({0: src.chunks[0]})
+    fix_scale = parameter_set(parameters, fix_scale, ("similarity", "rigid"), "fit_similarity_batch") == "rigid"
     npar = 6 if fix_scale else 7
     opts = dict(method=method, fix_scale=fix_scale, max_iter=max_iter, gtol=gtol, threads=threads)
 

@@ -22,8 +22,9 @@ from ._validate import (DEFECT_MESSAGES, NEAR_COLLINEAR_RATIO, RANGE_MAX, Geomet
                         _as_float_array, as_covariances, as_points, covariance_array, coincident_message,
                         collinear_message, is_dense_covariance, nonfinite_error, not_psd_message, not_psd_problem,
                         point_error, range_error, range_message,
-                        points_shape_message, LM_STATUS_MESSAGES, check_gtol, check_max_iter, thread_count)
-from .results import PARAMETER_SETS, RotationFit, SimilarityFit
+                        points_shape_message, LM_STATUS_MESSAGES, check_gtol, check_max_iter, parameter_set,
+                        thread_count)
+from .results import RotationFit, SimilarityFit
 from .transform import Similarity
 
 __all__ = ["fit_similarity", "fit_rotation", "kcr_bound", "METHODS", "set_num_threads", "get_num_threads"]
@@ -182,7 +183,7 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
     so the result is bit for bit the same on any number of threads. The GIL is released while
     the core computes.
     """
-    parameters = _parameter_set(parameters, fix_scale)
+    parameters = parameter_set(parameters, fix_scale)
     fix_scale = parameters != "similarity"
     if covariance_model is not None:
         return _fit_reevaluated(src, dst, src_cov, dst_cov, covariance_model, max_reevaluations, method=method,
@@ -226,18 +227,6 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
     converged, message = fns_outcome(run, max_iter=max_iter)
     return _compiled_result(*fields, Vs, Vd, method, max_iter, fix_scale, npar, n,
                             fns=(converged, f"FNS rotation (Method 2): {message}"))
-
-
-def _parameter_set(parameters, fix_scale):
-    """The parameter set of fit_similarity's parameters= and fix_scale (which must agree)."""
-    fix_scale = bool(fix_scale)
-    if parameters is None:
-        return "rigid" if fix_scale else "similarity"
-    if not isinstance(parameters, str) or parameters not in PARAMETER_SETS:
-        raise ValueError(f"parameters must be one of {PARAMETER_SETS}, got {parameters!r}")
-    if fix_scale and parameters == "similarity":
-        raise ValueError("fix_scale=True fixes s = 1, but parameters='similarity' estimates it; give one of them")
-    return parameters
 
 
 def _fit_translation_only(src, dst, src_cov, dst_cov, method, init, rotation_axis, threads):

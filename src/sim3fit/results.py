@@ -8,15 +8,13 @@ import numpy as np
 
 from ._arrays import read_only
 from ._provided import provided
-from ._validate import as_covariances, as_points, dense_covariance, is_dense_covariance
+from ._validate import PARAMETER_SETS, as_covariances, as_points, dense_covariance, is_dense_covariance
 from .transform import Similarity
 
 __all__ = ["SimilarityFit", "RotationFit", "PARAMETER_NAMES", "PARAMETER_SETS"]
 
 #: Order of the parameters in every covariance matrix (the paper's eq. (30)).
 PARAMETER_NAMES = ("omega_x", "omega_y", "omega_z", "t_x", "t_y", "t_z", "s")
-#: The parameter sets of fit_similarity(parameters=...): 7, 6 (s = 1) or 3 (R = I, s = 1) free parameters.
-PARAMETER_SETS = ("similarity", "rigid", "translation")
 
 
 def no_p_value_note(why):

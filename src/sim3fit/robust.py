@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _core
-from ._validate import GeometryError
+from ._validate import GeometryError, parameter_set
 from .results import SimilarityFit
 from ._arrays import read_only
 
@@ -199,7 +199,7 @@ def _raise_no_model(stop, n):
 
 def fit_similarity_robust(src, dst, src_cov=None, dst_cov=None, *, noise_level=None, inlier_probability=0.999,
                           confidence=0.999, max_trials=100_000, min_trials=0, seed=0, fix_scale=False,
-                          min_inlier_ratio=0.3, max_iter=100) -> RobustFit:
+                          min_inlier_ratio=0.3, max_iter=100, parameters=None) -> RobustFit:
     """Robust ML similarity dst ≈ s·R·src + t from correspondences with outliers, every point
     tested in the metric of its own covariance.
 
@@ -222,6 +222,8 @@ def fit_similarity_robust(src, dst, src_cov=None, dst_cov=None, *, noise_level=N
         Seed of the sampler (xoshiro256** seeded by splitmix64): the same seed gives the same
         result on every platform.
     fix_scale : fit a rigid motion (s = 1).
+    parameters : {"similarity", "rigid"}, optional
+        As in :func:`sim3fit.fit_similarity` ("rigid" is fix_scale=True).
     min_inlier_ratio : float in (0, 1]
         κ: with noise_level None, the hypotheses are scored by the κ-quantile of the sizes
         e_αᵀW_αe_α; at least this fraction of the points must be inliers.
@@ -258,6 +260,7 @@ def fit_similarity_robust(src, dst, src_cov=None, dst_cov=None, *, noise_level=N
                        max_iter)
     src, dst, Vs, Vd = checked_inputs(src, dst, src_cov, dst_cov, min_points=4)
     n = src.shape[0]
+    fix_scale = parameter_set(parameters, fix_scale, ("similarity", "rigid"), "fit_similarity_robust") == "rigid"
     npar = 6 if fix_scale else 7
     fields, mask, n_in, trials, lo, stop, eps, refinements, refined = _core.fit_robust(src, dst, Vs, Vd, npar, **opts)
     if stop in (_core.RobustStop.NO_MODEL, _core.RobustStop.FEW_INLIERS):
@@ -301,7 +304,7 @@ class RobustFitBatch:
 def fit_similarity_robust_batch(src, dst, src_cov=None, dst_cov=None, *, noise_level=None,
                                 inlier_probability=0.999, confidence=0.999, max_trials=100_000, min_trials=0,
                                 seed=0, fix_scale=False, min_inlier_ratio=0.3, max_iter=100,
-                                threads=None) -> RobustFitBatch:
+                                threads=None, parameters=None) -> RobustFitBatch:
     """:func:`fit_similarity_robust` of B problems (src, dst (B, N, 3); covariances in the forms
     of :func:`sim3fit.fit_similarity_batch`) in parallel over the core's threads; problem b is
     sampled with seed + b. Points must be finite (checked); a problem whose inliers are
@@ -329,6 +332,7 @@ def fit_similarity_robust_batch(src, dst, src_cov=None, dst_cov=None, *, noise_l
     for name, V in (("src_cov", Vs), ("dst_cov", Vd)):
         if covariance_defects(V.reshape(-1, 3, 3)).any():
             raise ValueError(f"{name} has matrices that are not finite, symmetric positive semi-definite")
+    fix_scale = parameter_set(parameters, fix_scale, ("similarity", "rigid"), "fit_similarity_robust_batch") == "rigid"
     npar = 6 if fix_scale else 7
     out = _core.fit_robust_batch(src, dst, Vs, Vd, npar, **opts, threads=nthreads)
     info = out["info"]  # stop, problem code, LM status, refinement converged
