@@ -395,3 +395,18 @@ def test_cli_traj_alignment_that_does_not_converge_says_so(tum_pair, monkeypatch
     code, out, err = _run(["traj", ref, est, "--estimator", "ml"])
     assert code == 1 and out != ""
     assert err == "sim3fit: the alignment did not converge: maximum number of iterations (1) reached\n"
+
+
+def test_method_names_the_estimator_as_in_fit_similarity_and_estimator_still_works(tum_pair):
+    # one name across the package (docs/conventions.md, "Vocabulary"); estimator= is the older one
+    ref, est = tj.read_tum(tum_pair[0]), tj.read_tum(tum_pair[1])
+    a = tj.evaluate(ref, est, kind="se3", method="isotropic")
+    b = tj.evaluate(ref, est, kind="se3", estimator="isotropic")
+    assert np.array_equal(a.alignment.R, b.alignment.R) and a.estimator == "isotropic"
+    with pytest.raises(ValueError, match=r"^method='ml' and estimator='isotropic' name the same choice: give one"):
+        tj.evaluate(ref, est, method="ml", estimator="isotropic")
+    with pytest.raises(ValueError, match=r"^method must be one of \('isotropic', 'ml', 'robust'\), got 'lsq'$"):
+        tj.align(*tj.associate(ref, est).apply(ref, est), method="lsq")
+    for flag in ("--method", "--estimator"):
+        code, out, err = _run(["traj", str(tum_pair[0]), str(tum_pair[1]), "--align", "se3", flag, "isotropic"])
+        assert code == 0 and "alignment: se3 (isotropic)" in out, err

@@ -38,10 +38,11 @@ def add_traj_parser(sub):
                    help="sim3: rotation, translation and scale (default); se3: rigid; posyaw: yaw about z "
                    "and translation (with --scale also scale); none: as they are")
     t.add_argument("--scale", action="store_true", help="with --align posyaw: also fit the scale")
-    t.add_argument("--estimator", choices=["isotropic", "ml", "robust"], default="isotropic",
+    t.add_argument("--method", "--estimator", dest="estimator", choices=["isotropic", "ml", "robust"],
+                   default="isotropic",
                    help="isotropic: least squares on the positions (Umeyama, as evo; default); ml: maximum "
                    "likelihood with the files' position covariances; robust: the ML fit on the poses LO-RANSAC "
-                   "keeps in each pose's own metric (sim3, se3)")
+                   "keeps in each pose's own metric (sim3, se3); --estimator is its older name")
     t.add_argument("--seed", type=int, default=0, help="seed of the robust alignment's sampler (default 0)")
     t.add_argument("--n-align", type=int, default=None, metavar="N",
                    help="align on the first N pose pairs only (default: all)")
@@ -77,7 +78,7 @@ def run_traj(args, out):
         print(f"sim3fit: warning: {w}", file=sys.stderr)
     if args.estimator == "ml" and args.align != "none" and ref.covariances is None and est.covariances is None:
         raise ValueError("--estimator ml needs position covariances (cxx..czz columns) in REF or EST")
-    ev = evaluate(ref, est, kind=args.align, estimator=args.estimator, n_align=args.n_align, scale=args.scale,
+    ev = evaluate(ref, est, kind=args.align, method=args.estimator, n_align=args.n_align, scale=args.scale,
                   seed=args.seed,
                   max_diff=args.max_diff, offset=args.offset)
     converged = ev.alignment is None or ev.alignment.converged

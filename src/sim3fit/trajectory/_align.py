@@ -75,19 +75,31 @@ def _check_n_align(n_align, n):
     return int(min(n_align, n))
 
 
-def align(ref: Trajectory, est: Trajectory, *, kind="sim3", estimator="isotropic", n_align=None, scale=False,
-          max_iter=100) -> SimilarityFit | None:
+def estimator_argument(method, estimator):
+    """The estimator of ``method=`` (the package's name for it, as in fit_similarity) or of
+    ``estimator=`` (this module's older name, still taken); both given must agree."""
+    if method is not None and estimator is not None and method != estimator:
+        raise ValueError(f"method={method!r} and estimator={estimator!r} name the same choice: give one of them")
+    chosen = method if method is not None else estimator if estimator is not None else "isotropic"
+    if chosen not in ESTIMATORS:
+        raise ValueError(f"method must be one of {ESTIMATORS}, got {chosen!r}")
+    return chosen
+
+
+def align(ref: Trajectory, est: Trajectory, *, kind="sim3", method=None, n_align=None, scale=False,
+          max_iter=100, estimator=None) -> SimilarityFit | None:
     """The similarity T with ref ≈ T(est) = s·R·est + t, from associated trajectories (pose k of
     `ref` with pose k of `est`: see :func:`associate` and ``Association.apply``).
 
     kind : "sim3", "se3", "posyaw" (R about z; ``scale=True`` adds s) or "none" (returns None).
-    estimator : "isotropic" — least squares on the positions (Umeyama for sim3/se3, identical to
+    method : "isotropic" — least squares on the positions (Umeyama for sim3/se3, identical to
         evo's ``align``; the closed form of :func:`posyaw_closed_form`); "ml" — the maximum-likelihood
         alignment with the position covariances of both trajectories (a trajectory without them
         counts as exact; neither: the identity for both), by :func:`sim3fit.fit_similarity`
         started from the isotropic solution.
         "robust" — :func:`align_robust`'s ML fit on the inlier poses (sim3 and se3).
     n_align : align on the first n pose pairs only (evo's ``--n_to_align``; default all).
+    estimator : the older name of ``method`` (docs/conventions.md, "Vocabulary").
 
     Returns a :class:`sim3fit.SimilarityFit`: R, t [the reference's unit], s, and their standard
     errors over (ω, t, s) (ω rad, left perturbation). For "isotropic" the covariance is that of
@@ -98,8 +110,7 @@ def align(ref: Trajectory, est: Trajectory, *, kind="sim3", estimator="isotropic
     _check_trajectory(est, "est")
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
-    if estimator not in ESTIMATORS:
-        raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
+    estimator = estimator_argument(method, estimator)
     if scale and kind != "posyaw":
         raise ValueError(f"scale=True is for kind 'posyaw' ('sim3' always fits the scale, 'se3' never), got "
                          f"kind {kind!r}")

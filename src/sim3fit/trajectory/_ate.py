@@ -9,7 +9,7 @@ import numpy as np
 from ..results import SimilarityFit, no_p_value_note
 from .._arrays import read_only
 from ..transform import Similarity
-from ._align import align, align_robust
+from ._align import align, align_robust, estimator_argument
 from ._associate import Association, associate
 from ._trajectory import Trajectory, _check_trajectory
 
@@ -130,12 +130,14 @@ class TrajectoryEvaluation:
         return out
 
 
-def evaluate(ref: Trajectory, est: Trajectory, *, kind="sim3", estimator="isotropic", n_align=None, scale=False,
-             max_diff=0.01, offset=0.0, seed=0) -> TrajectoryEvaluation:
+def evaluate(ref: Trajectory, est: Trajectory, *, kind="sim3", method=None, n_align=None, scale=False,
+             max_diff=0.01, offset=0.0, seed=0, estimator=None) -> TrajectoryEvaluation:
     """Associate (:func:`associate`: max_diff, offset in seconds), align est to ref (:func:`align`:
-    kind, estimator, n_align, scale; seed for estimator "robust") and measure the ATE (:func:`ate`) —
+    kind, method — or its older name estimator —, n_align, scale; seed for method "robust") and
+    measure the ATE (:func:`ate`) —
     what ``evo_ape`` does with
     ``--align`` / ``--correct_scale`` / ``--n_to_align`` / ``--t_max_diff`` / ``--t_offset``."""
+    estimator = estimator_argument(method, estimator)
     assoc = associate(ref, est, max_diff=max_diff, offset=offset)
     if len(assoc) == 0:
         raise ValueError(f"no poses of {ref.name} and {est.name} are within max_diff = {max_diff} s of each other "
@@ -146,7 +148,7 @@ def evaluate(ref: Trajectory, est: Trajectory, *, kind="sim3", estimator="isotro
         robust = align_robust(r, e, kind=kind, n_align=n_align, seed=seed)
         fit, used = robust.fit, robust.n_points
     else:
-        fit = align(r, e, kind=kind, estimator=estimator, n_align=n_align, scale=scale)
+        fit = align(r, e, kind=kind, method=estimator, n_align=n_align, scale=scale)
         used = 0 if fit is None else fit.n_points
     T = Similarity(np.eye(3), np.zeros(3), 1.0) if fit is None else fit.transform
     aligned = e.transformed(T)
