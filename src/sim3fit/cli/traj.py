@@ -15,7 +15,7 @@ euroc, 12 or 18 blank-separated values -> kitti, otherwise tum); lines starting 
   tum    timestamp tx ty tz qx qy qz qw           seconds, quaternion scalar last
   kitti  r11 r12 r13 tx r21 r22 r23 ty r31 r32 r33 tz   no timestamps: poses matched by index
   euroc  timestamp,px,py,pz,qw,qx,qy,qz[,9 ignored]     nanoseconds, quaternion scalar first
-Each may end with cxx cxy cxz cyy cyz czz, the position covariance (m²), used by --estimator ml.
+Each may end with cxx cxy cxz cyy cyz czz, the position covariance (m²), used by --method ml.
 A timestamp repeated on consecutive lines is read once, from its first line (a warning names them).
 
 The estimate is aligned to the reference, REF ≈ s·R·EST + t, on the first --n-align pose pairs
@@ -77,7 +77,7 @@ def run_traj(args, out):
     for w in ref.warnings + est.warnings:
         print(f"sim3fit: warning: {w}", file=sys.stderr)
     if args.estimator == "ml" and args.align != "none" and ref.covariances is None and est.covariances is None:
-        raise ValueError("--estimator ml needs position covariances (cxx..czz columns) in REF or EST")
+        raise ValueError("--method ml needs position covariances (cxx..czz columns) in REF or EST")
     ev = evaluate(ref, est, kind=args.align, method=args.estimator, n_align=args.n_align, scale=args.scale,
                   seed=args.seed,
                   max_diff=args.max_diff, offset=args.offset)
