@@ -5,6 +5,7 @@ side in one process (each variant has its own nanobind domain)."""
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import os
 import subprocess
 import sys
@@ -20,13 +21,11 @@ MODULES = {"native": "_core_native", "x86-64-v3": "_core_x86_64_v3", "base": "_c
 
 
 def built():
-    out = {}
-    for variant, name in MODULES.items():
-        try:
-            out[variant] = importlib.import_module(f"sim3fit.{name}")
-        except ModuleNotFoundError:
-            pass
-    return out
+    """The variants this build has and this CPU runs, imported (one the CPU cannot run is never
+    imported: it could stop the process on an illegal instruction)."""
+    runs = {"native": True, "x86-64-v3": _cpu.supports_x86_64_v3(), "base": True}
+    return {variant: importlib.import_module(f"sim3fit.{name}") for variant, name in MODULES.items()
+            if runs[variant] and importlib.util.find_spec(f"sim3fit.{name}") is not None}
 
 
 def test_the_loaded_core_is_the_best_this_cpu_runs_unless_one_is_chosen():
@@ -57,8 +56,6 @@ def test_an_unknown_or_missing_variant_is_an_import_error_that_says_so(value, me
 
 def test_every_variant_of_the_build_gives_the_same_fit_to_rounding():
     variants = built()
-    if _cpu.supports_x86_64_v3() is False:
-        variants.pop("x86-64-v3", None)  # cannot run here
     p = random_problem(5, n=200, noise=0.01, condition=100.0)
     src, dst = np.ascontiguousarray(p.src), np.ascontiguousarray(p.dst)
     Vs, Vd = np.ascontiguousarray(p.src_cov), np.ascontiguousarray(p.dst_cov)

@@ -17,16 +17,20 @@ that says so. ``VARIANT`` names the one loaded. The variants agree to rounding, 
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import os
 
 _MODULES = {"native": "_core_native", "x86-64-v3": "_core_x86_64_v3", "base": "_core_base"}
 
 
+def _built(variant):
+    """Whether this build has the variant's module (found, not imported: importing a variant the
+    CPU cannot run could stop the process on an illegal instruction)."""
+    return importlib.util.find_spec(f"{__package__}.{_MODULES[variant]}") is not None
+
+
 def _load(variant):
-    try:
-        return importlib.import_module(f"{__package__}.{_MODULES[variant]}")
-    except ModuleNotFoundError:
-        return None
+    return importlib.import_module(f"{__package__}.{_MODULES[variant]}") if _built(variant) else None
 
 
 def _choose():
@@ -42,7 +46,7 @@ def _choose():
         module = _load(forced)
         if module is None:
             raise ImportError(f"SIM3FIT_CORE={forced}: this build of sim3fit has no {forced} core "
-                              f"(it has: {', '.join(v for v in _MODULES if _load(v) is not None) or 'none'})")
+                              f"(it has: {', '.join(v for v in _MODULES if _built(v)) or 'none'})")
         return module
     for variant in _MODULES:  # the most specific first
         if runs[variant]:

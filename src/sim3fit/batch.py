@@ -13,15 +13,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _core
-from ._provided import provided
+from ._arrays import core_array, read_only
 from ._core import DefectKind, LmStatus, ProblemCode
 from ._fns import fns_outcome
-from ._validate import COVARIANCE_FORMS, parameter_set, NEAR_COLLINEAR_RATIO, _as_float_array, covariance_array, points_shape_message
+from ._provided import provided
+from ._validate import (COVARIANCE_FORMS, NEAR_COLLINEAR_RATIO, _as_float_array, check_gtol, check_max_iter,
+                        covariance_array, parameter_set, points_shape_message, thread_count)
 from .fit import _GEOMETRY_CODES, METHODS, pipeline_problem, pipeline_status, pipeline_warnings
-from ._arrays import core_array
-from ._validate import check_gtol, check_max_iter, thread_count
 from .results import PARAMETER_NAMES, SimilarityFit, _FitStatistics, _jsonable
-from ._arrays import read_only
 
 __all__ = ["fit_similarity_batch", "SimilarityFitBatch", "BAD_INPUT", "DEGENERATE"]
 

@@ -30,14 +30,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _core
+from ._arrays import core_array, read_only
 from ._provided import provide
-from ._validate import _as_float_array, as_covariances, as_points
+from ._validate import _as_float_array, as_covariances, as_points, thread_count
 from .batch import SimilarityFitBatch, _batch_covariances
 from .fit import fit_similarity
-from ._arrays import core_array
-from ._validate import thread_count
 from .results import SimilarityFit
-from ._arrays import read_only
 
 __all__ = ["PointDiagnostics", "OutlierTest", "SnoopingStep", "DataSnooping", "point_diagnostics",
            "data_snooping"]

@@ -18,12 +18,11 @@ from ._core import LmStatus, ProblemCode
 from ._arrays import read_only
 from ._correlated import fit_similarity_correlated
 from ._fns import fns_outcome
-from ._validate import (DEFECT_MESSAGES, NEAR_COLLINEAR_RATIO, RANGE_MAX, GeometryError, GeometryWarning,
-                        _as_float_array, as_covariances, as_points, covariance_array, coincident_message,
-                        collinear_message, is_dense_covariance, nonfinite_error, not_psd_message, not_psd_problem,
-                        point_error, range_error, range_message,
-                        points_shape_message, LM_STATUS_MESSAGES, check_gtol, check_max_iter, parameter_set,
-                        thread_count)
+from ._validate import (DEFECT_MESSAGES, LM_STATUS_MESSAGES, NEAR_COLLINEAR_RATIO, RANGE_MAX, GeometryError,
+                        GeometryWarning, _as_float_array, as_covariances, as_points, check_gtol, check_max_iter,
+                        coincident_message, collinear_message, covariance_array, is_dense_covariance,
+                        nonfinite_error, not_psd_problem, parameter_set, point_error, points_shape_message,
+                        range_error, thread_count)
 from .results import RotationFit, SimilarityFit
 from .transform import Similarity
 
@@ -414,34 +413,44 @@ _F64 = np.dtype(np.float64)
 
 
 
-def pipeline_problem(info, Vs, Vd, names=("src", "dst"), centred=True):
-    """The message of the problem code of a sim3fit._core.FitInfo (None when there is none)."""
+def pipeline_error(info, Vs, Vd, names=("src", "dst"), centred=True):
+    """The error of the problem code of a sim3fit._core.FitInfo (None when there is none): a
+    GeometryError for the geometry, a PointError (argument, index) for a bad point or covariance,
+    else a ValueError. The one place the codes become messages (single fits raise it, batch rows
+    report its text)."""
     code = info.code
-    i = int(info.index)
+    i = max(int(info.index), 0)
     if code == ProblemCode.OK:
         return None
     if code in (ProblemCode.SRC_NONFINITE, ProblemCode.DST_NONFINITE):
-        return f"{names[0] if code == ProblemCode.SRC_NONFINITE else names[1]} contains NaN or Inf (first at point {i})"
+        return nonfinite_error(names[0] if code == ProblemCode.SRC_NONFINITE else names[1], i)
     if code in (ProblemCode.SRC_RANGE, ProblemCode.DST_RANGE):
-        return range_message(names[0] if code == ProblemCode.SRC_RANGE else names[1], info.ratio)
+        return range_error(names[0] if code == ProblemCode.SRC_RANGE else names[1], info.ratio, i)
     if code in (ProblemCode.SRC_COV_DEFECT, ProblemCode.DST_COV_DEFECT):
         name, V = ("src_cov", Vs) if code == ProblemCode.SRC_COV_DEFECT else ("dst_cov", Vd)
-        i = max(i, 0)
         kind = int(info.defect)
-        if kind == _core.DefectKind.NOT_PSD and np.all(np.isfinite(V[i])):
-            return not_psd_message(name, i, V[i])
         if kind == _core.DefectKind.NONFINITE:
-            return f"{name} contains NaN or Inf (first at point {i})"
-        return f"{name}[{i}] {DEFECT_MESSAGES[kind]}"
+            return nonfinite_error(name, i)
+        if kind == _core.DefectKind.NOT_PSD and np.all(np.isfinite(V[i])):
+            return point_error(name, i, not_psd_problem(V[i]))
+        return point_error(name, i, DEFECT_MESSAGES[kind])
     if code in (ProblemCode.SRC_COINCIDENT, ProblemCode.DST_COINCIDENT):
-        return coincident_message(names[0] if code == ProblemCode.SRC_COINCIDENT else names[1], centred)
+        return GeometryError(coincident_message(names[0] if code == ProblemCode.SRC_COINCIDENT else names[1],
+                                                centred))
     if code in (ProblemCode.SRC_COLLINEAR, ProblemCode.DST_COLLINEAR):
-        return collinear_message(names[0] if code == ProblemCode.SRC_COLLINEAR else names[1], info.ratio, centred)
+        return GeometryError(collinear_message(names[0] if code == ProblemCode.SRC_COLLINEAR else names[1],
+                                               info.ratio, centred))
     if code == ProblemCode.TOO_FEW_POINTS:
-        return f"the problem has {i} points; at least 3 are needed"
+        return ValueError(f"the problem has {i} points; at least 3 are needed")
     if code == ProblemCode.SINGULAR_START:
-        return _singular_start_message(int(info.nbad))
-    return f"unknown problem code {code}"
+        return ValueError(_singular_start_message(int(info.nbad)))
+    return ValueError(f"unknown problem code {code}")
+
+
+def pipeline_problem(info, Vs, Vd, names=("src", "dst"), centred=True):
+    """The message of the problem code of a sim3fit._core.FitInfo (None when there is none)."""
+    err = pipeline_error(info, Vs, Vd, names, centred)
+    return None if err is None else str(err)
 
 
 def pipeline_warnings(info, centred=True):
@@ -481,27 +490,10 @@ def _compiled_inputs(src, dst, src_cov, dst_cov):
 
 
 def _raise_problem(info, Vs, Vd, names=("src", "dst"), centred=True):
-    """Raise the error of a problem code, if there is one: GeometryError for the geometry, a
-    PointError (argument, index) for a bad point or covariance, else a ValueError."""
-    code = info.code
-    if code == ProblemCode.OK:
-        return
-    i = max(int(info.index), 0)
-    if code in _GEOMETRY_CODES:
-        raise GeometryError(pipeline_problem(info, Vs, Vd, names, centred))
-    if code in (ProblemCode.SRC_NONFINITE, ProblemCode.DST_NONFINITE):
-        raise nonfinite_error(names[0] if code == ProblemCode.SRC_NONFINITE else names[1], i)
-    if code in (ProblemCode.SRC_RANGE, ProblemCode.DST_RANGE):
-        raise range_error(names[0] if code == ProblemCode.SRC_RANGE else names[1], info.ratio, i)
-    if code in (ProblemCode.SRC_COV_DEFECT, ProblemCode.DST_COV_DEFECT):
-        name, V = ("src_cov", Vs) if code == ProblemCode.SRC_COV_DEFECT else ("dst_cov", Vd)
-        kind = int(info.defect)
-        if kind == _core.DefectKind.NONFINITE:
-            raise nonfinite_error(name, i)
-        if kind == _core.DefectKind.NOT_PSD and np.all(np.isfinite(V[i])):
-            raise point_error(name, i, not_psd_problem(V[i]))
-        raise point_error(name, i, DEFECT_MESSAGES[kind])
-    raise ValueError(pipeline_problem(info, Vs, Vd, names, centred))
+    """Raise the error of a problem code (pipeline_error), if there is one."""
+    err = pipeline_error(info, Vs, Vd, names, centred)
+    if err is not None:
+        raise err
 
 
 def _compiled_result(info, R, t, s, J, cov_ap, cov, grad, Vs, Vd, method, max_iter, fix_scale, npar, n,

@@ -22,9 +22,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _core
-from ._validate import GeometryError, parameter_set
+from ._arrays import core_array, read_only
+from ._validate import (GeometryError, _as_float_array, check_max_iter, covariance_defects, parameter_set,
+                        thread_count)
 from .results import SimilarityFit
-from ._arrays import read_only
 
 __all__ = ["RobustFit", "RobustFitBatch", "fit_similarity_robust", "fit_similarity_robust_batch"]
 
@@ -54,8 +55,6 @@ def _count(x, name, minimum):
 def _options(noise_level, inlier_probability, confidence, max_trials, min_trials, seed, min_inlier_ratio, max_iter):
     """The checked options as the core takes them (after fix_scale's npar)."""
     from scipy.special import chdtri  # the χ² quantile without importing scipy.stats (~1 s)
-
-    from ._validate import check_max_iter
 
     if noise_level is not None:
         if not (isinstance(noise_level, (int, float, np.integer, np.floating)) and not isinstance(noise_level, bool)
@@ -310,9 +309,6 @@ def fit_similarity_robust_batch(src, dst, src_cov=None, dst_cov=None, *, noise_l
     sampled with seed + b. Points must be finite (checked); a problem whose inliers are
     degenerate or whose fit fails has converged False."""
     from .batch import _batch_covariances
-    from ._arrays import core_array
-    from ._validate import thread_count
-    from ._validate import _as_float_array, covariance_defects
 
     opts, _ = _options(noise_level, inlier_probability, confidence, max_trials, min_trials, seed, min_inlier_ratio,
                        max_iter)
