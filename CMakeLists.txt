@@ -27,6 +27,7 @@ target_include_directories(sim3fit_core INTERFACE ${CMAKE_CURRENT_SOURCE_DIR}/cp
 
 set(SIM3FIT_BINDINGS
   cpp/bindings/module.cpp
+  cpp/bindings/dense.cpp
   cpp/bindings/fit.cpp
   cpp/bindings/fns.cpp
   cpp/bindings/robust.cpp

@@ -4,7 +4,9 @@ The model: J = ½ eᵀ (s²(I⊗R)V(I⊗R)ᵀ + V')⁻¹ e, e = x' − (I⊗sR)x
   * a block-diagonal (3N, 3N) input gives the per-point (core) result to rounding;
   * the minimum is the one an independent optimiser (scipy) finds on the eliminated cost written
     here with np.kron, and on the unreduced cost over the true points too (J equal to 1e-9);
-  * the gradient against central differences, Gauss–Newton against the Hessian at zero residual;
+  * the gradient against central differences, Gauss–Newton against the Hessian at zero residual,
+    the core's evaluation against its numpy twin, and the reused factor of Σ (the split
+    iteration of dense.hpp) against BFGS;
   * seeded Monte Carlo with correlated noise: 95% regions cover 95%, 2J is χ²_dof (p uniform),
     the covariance matches the spread; ignoring the correlations is both less accurate and
     miscalibrated;
@@ -233,6 +235,85 @@ def test_gauss_newton_is_the_exact_hessian_at_zero_residual():
         fd[:, i] = (correlated_cost(src, dst, Vs, Vd, perturbed(TRUTH, h), derivatives=True)[1] -
                     correlated_cost(src, dst, Vs, Vd, perturbed(TRUTH, -h), derivatives=True)[1]) / 2e-6
     np.testing.assert_allclose(H, fd, rtol=1e-6, atol=1e-6 * np.abs(H).max())
+
+
+def numpy_derivatives(src, dst, Vs, Vd, T):
+    """The slow twin of the core's dense evaluation (dense.hpp), in the user's frame with dense
+    numpy: y = Σ⁻¹e, ν = (I⊗R)V(I⊗R)ᵀy, the gradient (19), (20) with erratum 1, H = AᵀΣ⁻¹A."""
+    n = src.shape[0]
+    IR = np.kron(np.eye(n), T.R)
+    Sigma = T.s ** 2 * IR @ Vs @ IR.T + Vd
+    q = src @ T.R.T
+    e = (dst - T.s * q - T.t).reshape(-1)
+    y = np.linalg.solve(Sigma, e)
+    nu = (IR @ Vs @ IR.T @ y).reshape(n, 3)
+    Y = y.reshape(n, 3)
+    g = np.concatenate([T.s * np.cross(Y, q + T.s * nu).sum(axis=0), -Y.sum(axis=0),
+                        [-(q * Y).sum() - T.s * (Y * nu).sum()]])
+    A = np.zeros((n, 3, 7))
+    for a in range(n):
+        A[a, :, :3] = T.s * np.array([[0, -q[a, 2], q[a, 1]], [q[a, 2], 0, -q[a, 0]], [-q[a, 1], q[a, 0], 0]])
+        A[a, :, 3:6] = -np.eye(3)
+        A[a, :, 6] = -q[a]
+    A = A.reshape(3 * n, 7)
+    return 0.5 * e @ y, g, A.T @ np.linalg.solve(Sigma, A)
+
+
+@pytest.mark.parametrize("sides", ["both dense", "src dense, dst exact", "dst dense, src exact",
+                                   "src dense, dst blocks"])
+def test_core_evaluation_against_its_numpy_twin(sides):
+    rng = np.random.default_rng(32)
+    n = 9
+    src, dst, Vs, Vd = correlated_problem(rng, n=n, noise=0.05, offset=2e3)
+    if sides == "src dense, dst exact":
+        Vd = np.zeros_like(Vd)
+    elif sides == "dst dense, src exact":
+        Vs = np.zeros_like(Vs)
+    elif sides == "src dense, dst blocks":
+        Vd = block_diagonal(blocks(Vd))
+    T = sim3fit.Similarity.from_rotvec(TRUTH.rotvec + [0.02, -0.01, 0.03], TRUTH.t + 0.1, TRUTH.s * 1.02)
+    J, g, H = correlated_cost(src, dst, Vs, Vd, T, derivatives=True)
+    J0, g0, H0 = numpy_derivatives(src, dst, Vs, Vd, T)
+    assert J == pytest.approx(J0, rel=1e-11)
+    np.testing.assert_allclose(g, g0, rtol=1e-9, atol=1e-11 * np.abs(g0).max())
+    np.testing.assert_allclose(H, H0, rtol=1e-9, atol=1e-11 * np.abs(H0).max())
+
+
+@pytest.mark.parametrize("seed,src_kind", [(33, "dense"), (34, "blocks"), (35, "dense, far start")])
+def test_the_reused_factor_gives_the_minimum(seed, src_kind):
+    """Σ is factored once or twice per fit and reused through the split iteration (dense.hpp):
+    the fit that did so is the minimum BFGS finds on the twin cost, the iteration did run, and
+    a start far away (where Σ changes much) makes it factor again instead of iterating slowly."""
+    from sim3fit import _core
+    from sim3fit._correlated import _sides
+    from sim3fit._validate import BLAS_LAPACK
+
+    rng = np.random.default_rng(seed)
+    n = 12
+    src, dst, Vs, Vd = correlated_problem(rng, n=n, noise=0.05)
+    if src_kind == "blocks":
+        Vs = block_diagonal(blocks(Vs))
+    fit = sim3fit.fit_similarity(src, dst, Vs, Vd)
+    assert fit.converged, fit.message
+    start = fit.transform if src_kind != "dense, far start" else \
+        sim3fit.Similarity.from_rotvec(fit.transform.rotvec + [0.4, -0.3, 0.2], fit.t + 1.0, fit.s * 1.3)
+    if src_kind != "dense, far start":  # from the per-point start, as fit_similarity does
+        per_point = sim3fit.fit_similarity(src, dst, blocks(Vs), blocks(Vd))
+        start = per_point.transform
+    s_src, s_dst, side_s, side_d = _sides(src, dst, Vs, Vd)
+    fields, factorizations, sweeps = _core.fit_dense(s_src, s_dst, side_s.core, side_d.core, start.R, start.t,
+                                                     start.s, 7, 100, 0.0, *BLAS_LAPACK)
+    assert sweeps > 0
+    assert factorizations >= (2 if src_kind == "dense, far start" else 1)
+    assert fields[4] == pytest.approx(fit.cost, rel=1e-12)
+
+    def eliminated(p):
+        return kron_cost(src, dst, Vs, Vd, Rotation.from_rotvec(p[:3]).as_matrix(), p[3:6], p[6])
+
+    res = optimize.minimize(eliminated, params(fit.transform) + 3 * fit.std_errors, method="BFGS",
+                            options=dict(gtol=1e-11, maxiter=2000))
+    assert res.fun == pytest.approx(fit.cost, rel=1e-9) and fit.cost <= res.fun * (1 + 1e-12)
+    assert fit.cost == pytest.approx(kron_cost(src, dst, Vs, Vd, fit.R, fit.t, fit.s), rel=1e-12)
 
 
 # --- calibration: seeded Monte Carlo with correlated noise -----------------------------------------

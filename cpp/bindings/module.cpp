@@ -28,4 +28,5 @@ NB_MODULE(SIM3FIT_MODULE_NAME, m) {
   bind_fns(m);
   bind_stereo(m);
   bind_robust(m);
+  bind_dense(m);
 }

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import scipy.linalg as sla
+from scipy.linalg import cython_blas, cython_lapack
 
 from . import _core
 
@@ -276,7 +276,10 @@ def as_covariances(c, name, n, other=None, other_given=False) -> np.ndarray:
 
 # --- one (3N, 3N) covariance over all points (correlated points: the fit of _correlated.py) ------
 
-_potrf = sla.lapack.dpotrf
+# scipy's LAPACK and BLAS for the core's dense (3N, 3N) paths (dense.hpp), as the function
+# pointers Cython modules import: the core links no BLAS of its own
+BLAS_LAPACK = (cython_lapack.__pyx_capi__["dpotrf"], cython_lapack.__pyx_capi__["dpotrs"],
+               cython_blas.__pyx_capi__["dgemm"])
 
 
 def is_dense_covariance(c) -> bool:
@@ -300,43 +303,33 @@ def _point(i):
 
 
 def dense_covariance(c, name, n):
-    """c as a checked (3n, 3n) float64 array: finite, of a usable size, symmetric and positive
-    semi-definite to the per-point tolerances (relative to its largest entry: asymmetry ≤ 1e-9,
-    smallest eigenvalue ≥ −1e-10, tested by one Cholesky factorisation of C/max|C| + 1e-10·I)."""
-    a = _as_float_array(c, name)
+    """c as a checked (3n, 3n) float64 array, made exactly symmetric (½(C + Cᵀ)): finite, of a usable
+    size, symmetric and positive semi-definite to the per-point tolerances (relative to its largest
+    entry: asymmetry ≤ 1e-9, smallest eigenvalue ≥ −1e-10, tested by one Cholesky factorisation of
+    C/max|C| + 1e-10·I). The check is the core's (dense.hpp: dense_defect)."""
+    a = np.ascontiguousarray(_as_float_array(c, name))
     if a.shape != (3 * n, 3 * n):
         raise ValueError(f"{name} must be a scalar variance, (N,) variances, (N, 3) per-axis variances, (3, 3), "
                          f"({n}, 3, 3) or, correlated, ({3 * n}, {3 * n}) for {n} points, got shape {a.shape}")
-    bad = ~np.isfinite(a)
-    if bad.any():
-        i, j = np.argwhere(bad)[0]
+    found = _core.dense_defect(a, *BLAS_LAPACK)
+    defect, i, j = found["defect"], found["row"], found["col"]
+    if defect == _core.DefectKind.NONFINITE:
         raise ValueError(f"{name} contains NaN or Inf (first at row {i}, column {j}: {_point(int(i))})")
-    big = float(np.abs(a).max())
-    if big == 0.0:
-        return a
-    if not (RANGE_MIN <= big <= RANGE_MAX):
+    if defect == _core.DefectKind.RANGE:
         raise ValueError(f"{name} has entries outside [{RANGE_MIN:g}, {RANGE_MAX:g}] in size, where float64 "
                          "products and inverses over- or underflow; rescale the covariances (only their relative "
                          "size matters for the estimate)")
-    scaled = a / big
-    asym = np.abs(scaled - scaled.T)
-    worst = float(asym.max())
-    if worst > _SYM_TOL:
-        i, j = np.unravel_index(int(np.argmax(asym)), asym.shape)
-        raise ValueError(f"{name} is not symmetric (|C - Cᵀ| = {worst:.3g} of its largest entry at row {i}, "
-                         f"column {j}: {_point(int(i))} with {_point(int(j))})")
-    sym = 0.5 * (scaled + scaled.T)
-    shifted = sym + _PSD_TOL * np.eye(3 * n)
-    # (the transpose of a symmetric C-ordered array: the Fortran order LAPACK reads without a copy)
-    _, info = _potrf(shifted.T, lower=1, clean=0, overwrite_a=1)
-    if info > 0:
-        k = int(info)  # the leading minor of order k is the first that is not positive
-        lead = sym[:k, :k]
-        ev = float(np.linalg.eigvalsh(lead)[0]) if k <= 1500 else None
+    if defect == _core.DefectKind.ASYMMETRIC:
+        raise ValueError(f"{name} is not symmetric (|C - Cᵀ| = {found['asymmetry']:.3g} of its largest entry at "
+                         f"row {i}, column {j}: {_point(int(i))} with {_point(int(j))})")
+    if defect == _core.DefectKind.NOT_PSD:
+        k = int(found["order"])  # the leading minor of order k is the first that is not positive
+        lead = a[:k, :k]
+        ev = float(np.linalg.eigvalsh(0.5 * (lead + lead.T))[0] / np.abs(a).max()) if k <= 1500 else None
         detail = f" (smallest eigenvalue {ev:.3g} of its largest entry)" if ev is not None else ""
         raise ValueError(f"{name} is not positive semi-definite: its leading {k}×{k} block, through "
                          f"{_point(k - 1)}, has a negative eigenvalue beyond rounding{detail}")
-    return 0.5 * (a + a.T)
+    return found["symmetric"]
 
 
 # --- the options every fit shares ----------------------------------------------------------------

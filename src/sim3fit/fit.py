@@ -200,9 +200,11 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
     if is_dense_covariance(src_cov) or is_dense_covariance(dst_cov):  # correlated points: _correlated.py
         if rotation_axis is not None:
             raise ValueError("rotation_axis is not available with a (3N, 3N) covariance; give per-point covariances")
-        return fit_similarity_correlated(src, dst, src_cov, dst_cov, per_point_fit=fit_similarity, method=method,
-                                         fix_scale=fix_scale, init=init,
-                                         max_iter=max_iter, gtol=gtol)
+        fields, start_warnings = fit_similarity_correlated(src, dst, src_cov, dst_cov, per_point_fit=fit_similarity,
+                                                           method=method, fix_scale=fix_scale, init=init,
+                                                           max_iter=max_iter, gtol=gtol)
+        return _compiled_result(*fields, None, None, "ml", max_iter, fix_scale, 6 if fix_scale else 7,
+                                np.shape(src)[0], warnings=start_warnings)
     if rotation_axis is not None:
         if method != "ml":
             raise ValueError(f"rotation_axis is an option of method 'ml', got method {method!r}")
@@ -497,11 +499,12 @@ def _raise_problem(info, Vs, Vd, names=("src", "dst"), centred=True):
 
 
 def _compiled_result(info, R, t, s, J, cov_ap, cov, grad, Vs, Vd, method, max_iter, fix_scale, npar, n,
-                     fns=None, names=("src", "dst"), nfit=None):
-    """The SimilarityFit of a core result (its arrays are fresh and read-only), or the error."""
+                     fns=None, names=("src", "dst"), nfit=None, warnings=()):
+    """The SimilarityFit of a core result (its arrays are fresh and read-only), or the error;
+    `warnings`: geometry warnings already issued (the dense fit's start)."""
     if info.code != ProblemCode.OK:
         _raise_problem(info, Vs, Vd, names)
-    geometry_warnings = _issue_warnings(info)
+    geometry_warnings = tuple(warnings) + _issue_warnings(info)
     if method == "isotropic":
         converged, message = True, "closed form (Method 1)"
     elif fns is not None:

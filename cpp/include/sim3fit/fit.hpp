@@ -82,10 +82,41 @@ inline void axis_start(const double K[3][3], int k, double R[3][3]) {
   R[j][i] = s; R[j][j] = c;
 }
 
+// The LM's end state (frame u = (r − c)/a, u' = (r' − c')/b) in the user's units: R, t, s, J,
+// the a-priori covariance Jm·H⁻¹·Jmᵀ over (ω, t, s) and the gradient (Jmᵀ g_user = g_frame).
+// Out of line, as fit_ml: every caller (a single fit, the robust fit's final one, the batch) runs
+// the same instructions, so their results agree to the bit (FMA contraction follows inlining).
+SIM3FIT_NOINLINE inline void to_user_frame(const LmState& st, const double c[3], const double cp[3], double a, double b, int npar,
+                          int rotation_axis, FitResult& res) {
+  reorthonormalise(st.R, res.R);
+  const double s = npar == 6 ? 1.0 : st.sigma * b / a;
+  double Rc[3];
+  matvec3(res.R, c, Rc);
+  for (int j = 0; j < 3; ++j) res.t[j] = b * st.tau[j] - s * Rc[j] + cp[j];
+  res.s = s;
+  res.cost = st.acc[acc::J];
+  double Jm[49];
+  frame_jacobian(res.R, s, c, a, b, npar, Jm);
+  if (!transformed_inverse(st.acc + acc::H, Jm, npar, res.cov, rotation_axis)) res.info.singular_h = true;
+  // solved block by block (Jm = [[I, 0, 0], [A, bI, c], [0, 0, b/a]])
+  const double* g = st.acc + acc::G;
+  for (int i = 0; i < 3; ++i) res.grad[3 + i] = g[3 + i] / b;
+  if (npar == 7) {
+    double a3 = 0.0;
+    for (int i = 0; i < 3; ++i) a3 += Jm[7 * (3 + i) + 6] * res.grad[3 + i];
+    res.grad[6] = (g[6] - a3) * a / b;
+  }
+  for (int i = 0; i < 3; ++i) {
+    double a3 = 0.0;
+    for (int k = 0; k < 3; ++k) a3 += Jm[7 * (3 + k) + i] * res.grad[3 + k];
+    res.grad[i] = g[i] - a3;
+  }
+}
+
 // Method 3 for one problem; npar 7 (similarity) or 6 (rigid); from Method 1, or from `start`.
 // rotation_axis k (0, 1, 2): R turns about e_k only (from axis_start, or from `start`, whose R
 // must be such a rotation).
-inline void fit_ml(const Problem& p, int npar, int max_iter, double gtol, int threads, FitResult& res,
+SIM3FIT_NOINLINE inline void fit_ml(const Problem& p, int npar, int max_iter, double gtol, int threads, FitResult& res,
                    const Start* start = nullptr, int rotation_axis = -1) {
   Passes passes(p.n, threads);
   Prepared pr;
@@ -106,31 +137,7 @@ inline void fit_ml(const Problem& p, int npar, int max_iter, double gtol, int th
   LmState st;
   if (!run_lm(p, frame, passes, pr.R1, tau0, s1 * a / b, npar, max_iter, gtol, res.info, st, rotation_axis))
     return;
-  // --- back to the user's frame ----------------------------------------------------------------
-  reorthonormalise(st.R, res.R);
-  const double s = npar == 6 ? 1.0 : st.sigma * b / a;
-  double Rc[3];
-  matvec3(res.R, pr.c, Rc);
-  for (int j = 0; j < 3; ++j) res.t[j] = b * st.tau[j] - s * Rc[j] + pr.cp[j];
-  res.s = s;
-  res.cost = st.acc[acc::J];
-  double Jm[49];
-  frame_jacobian(res.R, s, pr.c, a, b, npar, Jm);
-  if (!transformed_inverse(st.acc + acc::H, Jm, npar, res.cov, rotation_axis)) res.info.singular_h = true;
-  // gradient in the user's frame: Jmᵀ g_user = g_frame, solved block by block
-  // (Jm = [[I, 0, 0], [A, bI, c], [0, 0, b/a]])
-  const double* g = st.acc + acc::G;
-  for (int i = 0; i < 3; ++i) res.grad[3 + i] = g[3 + i] / b;
-  if (npar == 7) {
-    double a3 = 0.0;
-    for (int i = 0; i < 3; ++i) a3 += Jm[7 * (3 + i) + 6] * res.grad[3 + i];
-    res.grad[6] = (g[6] - a3) * a / b;
-  }
-  for (int i = 0; i < 3; ++i) {
-    double a3 = 0.0;
-    for (int k = 0; k < 3; ++k) a3 += Jm[7 * (3 + k) + i] * res.grad[3 + k];
-    res.grad[i] = g[i] - a3;
-  }
+  to_user_frame(st, pr.c, pr.cp, a, b, npar, rotation_axis, res);
 }
 
 // The estimate of the methods that take the centroids and the RMS scale (Methods 1 and 2): R, s,
