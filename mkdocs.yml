@@ -50,9 +50,9 @@ nav:
   - API reference:
       - sim3fit: api/sim3fit.md
       - sim3fit.trajectory: api/trajectory.md
-      - sim3fit.helmert: api/helmert.md
+      - sim3fit.geodesy.helmert: api/helmert.md
       - sim3fit.geodesy: api/geodesy.md
-      - sim3fit.sinex: api/sinex.md
+      - sim3fit.geodesy.sinex: api/sinex.md
       - sim3fit.io: api/io.md
       - sim3fit.diagnostics: api/diagnostics.md
       - sim3fit.dask: api/dask.md

@@ -18,7 +18,7 @@ from scipy import stats
 from scipy.spatial.transform import Rotation
 
 import sim3fit
-from sim3fit.sinex import diagonal_blocks
+from sim3fit.geodesy.sinex import diagonal_blocks
 
 
 def setup():

@@ -35,7 +35,7 @@ def last_digit(token):
 
 def proj_displacement(a, b):
     """max |T_a(X) − T_b(X)| [m] over points on the Earth's surface, T the Helmert strings a and b."""
-    from sim3fit.helmert import parse_proj_helmert
+    from sim3fit.geodesy.helmert import parse_proj_helmert
 
     pa, pb = parse_proj_helmert(a), parse_proj_helmert(b)
     assert (pa.convention, pa.exact, pa.reference_point is None) == (pb.convention, pb.exact,

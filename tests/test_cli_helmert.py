@@ -21,10 +21,10 @@ from hypothesis import strategies as st
 import sim3fit
 from sim3fit.cli import main
 from sim3fit.geodesy import geodetic_to_ecef
-from sim3fit.helmert import ARCSEC, parse_proj_helmert
+from sim3fit.geodesy.helmert import ARCSEC, parse_proj_helmert
 from sim3fit.io import match_points, read_points_csv, write_points_csv
 from sim3fit.problems import random_covariances
-from sim3fit.sinex import match_sinex, read_sinex, station_parameters, write_sinex
+from sim3fit.geodesy.sinex import match_sinex, read_sinex, station_parameters, write_sinex
 
 DATA = Path(sim3fit.__file__).parent / "experiments" / "data"
 CSV_A, CSV_B = str(DATA / "istanbul_1997.csv"), str(DATA / "istanbul_1998.csv")
@@ -317,7 +317,7 @@ def test_a_sinex_fit_says_how_to_get_the_station_test_and_station_blocks_give_it
     assert "covariances: SINEX, each station's 3×3 block (m²; the correlations between stations dropped)" in out
     assert "p(tau): Pope's tau-test of each station" in out
     src, src_cov, dst, dst_cov, _, _ = match_sinex(read_sinex(pa), read_sinex(pb), allow_unmatched=True)
-    from sim3fit.sinex import diagonal_blocks
+    from sim3fit.geodesy.sinex import diagonal_blocks
     fit = sim3fit.fit_similarity(src, dst, diagonal_blocks(src_cov), diagonal_blocks(dst_cov))
     test = fit.diagnostics(src, dst, diagonal_blocks(src_cov), diagonal_blocks(dst_cov)).tau_test(alpha=0.05)
     assert float(out.split("S000 A", 1)[1].splitlines()[0].split()[-1]) == pytest.approx(test.p_value[0], abs=0.005)

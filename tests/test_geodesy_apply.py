@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 
 import sim3fit
 from sim3fit.geodesy import geodetic_to_ecef
-from sim3fit.helmert import ARCSEC
+from sim3fit.geodesy.helmert import ARCSEC
 from sim3fit.problems import random_covariances
 
 

@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 
 import sim3fit
 from sim3fit.geodesy import geodetic_to_ecef
-from sim3fit.helmert import ARCSEC, CONVENTIONS, HelmertParameters, parse_proj_helmert
+from sim3fit.geodesy.helmert import ARCSEC, CONVENTIONS, HelmertParameters, parse_proj_helmert
 
 CORPUS = Path(__file__).parent / "corpus" / "proj"
 UM = 1e-6

@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 
 import sim3fit
 from sim3fit.geodesy import geodetic_to_ecef
-from sim3fit.helmert import (ARCSEC, CONVENTIONS, HELMERT_NAMES, HelmertEstimate, HelmertParameters,
+from sim3fit.geodesy.helmert import (ARCSEC, CONVENTIONS, HELMERT_NAMES, HelmertEstimate, HelmertParameters,
                              helmert_from_similarity, helmert_jacobian, helmert_matrix)
 from reference import skew
 
@@ -275,7 +275,7 @@ def test_estimate_refuses_bad_arguments():
         fit.helmert(exact=True)
     with pytest.raises(ValueError, match="apriori must be True or False"):
         fit.helmert(convention="position_vector", exact=True, apriori="no")
-    from sim3fit.helmert import helmert_estimate
+    from sim3fit.geodesy.helmert import helmert_estimate
     with pytest.raises(ValueError, match="fit must be a sim3fit.SimilarityFit, got Similarity"):
         helmert_estimate(fit.transform, "position_vector", True)
 

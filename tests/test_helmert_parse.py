@@ -14,7 +14,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from sim3fit.helmert import HelmertParameters, parse_proj_helmert
+from sim3fit.geodesy.helmert import HelmertParameters, parse_proj_helmert
 
 CORPUS = Path(__file__).parent / "corpus" / "proj"
 

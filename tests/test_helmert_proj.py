@@ -13,7 +13,7 @@ import pytest
 
 import sim3fit
 from sim3fit.geodesy import ecef_to_geodetic, geodetic_to_ecef
-from sim3fit.helmert import ARCSEC, CONVENTIONS, HelmertParameters, parse_proj_helmert
+from sim3fit.geodesy.helmert import ARCSEC, CONVENTIONS, HelmertParameters, parse_proj_helmert
 
 pyproj = pytest.importorskip("pyproj")
 

@@ -12,15 +12,19 @@ import sim3fit
 
 SRC = pathlib.Path(sim3fit.__file__).parent
 
+# The modules that moved, by their old name: each now only warns and re-exports the new one.
+MOVED = {"helmert": "geodesy.helmert", "sinex": "geodesy.sinex"}
+
 # From the bottom. A module may import from its own layer and the ones before it.
 LAYERS = [
     ("base", ["_core", "_cpu", "_core_testing", "_arrays", "_numbers", "_validate", "_provided"]),
     ("model", ["transform", "results"]),
     ("estimators", ["_fns", "_reevaluate", "_correlated", "_translation", "fit", "batch", "diagnostics", "robust",
                     "dask", "problems"]),
-    ("files", ["io", "sinex"]),
-    ("applications", ["helmert", "geodesy", "stereo", "trajectory"]),
+    ("files", ["io"]),
+    ("applications", ["geodesy", "stereo", "trajectory"]),
     ("front ends", ["", "cli", "experiments"]),  # "": the package's face, sim3fit/__init__.py
+    ("old names", list(MOVED)),  # deprecated modules that only re-export their new home
 ]
 
 
@@ -109,3 +113,11 @@ def test_the_value_types_methods_that_higher_layers_do_are_provided():
     assert set(_provided._IMPLEMENTATIONS) == {"Similarity.to_helmert", "Similarity.from_helmert",
                                                "SimilarityFit.helmert", "SimilarityFit.diagnostics",
                                                "SimilarityFitBatch.diagnostics"}
+
+
+def test_no_module_of_the_package_imports_an_old_name():
+    # sim3fit.helmert and sim3fit.sinex warn when imported: the package itself uses the new names
+    old = {f"sim3fit.{name}" for name in MOVED}
+    users = sorted(f"{m} imports {t}" for m, targets in imports().items() for t in targets
+                   if t in old and m not in old)
+    assert users == []

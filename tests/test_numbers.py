@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from sim3fit._numbers import parse_number
-from sim3fit.helmert import parse_proj_helmert
+from sim3fit.geodesy.helmert import parse_proj_helmert
 from sim3fit.io import read_points_csv
-from sim3fit.sinex import parse_sinex
+from sim3fit.geodesy.sinex import parse_sinex
 from sim3fit.trajectory import read_tum
 
 SINEX = (pathlib.Path(__file__).parent / "corpus" / "sinex" / "good_cova_l.snx").read_text()

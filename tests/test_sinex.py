@@ -1,4 +1,4 @@
-"""The SINEX reader (sim3fit.sinex): files written by hand and by write_sinex, with L and U
+"""The SINEX reader (sim3fit.geodesy.sinex): files written by hand and by write_sinex, with L and U
 triangles, COVA, CORR with standard deviations and INFO, other parameter types in the matrix, the
 variance factor; pairing two solutions by site; the malformed-file corpus (tests/corpus/sinex/)
 and hypothesis fuzzing (any bytes: a result or a ValueError).
@@ -19,7 +19,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import sim3fit
-from sim3fit.sinex import (SinexParameter, SinexWarning, match_sinex, parse_sinex, read_sinex, station_parameters,
+from sim3fit.geodesy.sinex import (SinexParameter, SinexWarning, match_sinex, parse_sinex, read_sinex, station_parameters,
                            write_sinex)
 
 CORPUS = Path(__file__).parent / "corpus" / "sinex"
@@ -155,7 +155,7 @@ def test_written_solutions_read_back(kind, triangle, variance_factor):
 def test_the_column_wise_matrix_parser_equals_the_line_by_line_one(monkeypatch):
     """Large blocks are parsed column-wise by numpy; the line-by-line parser (which reports
     errors) gives the same entries, for every kind and triangle, zeros omitted or not."""
-    import sim3fit.sinex as sx
+    import sim3fit.geodesy.sinex as sx
 
     params, K, _, _ = network()
     texts = []

@@ -18,9 +18,10 @@ from .robust import RobustFit, fit_similarity_robust
 from .diagnostics import PointDiagnostics, data_snooping
 from .transform import Similarity, rotation_angle, rotation_from_rotvec
 from ._validate import GeometryError, GeometryWarning
-from .helmert import HelmertEstimate, HelmertParameters, parse_proj_helmert
+from .geodesy.helmert import HelmertEstimate, HelmertParameters, parse_proj_helmert
 from .geodesy import enu_residuals
-from . import geodesy, helmert, problems, sinex
+from . import geodesy, problems
+from .geodesy import helmert, sinex  # their old homes, sim3fit.helmert and sim3fit.sinex, are deprecated
 
 __version__ = "0.1.0"
 

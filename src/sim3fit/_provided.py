@@ -1,7 +1,7 @@
 """Methods of the model's types whose work a higher layer does, looked up here.
 
 ``Similarity.to_helmert`` / ``from_helmert`` and ``SimilarityFit.helmert`` are done by
-sim3fit.helmert, ``SimilarityFit.diagnostics`` and ``SimilarityFitBatch.diagnostics`` by
+sim3fit.geodesy.helmert, ``SimilarityFit.diagnostics`` and ``SimilarityFitBatch.diagnostics`` by
 sim3fit.diagnostics. Each of those modules registers its function here when it is imported, and
 ``import sim3fit`` imports all of them, so that the value and result types keep their convenient
 methods while importing nothing above them (docs/architecture.md: the layers).

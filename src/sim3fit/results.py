@@ -168,7 +168,7 @@ class SimilarityFit(_FitStatistics):
     def helmert(self, *, convention=None, exact=None, apriori=False, reference_point=None):
         """Helmert parameters (m, arcsec, ppm) with standard errors and correlations in mm, mas,
         ppb, propagated from ``covariance`` (``apriori=True``: ``covariance_apriori``) through the
-        exact Jacobian: a :class:`sim3fit.helmert.HelmertEstimate` (docs/helmert.md).
+        exact Jacobian: a :class:`sim3fit.geodesy.helmert.HelmertEstimate` (docs/helmert.md).
         ``reference_point`` (3,) [m], e.g. the centroid ``src.mean(axis=0)``: the
         Molodensky–Badekas form about that point, X_B = T_P + P + scale·M·(X_A − P)
         (docs/geodesy.md)."""

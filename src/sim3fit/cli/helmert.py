@@ -127,7 +127,7 @@ class _Input:
                                  "takes geocentric (ECEF) coordinates in metres (for other data use sim3fit fit)")
 
     def _sinex(self, args):
-        from ..sinex import SinexWarning, diagonal_blocks, match_sinex, read_sinex
+        from ..geodesy.sinex import SinexWarning, diagonal_blocks, match_sinex, read_sinex
 
         if args.cov_unit is not None:
             raise ValueError("--cov-unit is for CSV files: SINEX covariances are in m² by the format")
@@ -212,7 +212,7 @@ def _chi2_sentence(fit):
 def run_helmert(args, out):
     """Run ``sim3fit helmert``; returns the exit code (errors raise ValueError / GeometryError)."""
     from ..fit import fit_similarity
-    from ..geodesy import enu_residuals
+    from ..geodesy.enu import enu_residuals
 
     inp = _Input(args)
     for w in inp.warnings:

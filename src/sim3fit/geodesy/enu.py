@@ -19,11 +19,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._arrays import read_only
-from ._validate import (RANGE_MAX, _as_float_array, as_covariances, as_points, dense_covariance, is_dense_covariance,
+from .._arrays import read_only
+from .._validate import (RANGE_MAX, _as_float_array, as_covariances, as_points, dense_covariance, is_dense_covariance,
                         range_message)
-from .results import SimilarityFit
-from .transform import Similarity
+from ..results import SimilarityFit
+from ..transform import Similarity
 
 __all__ = ["ELLIPSOIDS", "geodetic_to_ecef", "ecef_to_geodetic", "enu_rotation", "enu_residuals",
            "StationResiduals"]

@@ -30,12 +30,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._arrays import read_only
-from ._numbers import parse_number
-from ._provided import provide
-from ._validate import RANGE_MAX, OptionError, _as_float_array, range_message
-from .results import SimilarityFit
-from .transform import Similarity
+from .._arrays import read_only
+from .._numbers import parse_number
+from .._provided import provide
+from .._validate import RANGE_MAX, OptionError, _as_float_array, range_message
+from ..results import SimilarityFit
+from ..transform import Similarity
 
 __all__ = ["HelmertParameters", "HelmertEstimate", "parse_proj_helmert", "helmert_from_similarity",
            "similarity_from_helmert", "helmert_jacobian", "helmert_estimate", "CONVENTIONS",

@@ -52,9 +52,9 @@ from pathlib import Path
 import numpy as np
 import scipy.linalg as sla
 
-from . import _core
-from ._numbers import parse_number
-from ._validate import RANGE_MAX, RANGE_MIN, OptionError, _as_float_array
+from .. import _core
+from .._numbers import parse_number
+from .._validate import RANGE_MAX, RANGE_MIN, OptionError, _as_float_array
 
 __all__ = ["SinexSolution", "SinexParameter", "SinexWarning", "read_sinex", "parse_sinex", "match_sinex",
            "diagonal_blocks", "station_parameters", "write_sinex"]
@@ -771,7 +771,7 @@ def read_sinex(path, *, allow_no_matrix=False) -> SinexSolution:
     """
     if not isinstance(path, (str, os.PathLike)):
         raise ValueError(f"path must be a str or os.PathLike, got {type(path).__name__}")
-    from .io import _read_bytes  # the CSV reader's, with its messages (imported here: not at start-up)
+    from ..io import _read_bytes  # the CSV reader's, with its messages (imported here: not at start-up)
 
     return parse_sinex(_read_bytes(path, "SINEX"), str(path), allow_no_matrix=allow_no_matrix)
 
