@@ -193,7 +193,7 @@ def exact_reader(tmp, n):
     reader alone (what a file with quotes spanning lines gets), beside the fast reader."""
     folder = tmp / "exact"
     paths, _ = make_case(folder, n, True)
-    code = "import sys, sim3fit.io as s; s._read_csv(sys.argv[1], None, None, fast={})"
+    code = "import sys, sim3fit.io._csv as s; s._read_csv(sys.argv[1], None, None, fast={})"
     out = {}
     for name, fast in (("fast reader", True), ("exact reader", False)):
         wall, rss, rc, err = run_process([sys.executable, "-c", code.format(fast), paths["src.csv"]])

@@ -21,7 +21,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import sim3fit.io as sio
+import sim3fit.io._csv as csv_reader
+import sim3fit.io._csv_exact as exact_reader
+import sim3fit.io._csv_fast as fast_reader
+import sim3fit.io._pointset as pointset
 from sim3fit.io import ColumnView, PointSet, RowsView, match_points, pair_rows, read_points_csv
 from sim3fit.io import COV_COLUMNS
 from test_fuzz import FILE_BYTES, csv_texts, delimited_texts
@@ -50,7 +53,7 @@ def a_file(data, name="f.csv"):
 def outcome(path, fast, **options):
     """('ok', PointSet) or ('error', message) of one reader."""
     try:
-        return "ok", sio._read_csv(path, options.get("delimiter"), options.get("id_column"), fast=fast)
+        return "ok", csv_reader._read_csv(path, options.get("delimiter"), options.get("id_column"), fast=fast)
     except ValueError as exc:
         return "error", str(exc)
 
@@ -65,7 +68,7 @@ def assert_same_point_sets(a, b):
 
 
 def assert_readers_agree(data, block_bytes, **options):
-    with a_file(data) as path, mock.patch.object(sio, "_BLOCK_BYTES", block_bytes):
+    with a_file(data) as path, mock.patch.object(fast_reader, "_BLOCK_BYTES", block_bytes):
         fast, exact = outcome(path, True, **options), outcome(path, False, **options)
     assert fast[0] == exact[0], (fast, exact)
     if fast[0] == "error":
@@ -168,8 +171,8 @@ def test_plain_files_do_not_go_through_the_exact_reader():
     rng = np.random.default_rng(1)
     rows = "".join(f"P{k},{x!r},{y!r},{z!r},1,0,0,2,0,3,note {k}\n" for k, (x, y, z) in enumerate(rng.normal(size=(500, 3)).tolist()))
     data = ("id,x,y,z," + ",".join(COV_COLUMNS) + ",name\n# a comment\n\n" + rows).encode()
-    with a_file(data) as path, mock.patch.object(sio, "_BLOCK_BYTES", 2000), \
-            mock.patch.object(sio, "_convert_records", side_effect=AssertionError("exact reader used")):
+    with a_file(data) as path, mock.patch.object(fast_reader, "_BLOCK_BYTES", 2000), \
+            mock.patch.object(exact_reader, "_convert_records", side_effect=AssertionError("exact reader used")):
         ps = read_points_csv(path)
     assert len(ps) == 500 and ps.lines[0] == 4 and ps.ids[499] == "P499" and ps.ignored_values[7] == ("note 7",)
     assert ps.cov[3].tolist() == [[1, 0, 0], [0, 2, 0], [0, 0, 3]]
@@ -195,14 +198,14 @@ def read_lines(lines, exact_rows=None):
     with a_file(("\n".join(lines) + "\n").encode()) as path:
         if exact_rows is None:
             return read_points_csv(path)
-        real = sio._convert_records
+        real = exact_reader._convert_records
 
         def counting(path_, records, layout):
             records = list(records)
             exact_rows.append(len(records))
             return real(path_, records, layout)
 
-        with mock.patch.object(sio, "_convert_records", counting):
+        with mock.patch.object(exact_reader, "_convert_records", counting):
             return read_points_csv(path)
 
 
@@ -294,8 +297,8 @@ def test_matching_by_id_equals_a_dictionary(ids_a, ids_b, weak_hash):
     # also with a hash that collides for every text of a length: then the texts decide
     a = PointSet(np.zeros((len(ids_a), 3)), None, tuple(ids_a), source="a")
     b = PointSet(np.zeros((len(ids_b), 3)), None, tuple(ids_b), source="b")
-    weak = (lambda texts: np.array([len(t) for t in texts.tolist()], dtype=np.uint64)) if weak_hash else sio._text_hashes
-    with mock.patch.object(sio, "_text_hashes", weak):
+    weak = (lambda texts: np.array([len(t) for t in texts.tolist()], dtype=np.uint64)) if weak_hash else pointset._text_hashes
+    with mock.patch.object(pointset, "_text_hashes", weak):
         rows_a, rows_b, ids, unmatched = pair_rows(a, b, allow_unmatched=True)
     expected_a, expected_b = matched_by_dict(ids_a, ids_b)
     assert rows_a.tolist() == expected_a and rows_b.tolist() == expected_b

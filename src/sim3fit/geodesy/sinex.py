@@ -168,14 +168,15 @@ def _decode(data, source):
         return data.decode("latin-1")  # SINEX is ASCII; other bytes can only be in free text
 
 
-_LINE = re.compile(r"[^\r\n]*(?:\r\n|\r|\n)|[^\r\n]+\Z")
 _EPOCH = re.compile(r"(\d\d|\d\d\d\d):(\d\d\d):(\d\d\d\d\d)\Z", re.ASCII)  # ASCII digits only
 _EPOCH_4 = re.compile(r"\d\d\d\d:\d\d\d:\d\d\d\d\d", re.ASCII)  # SINEX 2.10+: YYYY:DDD:SSSSS
 
 
 def _lines(text):
     """(1-based number, text without its line end) of every line; \\n, \\r\\n and \\r end a line."""
-    return [(i + 1, m.group(0).rstrip("\r\n")) for i, m in enumerate(_LINE.finditer(text))]
+    from ..io._text import numbered_lines  # the io package's text reader (imported here: not at start-up)
+
+    return numbered_lines(text)
 
 
 class _Block:
@@ -771,9 +772,9 @@ def read_sinex(path, *, allow_no_matrix=False) -> SinexSolution:
     """
     if not isinstance(path, (str, os.PathLike)):
         raise ValueError(f"path must be a str or os.PathLike, got {type(path).__name__}")
-    from ..io import _read_bytes  # the CSV reader's, with its messages (imported here: not at start-up)
+    from ..io._text import read_bytes  # the CSV reader's, with its messages (imported here: not at start-up)
 
-    return parse_sinex(_read_bytes(path, "SINEX"), str(path), allow_no_matrix=allow_no_matrix)
+    return parse_sinex(read_bytes(path, "SINEX"), str(path), allow_no_matrix=allow_no_matrix)
 
 
 # --- pairing two solutions -----------------------------------------------------------------------

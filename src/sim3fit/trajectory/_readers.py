@@ -33,13 +33,13 @@ import numpy as np
 
 from .._numbers import parse_number
 from .._validate import DEFECT_MESSAGES, RANGE_MAX, covariance_defects
-from ..io import _PHYSICAL_LINE, read_text
+from ..io import COV_COLUMNS
+from ..io._text import data_lines, read_text
 from ._trajectory import Trajectory, TrajectoryWarning
 
 __all__ = ["read_tum", "read_kitti", "read_euroc", "read_trajectory", "FORMATS", "COV_COLUMNS"]
 
 FORMATS = ("tum", "kitti", "euroc")
-COV_COLUMNS = ("cxx", "cxy", "cxz", "cyy", "cyz", "czz")
 _TUM = ("timestamp", "tx", "ty", "tz", "qx", "qy", "qz", "qw")
 _KITTI = ("r11", "r12", "r13", "tx", "r21", "r22", "r23", "ty", "r31", "r32", "r33", "tz")
 _EUROC = ("timestamp", "px", "py", "pz", "qw", "qx", "qy", "qz")
@@ -64,10 +64,7 @@ def _text(path):
 def _rows(path, text, fmt):
     """(line numbers, rows of field strings) of the data lines."""
     lines, rows = [], []
-    for lineno, line in enumerate(_PHYSICAL_LINE.findall(text), start=1):
-        s = line.strip()
-        if not s or s.startswith("#"):
-            continue
+    for lineno, s in data_lines(text):
         if fmt == "euroc":
             fields = [f.strip() for f in s.split(",")]
             if len(fields) > 1 and fields[-1] == "":  # a comma at the end of the line
@@ -275,10 +272,8 @@ def read_trajectory(path, format="auto") -> Trajectory:
 
 def _guess_format(path):
     text = _text(path)
-    for line in _PHYSICAL_LINE.findall(text):
-        s = line.strip()
-        if s and not s.startswith("#"):
-            if "," in s:
-                return "euroc"
-            return "kitti" if len(s.split()) in (12, 18) else "tum"
+    for _, s in data_lines(text):
+        if "," in s:
+            return "euroc"
+        return "kitti" if len(s.split()) in (12, 18) else "tum"
     raise ValueError(f"{path}: no poses (the file is empty or has only comments)")
