@@ -2,10 +2,11 @@
 
 import warnings as _warnings
 
-from ..geodesy.helmert import *  # noqa: F401,F403
-from ..geodesy.helmert import __all__  # noqa: F401
+from ..geodesy import helmert as _new
 
 # a package rather than helmert.py: the old file's path is then free, and git follows its history
 # (and merges edits made to it) to geodesy/helmert.py
-_warnings.warn("sim3fit.helmert is now sim3fit.geodesy.helmert; import it from there",
-               DeprecationWarning, stacklevel=2)
+__all__ = list(_new.__all__)
+globals().update({name: getattr(_new, name) for name in __all__})
+
+_warnings.warn("sim3fit.helmert is now sim3fit.geodesy.helmert; import it from there", DeprecationWarning, stacklevel=2)
