@@ -28,6 +28,15 @@ def test_every_public_name_is_in_the_api_reference():
     assert missing == []
 
 
+def test_every_name_of_sim3fit_io_is_in_its_reference():
+    # the package re-exports its modules' names: its page lists each by its public name
+    import sim3fit.io
+
+    page = (DOCS / "api" / "io.md").read_text()
+    documented = set(re.findall(r"^::: sim3fit\.io\.(\w+)$", page, re.M))
+    assert sorted(set(sim3fit.io.__all__) - documented) == []
+
+
 def test_every_page_is_in_the_navigation_and_every_entry_is_a_page():
     config = (ROOT / "mkdocs.yml").read_text()
     nav = set(re.findall(r":\s*([\w/]+\.md)\s*$", config, re.M))
