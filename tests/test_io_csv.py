@@ -290,9 +290,11 @@ def matched_by_dict(ids_a, ids_b):
     return [p[0] for p in pairs], [p[1] for p in pairs]
 
 
+_IDS = st.text(alphabet=st.characters(blacklist_characters="\x00"), min_size=1, max_size=4)
+
+
 @settings(max_examples=60, deadline=None, derandomize=True)
-@given(st.lists(st.text(min_size=1, max_size=4), unique=True, max_size=30),
-       st.lists(st.text(min_size=1, max_size=4), unique=True, max_size=30), st.booleans())
+@given(st.lists(_IDS, unique=True, max_size=30), st.lists(_IDS, unique=True, max_size=30), st.booleans())
 def test_matching_by_id_equals_a_dictionary(ids_a, ids_b, weak_hash):
     # also with a hash that collides for every text of a length: then the texts decide
     a = PointSet(np.zeros((len(ids_a), 3)), None, tuple(ids_a), source="a")
@@ -318,6 +320,12 @@ def test_matching_many_ids_in_another_order():
     np.testing.assert_array_equal(dst, src * 2)
     with pytest.raises(ValueError, match=r"^1 unmatched id\(s\): P\d+ \(only in a\); pass allow_unmatched=True"):
         match_points(a, b)
+
+
+def test_ids_with_a_nul_character_are_refused():
+    # numpy's text arrays would drop a trailing NUL and make 'p\x00' the id 'p'
+    with pytest.raises(ValueError, match=r"^ids must not contain NUL characters, got 'p\\x00'"):
+        PointSet(np.zeros((2, 3)), None, ("p\x00", "q"), source="mem")
 
 
 def test_duplicate_ids_of_a_set_made_in_memory_are_refused():

@@ -41,8 +41,13 @@ def _text_column(parts):
 
 
 def _text_array(values):
-    return _text_column([np.array(list(values) if not isinstance(values, np.ndarray) else values,
-                                  dtype=_text_dtype()).reshape(-1)])
+    values = list(values) if not isinstance(values, np.ndarray) else values
+    if not isinstance(values, np.ndarray):
+        # numpy's text arrays drop trailing NULs ('p\x00' would be 'p'); files cannot hold them
+        bad = next((v for v in values if isinstance(v, str) and "\x00" in v), None)
+        if bad is not None:
+            raise ValueError(f"ids must not contain NUL characters, got {bad!r}")
+    return _text_column([np.array(values, dtype=_text_dtype()).reshape(-1)])
 
 
 # A polynomial hash of the code points modulo 2**64, sum of c_k·B**k: zeros (the padding of
