@@ -398,7 +398,7 @@ def fit_stepwise(src, dst, src_cov, dst_cov, method, fix_scale, init, max_iter, 
     eps2 = 2.0 * J / dof
     return SimilarityFit(R=R, t=t, s=s, cost=J, dof=dof, covariance=eps2 * cov_ap,
                          covariance_apriori=cov_ap, iterations=int(iters), converged=converged,
-                         message=message, method=method, n_points=P.n, fix_scale=fix_scale,
+                         message=message, method=method, n_points=P.n, parameters="rigid" if fix_scale else "similarity",
                          gradient=gradient, warnings=geometry_warnings)
 
 
@@ -422,7 +422,7 @@ def _closed_form_result(P, R, s, method, fix_scale, covariance_of, iterations, c
     return SimilarityFit(R=R, t=t, s=s, cost=J, dof=dof, covariance=2.0 * J / dof * cov_ap,
                          covariance_apriori=cov_ap, iterations=int(iterations),
                          converged=bool(converged), message=message, method=method, n_points=P.n,
-                         fix_scale=fix_scale, gradient=None, warnings=geometry_warnings)
+                         parameters="rigid" if fix_scale else "similarity", gradient=None, warnings=geometry_warnings)
 
 
 def fit_rotation_reference(src, dst, src_cov=None, dst_cov=None, *, solver="lm", max_iter=100,

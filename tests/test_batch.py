@@ -17,12 +17,12 @@ def stack(problems):
 def test_batch_equals_single_fits(fix_scale):
     ps = [random_problem(i, n=12, noise=0.03, condition=100.0, offset=(i % 3) * 1e6) for i in range(40)]
     src, dst, Vs, Vd = stack(ps)
-    r = sim3fit.fit_similarity_batch(src, dst, Vs, Vd, fix_scale=fix_scale)
+    r = sim3fit.fit_similarity_batch(src, dst, Vs, Vd, parameters="rigid" if fix_scale else "similarity")
     assert len(r) == 40 and r.converged.all()
     for i in range(0, 40, 7):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            f = sim3fit.fit_similarity(src[i], dst[i], Vs[i], Vd[i], fix_scale=fix_scale)
+            f = sim3fit.fit_similarity(src[i], dst[i], Vs[i], Vd[i], parameters="rigid" if fix_scale else "similarity")
         g = r[i]
         assert np.abs(f.R - g.R).max() < 1e-12
         np.testing.assert_allclose(g.t, f.t, rtol=0, atol=1e-9 * max(1.0, np.abs(f.t).max()))
@@ -84,12 +84,12 @@ def test_batch_of_every_method_is_the_single_fits_bit_for_bit(method, fix_scale)
     ps = [random_problem(60 + i, n=12, noise=0.02, condition=30.0) for i in range(9)]
     src, dst, Vs, Vd = stack(ps)
     src[4] = np.outer(np.arange(12.0), [1.0, 2.0, 3.0])  # degenerate: reported on its row
-    r = sim3fit.fit_similarity_batch(src, dst, Vs, Vd, method=method, fix_scale=fix_scale)
+    r = sim3fit.fit_similarity_batch(src, dst, Vs, Vd, method=method, parameters="rigid" if fix_scale else "similarity")
     for b in range(len(ps)):
         if b == 4:
             assert r.status[b] == sim3fit.batch.DEGENERATE and "line" in r.message[b] and not r.converged[b]
             continue
-        f = sim3fit.fit_similarity(src[b], dst[b], Vs[b], Vd[b], method=method, fix_scale=fix_scale)
+        f = sim3fit.fit_similarity(src[b], dst[b], Vs[b], Vd[b], method=method, parameters="rigid" if fix_scale else "similarity")
         np.testing.assert_array_equal(r.R[b], f.R)
         np.testing.assert_array_equal(r.t[b], f.t)
         assert r.s[b] == f.s and r.cost[b] == f.cost and r.iterations[b] == f.iterations
@@ -176,11 +176,11 @@ def test_to_dict_is_the_single_fits_to_dict_problem_by_problem_and_json_ready():
     r = sim3fit.fit_similarity_batch(src, dst, np.stack([q.src_cov for q in p]), np.stack([q.dst_cov for q in p]))
     d = r.to_dict()
     json.dumps(d)
-    single_keys = set(r[0].to_dict()) - {"reevaluations", "parameters", "rotation_axis"}
+    single_keys = set(r[0].to_dict()) - {"reevaluations", "rotation_axis"}
     assert set(d) == single_keys | {"status"}
     for b in range(4):
         one = r[b].to_dict()
-        for k in single_keys - {"dof", "n_points", "method", "fix_scale", "parameter_names"}:
+        for k in single_keys - {"dof", "n_points", "method", "parameters", "fix_scale", "parameter_names"}:
             assert d[k][b] == one[k], (b, k)
     assert d["status"][2] == sim3fit.batch.BAD_INPUT and d["converged"] == [True, True, False, True]
     assert d["noise_level"][2] == np.inf and d["p_value"][2] == 0.0
@@ -191,24 +191,30 @@ def test_to_dict_is_the_single_fits_to_dict_problem_by_problem_and_json_ready():
 
 
 def test_parameters_names_the_scale_switch_here_as_in_fit_similarity():
-    # one name for the scale switch (docs/conventions.md, "Vocabulary"): parameters="rigid" is fix_scale=True
+    # one name for the scale switch (docs/conventions.md, "Vocabulary"): parameters="rigid"; fix_scale=True
+    # is its deprecated spelling
     p = [random_problem(70 + b, n=9, noise=0.01) for b in range(3)]
     src, dst = np.stack([q.src for q in p]), np.stack([q.dst for q in p])
     rigid = sim3fit.fit_similarity_batch(src, dst, parameters="rigid")
-    assert np.array_equal(rigid.R, sim3fit.fit_similarity_batch(src, dst, fix_scale=True).R) and rigid.fix_scale
+    with pytest.warns(DeprecationWarning, match=r"^fit_similarity_batch\(fix_scale=\.\.\.\) is deprecated: use "
+                                                r"parameters='rigid'"):
+        old = sim3fit.fit_similarity_batch(src, dst, fix_scale=True)
+    assert np.array_equal(rigid.R, old.R) and rigid.fix_scale and old.parameters == "rigid"
     assert np.array_equal(sim3fit.fit_similarity_batch(src, dst, parameters="similarity").s,
                           sim3fit.fit_similarity_batch(src, dst).s)
     with pytest.raises(ValueError, match=r"^fit_similarity_batch estimates parameters 'similarity' or 'rigid'; "
                                          r"parameters='translation' is fitted by sim3fit.fit_similarity$"):
         sim3fit.fit_similarity_batch(src, dst, parameters="translation")
-    with pytest.raises(ValueError, match=r"^fix_scale=True fixes s = 1, but parameters='similarity' estimates it"):
+    with pytest.raises(ValueError, match=r"^fix_scale=True and parameters='similarity' disagree"), \
+            pytest.warns(DeprecationWarning):
         sim3fit.fit_similarity_batch(src, dst, fix_scale=True, parameters="similarity")
     with pytest.raises(ValueError, match=r"^parameters must be one of \('similarity', 'rigid', 'translation'\), "
                                          r"got 'affine'$"):
         sim3fit.fit_similarity_batch(src, dst, parameters="affine")
     q = p[0]
     a = sim3fit.fit_similarity_robust(q.src, q.dst, q.src_cov, q.dst_cov, parameters="rigid", seed=1)
-    b = sim3fit.fit_similarity_robust(q.src, q.dst, q.src_cov, q.dst_cov, fix_scale=True, seed=1)
+    with pytest.warns(DeprecationWarning, match=r"^fit_similarity_robust\(fix_scale=\.\.\.\) is deprecated"):
+        b = sim3fit.fit_similarity_robust(q.src, q.dst, q.src_cov, q.dst_cov, fix_scale=True, seed=1)
     assert np.array_equal(a.fit.R, b.fit.R) and a.fit.s == 1.0
     with pytest.raises(ValueError, match=r"^fit_similarity_robust estimates parameters 'similarity' or 'rigid'"):
         sim3fit.fit_similarity_robust(q.src, q.dst, parameters="translation")

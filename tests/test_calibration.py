@@ -138,7 +138,7 @@ def test_mean_noise_estimate_is_epsilon_squared(similarity_relative):
 def test_rigid_fit_coverage():
     a, truth = simulate(19980512, rigid=True)
     r = sim3fit.fit_similarity_batch(a["src"], a["dst"], EPSILON**2 * a["src_cov"], EPSILON**2 * a["dst_cov"],
-                                     fix_scale=True)
+                                     parameters="rigid")
     assert r.converged.all() and r.dof == 3 * N_POINTS - 6
     cov_ap = coverage_apriori(r, truth, 6)
     cov_post = coverage_aposteriori(r, truth, 6)

@@ -118,7 +118,7 @@ def test_noise_free_recovery(angle, offset, extent):
     for fix_scale in (False, True):
         truth = p.truth if not fix_scale else sim3fit.Similarity(p.truth.R, p.truth.t, 1.0)
         dst = truth.apply(p.src_true)
-        f = sim3fit.fit_similarity(p.src, dst, p.src_cov, p.dst_cov, fix_scale=fix_scale)
+        f = sim3fit.fit_similarity(p.src, dst, p.src_cov, p.dst_cov, parameters="rigid" if fix_scale else "similarity")
         assert f.converged, f.message
         assert rotation_angle(f.R @ truth.R.T) <= 1e-9
         assert abs(f.s - truth.s) <= 1e-9 * truth.s
@@ -201,7 +201,7 @@ def test_statistics_fields_are_consistent():
         f.R[0, 0] = 1.0
     with pytest.raises(Exception):
         f.s = 2.0
-    r = sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov, fix_scale=True)
+    r = sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov, parameters="rigid")
     assert r.s == 1.0 and r.dof == 3 * 30 - 6 and r.covariance.shape == (6, 6)
 
 
@@ -348,7 +348,7 @@ def test_compiled_pipeline_equals_stepwise_reference(case):
     if case.startswith("shared"):
         Vs, Vd = p.src_cov[0], p.dst_cov[0]
     fix_scale = case == "rigid"
-    a = sim3fit.fit_similarity(p.src, p.dst, Vs, Vd, fix_scale=fix_scale)
+    a = sim3fit.fit_similarity(p.src, p.dst, Vs, Vd, parameters="rigid" if fix_scale else "similarity")
     b = _fit_stepwise(p.src, p.dst, Vs, Vd, "ml", fix_scale, None, 100, 0.0)
     assert a.converged and b.converged
     assert rotation_angle(a.R @ b.R.T) < 1e-12
@@ -370,7 +370,7 @@ def test_compiled_method_1_equals_stepwise_reference(case):
                        extent=300.0 if case == "ecef" else 1.0, exact_src=case == "src-exact")
     Vs, Vd = (p.src_cov[0], p.dst_cov[0]) if case == "shared" else (p.src_cov, p.dst_cov)
     fix_scale = case == "rigid"
-    a = sim3fit.fit_similarity(p.src, p.dst, Vs, Vd, method="isotropic", fix_scale=fix_scale)
+    a = sim3fit.fit_similarity(p.src, p.dst, Vs, Vd, method="isotropic", parameters="rigid" if fix_scale else "similarity")
     b = _fit_stepwise(p.src, p.dst, Vs, Vd, "isotropic", fix_scale, None, 100, 0.0)
     assert rotation_angle(a.R @ b.R.T) < 1e-13
     assert a.s == pytest.approx(b.s, rel=1e-14)
@@ -475,7 +475,7 @@ def test_compiled_method_2_equals_stepwise_reference(case):
                        extent=300.0 if case == "ecef" else 1.0, exact_src=case == "src-exact")
     Vs, Vd = (p.src_cov[0], p.dst_cov[0]) if case == "shared" else (p.src_cov, p.dst_cov)
     fix_scale = case == "rigid"
-    a = sim3fit.fit_similarity(p.src, p.dst, Vs, Vd, method="ml-rotation", fix_scale=fix_scale)
+    a = sim3fit.fit_similarity(p.src, p.dst, Vs, Vd, method="ml-rotation", parameters="rigid" if fix_scale else "similarity")
     b = fit_stepwise(p.src, p.dst, Vs, Vd, "ml-rotation", fix_scale, None, 100, 0.0)
     assert a.converged and b.converged and a.iterations == b.iterations
     assert rotation_angle(a.R @ b.R.T) < 1e-11
@@ -509,7 +509,7 @@ def test_compiled_kcr_bound_equals_reference(fix_scale):
     from reference import kcr_bound_reference
 
     p = random_problem(51, n=30, noise=0.0, condition=100.0, offset=4e6, extent=300.0)
-    a = sim3fit.kcr_bound(p.src_true, p.src_cov, p.dst_cov, p.truth, fix_scale=fix_scale)
+    a = sim3fit.kcr_bound(p.src_true, p.src_cov, p.dst_cov, p.truth, parameters="rigid" if fix_scale else "similarity")
     b = kcr_bound_reference(p.src_true, p.src_cov, p.dst_cov, p.truth, fix_scale=fix_scale)
     np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-12 * np.abs(b).max())
 

@@ -101,9 +101,9 @@ def test_block_diagonal_input_gives_the_per_point_fit(seed, offset, fix_scale):
     Vd = random_covariances(rng, n, 0.01, 100.0)
     T = sim3fit.Similarity.from_rotvec(rng.normal(size=3) * 1e-5, rng.normal(size=3), 1.0 if fix_scale else 1 + 3e-6)
     dst = T.apply(src) + 0.01 * rng.standard_normal((n, 3))
-    per_point = sim3fit.fit_similarity(src, dst, Vs, Vd, fix_scale=fix_scale)
+    per_point = sim3fit.fit_similarity(src, dst, Vs, Vd, parameters="rigid" if fix_scale else "similarity")
     for a, b in ((block_diagonal(Vs), block_diagonal(Vd)), (Vs, block_diagonal(Vd)), (block_diagonal(Vs), Vd)):
-        dense = sim3fit.fit_similarity(src, dst, a, b, fix_scale=fix_scale)
+        dense = sim3fit.fit_similarity(src, dst, a, b, parameters="rigid" if fix_scale else "similarity")
         assert dense.converged and per_point.converged, dense.message
         assert dense.message == per_point.message == "converged"
         assert dense.cost == pytest.approx(per_point.cost, rel=2e-11)
@@ -323,7 +323,7 @@ def test_options_and_result():
     src, dst, Vs, Vd = correlated_problem(rng, n=5)
     f = sim3fit.fit_similarity(src, dst, Vs, Vd, max_iter=1)
     assert not f.converged and f.message == "maximum number of iterations (1) reached before convergence"
-    rigid = sim3fit.fit_similarity(src, dst, Vs, Vd, fix_scale=True)
+    rigid = sim3fit.fit_similarity(src, dst, Vs, Vd, parameters="rigid")
     assert rigid.s == 1.0 and rigid.covariance.shape == (6, 6) and rigid.dof == 3 * 5 - 6
     full = sim3fit.fit_similarity(src, dst, Vs, Vd, init=TRUTH)
     assert full.converged and full.cost == pytest.approx(sim3fit.fit_similarity(src, dst, Vs, Vd).cost, rel=1e-12)

@@ -31,7 +31,7 @@ def assert_same(got, ref):
     for name in FIELDS:
         assert np.array_equal(getattr(got, name), getattr(ref, name)), name
     assert got.message == ref.message and got.warnings == ref.warnings
-    assert (got.method, got.fix_scale) == (ref.method, ref.fix_scale)
+    assert (got.method, got.parameters, got.fix_scale) == (ref.method, ref.parameters, ref.fix_scale)
 
 
 @pytest.mark.parametrize("form", ["per-point", "shared", "none", "variances"])
@@ -168,4 +168,8 @@ def test_parameters_rigid_is_fix_scale_on_dask_too():
     src, dst = np.stack([q.src for q in ps]), np.stack([q.dst for q in ps])
     got = sd.fit_similarity_batch(da.from_array(src, chunks=2), da.from_array(dst, chunks=2),
                                   parameters="rigid").compute(scheduler="sync")
-    assert np.array_equal(got.R, sim3fit.fit_similarity_batch(src, dst, fix_scale=True).R) and got.fix_scale
+    assert np.array_equal(got.R, sim3fit.fit_similarity_batch(src, dst, parameters="rigid").R) and got.fix_scale
+    with pytest.warns(DeprecationWarning, match=r"^sim3fit.dask.fit_similarity_batch\(fix_scale=\.\.\.\) is "
+                                                r"deprecated: use parameters='rigid'"):
+        old = sd.fit_similarity_batch(da.from_array(src, chunks=2), da.from_array(dst, chunks=2), fix_scale=True)
+    assert np.array_equal(old.compute(scheduler="sync").R, got.R) and old.parameters == "rigid"

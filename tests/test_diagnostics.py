@@ -60,7 +60,7 @@ def problem(seed=3, n=12, condition=30.0, noise=0.02):
 @pytest.mark.parametrize("fix_scale", [False, True])
 def test_kernel_equals_its_numpy_twin(fix_scale):
     p = problem()
-    fit = sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov, fix_scale=fix_scale)
+    fit = sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov, parameters="rigid" if fix_scale else "similarity")
     d = fit.diagnostics(p.src, p.dst, p.src_cov, p.dst_cov)
     tw = twin_diagnostics(p.src, p.dst, p.src_cov, p.dst_cov, fit.R, fit.t, fit.s, 6 if fix_scale else 7)
     np.testing.assert_allclose(d.residuals, tw["e"], rtol=0, atol=1e-14)
@@ -98,7 +98,7 @@ def test_points_left_out_of_the_fit_equal_the_twin():
 @pytest.mark.parametrize("fix_scale,n", [(False, 12), (True, 12), (False, 3), (False, 4), (True, 3)])
 def test_redundancy_numbers_sum_to_the_dof(fix_scale, n):
     p = problem(seed=11, n=n)
-    fit = sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov, fix_scale=fix_scale)
+    fit = sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov, parameters="rigid" if fix_scale else "similarity")
     d = fit.diagnostics(p.src, p.dst, p.src_cov, p.dst_cov)
     assert d.dof == fit.dof == 3 * n - (6 if fix_scale else 7)
     assert d.redundancy_numbers.sum() == pytest.approx(fit.dof, abs=1e-10)

@@ -479,7 +479,7 @@ def test_fit_similarity_arguments(src, dst, src_cov, dst_cov, method, rigid):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # GeometryWarning and numpy's overflow notes are allowed
         try:
-            f = sim3fit.fit_similarity(src, dst, src_cov, dst_cov, method=method, fix_scale=rigid)
+            f = sim3fit.fit_similarity(src, dst, src_cov, dst_cov, method=method, parameters="rigid" if rigid else "similarity")
         except ValueError:
             return
     assert_sane(f)

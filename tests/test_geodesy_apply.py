@@ -25,7 +25,7 @@ def _fit_with_covariance(C, R=None, t=(0.3, -0.2, 0.1), s=1 + 3e-6):
     n = C.shape[0]
     return sim3fit.SimilarityFit(R=R, t=np.array(t), s=s, cost=1.0, dof=10, covariance=C, covariance_apriori=C / 2,
                                  iterations=1, converged=True, message="converged", method="ml", n_points=5,
-                                 fix_scale=n == 6)
+                                 parameters="rigid" if n == 6 else "similarity")
 
 
 @pytest.mark.parametrize("npar", [7, 6])

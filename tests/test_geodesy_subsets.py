@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import math
 
+import warnings
+
 import numpy as np
 import pytest
 import scipy.linalg as sla
@@ -168,12 +170,15 @@ def test_parameters_and_fix_scale_agree():
     rng = np.random.default_rng(5)
     src = rng.normal(size=(10, 3))
     dst = 2.0 * src + 1.0 + 0.01 * rng.normal(size=(10, 3))
-    rigid_old = sim3fit.fit_similarity(src, dst, fix_scale=True)
+    with pytest.warns(DeprecationWarning, match=r"^fit_similarity\(fix_scale=\.\.\.\) is deprecated: use "
+                                                r"parameters='rigid' \(or 'similarity'\)"):
+        rigid_old = sim3fit.fit_similarity(src, dst, fix_scale=True)
     rigid_new = sim3fit.fit_similarity(src, dst, parameters="rigid")
     np.testing.assert_array_equal(rigid_old.t, rigid_new.t)
     assert rigid_old.parameters == rigid_new.parameters == "rigid" and rigid_new.fix_scale and rigid_new.dof == 24
     assert sim3fit.fit_similarity(src, dst).parameters == "similarity"
-    assert sim3fit.fit_similarity(src, dst, parameters="translation", fix_scale=True).dof == 27
+    with pytest.warns(DeprecationWarning):
+        assert sim3fit.fit_similarity(src, dst, parameters="translation", fix_scale=True).dof == 27
     assert sim3fit.fit_similarity_batch(src[None], dst[None])[0].parameters == "similarity"
 
 
@@ -181,7 +186,8 @@ def test_parameters_and_fix_scale_agree():
     ({"parameters": "affine"}, r"^parameters must be one of \('similarity', 'rigid', 'translation'\), got 'affine'$"),
     ({"parameters": 3}, r"^parameters must be one of .*, got 3$"),
     ({"parameters": "similarity", "fix_scale": True},
-     r"^fix_scale=True fixes s = 1, but parameters='similarity' estimates it; give one of them$"),
+     r"^fix_scale=True and parameters='similarity' disagree \(fix_scale=True is parameters='rigid'\); give "
+     r"parameters only$"),
     ({"parameters": "translation", "method": "isotropic"},
      r"^parameters='translation' is fitted by method 'ml' \(the weighted mean, a closed form\); method "
      r"'isotropic' estimates a rotation$"),
@@ -194,7 +200,8 @@ def test_parameters_and_fix_scale_agree():
 ])
 def test_bad_parameter_options(kwargs, match):
     src = np.arange(12.0).reshape(4, 3) ** 1.5
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(ValueError, match=match), warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # fix_scale=: tested in test_vocabulary.py
         sim3fit.fit_similarity(src, src + 1.0, **kwargs)
 
 

@@ -261,7 +261,7 @@ def test_estimate_on_the_gps_data():
     d = est.to_dict()
     assert d["error_units"]["rx"] == "mas" and set(d["std_errors"]) == set(HELMERT_NAMES)
     # rigid fits: s is fixed at 0 ppm with zero variance and zero correlations
-    rigid = sim3fit.fit_similarity(src, dst, src_cov, dst_cov, fix_scale=True)
+    rigid = sim3fit.fit_similarity(src, dst, src_cov, dst_cov, parameters="rigid")
     est = rigid.helmert(convention="coordinate_frame", exact=False)
     assert est.fixed_scale and est.parameters.s == 0.0 and est.std_errors[6] == 0.0
     np.testing.assert_array_equal(est.correlation[6, :6], 0.0)

@@ -223,7 +223,7 @@ def test_exact_recovery_closed_forms(p, method):
 @SETTINGS
 @given(problems(noise=0.0, rigid=True))
 def test_exact_recovery_rigid(p):
-    assert_recovers(fit(*args(p), fix_scale=True), p)
+    assert_recovers(fit(*args(p), parameters="rigid"), p)
 
 
 @settings(max_examples=100, deadline=None, derandomize=True)
@@ -233,7 +233,7 @@ def test_exact_recovery_batch(data):
     n = data.draw(st.integers(4, 12), label="n")
     ps = data.draw(st.lists(problems(noise=0.0, rigid=rigid, n=st.just(n)), min_size=1, max_size=6))
     src, dst, Vs, Vd = (np.stack([getattr(p, k) for p in ps]) for k in ("src", "dst", "src_cov", "dst_cov"))
-    r = fit_similarity_batch(src, dst, Vs, Vd, fix_scale=rigid)
+    r = fit_similarity_batch(src, dst, Vs, Vd, parameters="rigid" if rigid else "similarity")
     for i, p in enumerate(ps):
         assert_recovers(r[i], p)
 
@@ -447,7 +447,7 @@ def test_rigid_fit_equivariance_and_inverse(p, T, method):
     src2, Vs2 = T.apply(p.src), transform_cov(T, p.src_cov)
     dst2, Vd2 = T.apply(p.dst), transform_cov(T, p.dst_cov)
     noisy_case(p, method, p.src, p.dst, src2, dst2)
-    kw = dict(method=method, fix_scale=True, max_iter=MAX_ITER)
+    kw = dict(method=method, parameters="rigid", max_iter=MAX_ITER)
     fa = fit(*args(p), **kw)
     assert fa.s == 1.0 and fa.covariance.shape == (6, 6) and fa.dof == 3 * len(p.src) - 6
     for (a, b, Va, Vb), expected, Jac in (
@@ -474,11 +474,11 @@ def test_batch_equals_single_fits(data):
     n = data.draw(st.integers(4, 12), label="n")
     ps = data.draw(st.lists(problems(noise=NOISE, rigid=rigid, n=st.just(n)), min_size=1, max_size=6))
     src, dst, Vs, Vd = (np.stack([getattr(p, k) for p in ps]) for k in ("src", "dst", "src_cov", "dst_cov"))
-    r = fit_similarity_batch(src, dst, Vs, Vd, fix_scale=rigid, max_iter=MAX_ITER)
+    r = fit_similarity_batch(src, dst, Vs, Vd, parameters="rigid" if rigid else "similarity", max_iter=MAX_ITER)
     order = data.draw(st.permutations(range(len(ps))), label="order")
-    r2 = fit_similarity_batch(src[order], dst[order], Vs[order], Vd[order], fix_scale=rigid, max_iter=MAX_ITER)
+    r2 = fit_similarity_batch(src[order], dst[order], Vs[order], Vd[order], parameters="rigid" if rigid else "similarity", max_iter=MAX_ITER)
     for i, p in enumerate(ps):
-        f = fit(*args(p), fix_scale=rigid, max_iter=MAX_ITER)
+        f = fit(*args(p), parameters="rigid" if rigid else "similarity", max_iter=MAX_ITER)
         # Same data and the same LM: only the convergence tolerance separates them.
         tol = comparison_tolerance(f, method="ml")
         assert r.converged[i] and r.status[i] == 0, r.message[i]
@@ -500,7 +500,7 @@ def test_ml_converges_given_enough_iterations(case):
     # 100), and the result has finite fields and a valid covariance.
     p, rigid = case
     assume(rounding_floor(p.src, p.dst) <= RESOLVABLE)
-    f = fit(*args(p), fix_scale=rigid, max_iter=MAX_ITER)
+    f = fit(*args(p), parameters="rigid" if rigid else "similarity", max_iter=MAX_ITER)
     assert f.converged, f.message
     for v in (f.R, f.t, f.s, f.cost, f.covariance, f.covariance_apriori, f.gradient):
         assert np.all(np.isfinite(v))
@@ -525,7 +525,7 @@ def test_misspecified_rigid_fits_converge(p, max_condition):
     # ECEF offsets, some stall after ~1000 iterations: reported as doubtful, not asserted.)
     assume(rounding_floor(p.src, p.dst) <= RESOLVABLE)
     assume(max(np.linalg.cond(p.src_cov).max(), np.linalg.cond(p.dst_cov).max()) <= max_condition)
-    f = fit(*args(p), fix_scale=True, max_iter=MAX_ITER)
+    f = fit(*args(p), parameters="rigid", max_iter=MAX_ITER)
     assert f.converged, f.message
     for v in (f.R, f.t, f.cost, f.covariance):
         assert np.all(np.isfinite(v))
@@ -545,8 +545,8 @@ def test_anisotropic_small_problems_are_at_the_minimum(seed, rigid):
     # J(estimate) - J(min) = d²·ε̂²/2 for a Mahalanobis distance d: d ≤ 1e-3 means a drop of at
     # most 5e-7·ε̂².
     p = random_problem(seed, n=4 + seed % 9, noise=NOISE, condition=1e8, scale=1.0 if rigid else None)
-    f = fit(*args(p), fix_scale=rigid, max_iter=MAX_ITER)
-    g = fit(*args(p), fix_scale=rigid, max_iter=MAX_ITER, init=f.transform)
+    f = fit(*args(p), parameters="rigid" if rigid else "similarity", max_iter=MAX_ITER)
+    g = fit(*args(p), parameters="rigid" if rigid else "similarity", max_iter=MAX_ITER, init=f.transform)
     assert f.cost - g.cost <= 0.5 * 1e-6 * f.noise_level**2
     assert (np.abs(differences(g, f.R, f.t, f.s)) <= 1e-3 * f.std_errors).all()
 
@@ -554,7 +554,7 @@ def test_anisotropic_small_problems_are_at_the_minimum(seed, rigid):
 @pytest.mark.parametrize("seed,rigid", ANISOTROPIC_SMALL)
 def test_ml_reports_convergence_on_strongly_anisotropic_small_problems(seed, rigid):
     p = random_problem(seed, n=4 + seed % 9, noise=NOISE, condition=1e8, scale=1.0 if rigid else None)
-    f = fit(*args(p), fix_scale=rigid, max_iter=MAX_ITER)
+    f = fit(*args(p), parameters="rigid" if rigid else "similarity", max_iter=MAX_ITER)
     assert f.converged, f.message
 
 

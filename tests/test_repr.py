@@ -142,7 +142,7 @@ def test_batch_repr_is_a_summary_with_the_same_digits():
     dst[2, 0, 0] = np.nan  # a bad problem: status 10, not in the ranges
     b = sim3fit.fit_similarity_batch(src, dst)
     text = repr(b)
-    m = field(rf"^SimilarityFitBatch\(B=4, method='ml', n_points=12, fix_scale=False, converged=3/4, "
+    m = field(rf"^SimilarityFitBatch\(B=4, method='ml', n_points=12, parameters='similarity', converged=3/4, "
               rf"status=\{{0: 3, 10: 1\}}, s=({SCALE}) \.\. ({SCALE}), angle=({NUMBER}) \.\. ({NUMBER}) (mas)\)$",
               text)
     ok = np.flatnonzero(b.converged)
@@ -152,13 +152,13 @@ def test_batch_repr_is_a_summary_with_the_same_digits():
     assert float(m[4]) * UNITS[m[5]] == pytest.approx(max(angles), rel=1e-15, abs=0)
     assert len(text) < 300  # a summary, not the arrays
 
-    one = sim3fit.fit_similarity_batch(src[:1], dst[:1], fix_scale=True)
-    m = field(rf"^SimilarityFitBatch\(B=1, method='ml', n_points=12, fix_scale=True, converged=1/1, "
+    one = sim3fit.fit_similarity_batch(src[:1], dst[:1], parameters="rigid")
+    m = field(rf"^SimilarityFitBatch\(B=1, method='ml', n_points=12, parameters='rigid', converged=1/1, "
               rf"status=\{{0: 1\}}, s=1, angle=({NUMBER}) mas\)$", repr(one))
     assert float(m[1]) * UNITS["mas"] == pytest.approx(one[0].axis_angle[1], rel=1e-15, abs=0)
 
     none = sim3fit.fit_similarity_batch(np.zeros((2, 5, 3)), np.zeros((2, 5, 3)))
-    assert repr(none) == ("SimilarityFitBatch(B=2, method='ml', n_points=5, fix_scale=False, "
+    assert repr(none) == ("SimilarityFitBatch(B=2, method='ml', n_points=5, parameters='similarity', "
                           "converged=0/2, status={11: 2})")
 
 

@@ -293,7 +293,7 @@ def test_rigid_and_shared_covariances():
     p, dst, out = contaminated(41, fraction=0.3)
     p1 = random_problem(41, n=50, noise=0.01, condition=100.0, scale=1.0)
     dst1, out1 = add_blunders(42, p1.dst, p1.src_cov, p1.dst_cov, p1.truth, 0.3, noise=0.01)
-    r = sim3fit.fit_similarity_robust(p1.src, dst1, p1.src_cov, p1.dst_cov, fix_scale=True)
+    r = sim3fit.fit_similarity_robust(p1.src, dst1, p1.src_cov, p1.dst_cov, parameters="rigid")
     assert r.s == 1.0 and r.fit.dof == 3 * r.n_inliers - 6 and (r.inliers == ~out1).all()
     iso = random_problem(43, n=40, noise=0.01, condition=1.0)
     dsti, outi = add_blunders(44, iso.dst, np.eye(3), np.eye(3), iso.truth, 0.4, noise=0.01)
@@ -380,7 +380,7 @@ def test_any_input_gives_a_result_or_a_clear_error():
         else:
             Vs = Vd = cov
         try:
-            r = sim3fit.fit_similarity_robust(src, dst, Vs, Vd, noise_level=eps, fix_scale=rigid, max_trials=200)
+            r = sim3fit.fit_similarity_robust(src, dst, Vs, Vd, noise_level=eps, parameters="rigid" if rigid else "similarity", max_trials=200)
         except ValueError as exc:
             assert str(exc)
             return

@@ -35,11 +35,11 @@ def test_a_line_of_points_determines_a_rotation_about_another_axis():
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # no collinearity warning either
         f = sim3fit.fit_similarity(line, T.apply(line) + 1e-3 * rng.normal(size=(n, 3)), 1e-6, 1e-6,
-                                   rotation_axis=[0, 0, 1], fix_scale=True)
+                                   rotation_axis=[0, 0, 1], parameters="rigid")
     assert f.converged and abs(f.transform.rotvec[2] - 0.7) < 1e-3
     vertical = np.c_[np.full(n, 2.0), np.full(n, -1.0), np.linspace(0, 10, n)]  # along the axis
     with pytest.raises(sim3fit.GeometryError, match="the points lie on a line"):
-        sim3fit.fit_similarity(vertical, T.apply(vertical), 1e-6, 1e-6, rotation_axis=[0, 0, 1], fix_scale=True)
+        sim3fit.fit_similarity(vertical, T.apply(vertical), 1e-6, 1e-6, rotation_axis=[0, 0, 1], parameters="rigid")
 
 
 def _exact_cost_isotropic(src, dst, R, t, s, var):

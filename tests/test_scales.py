@@ -87,7 +87,7 @@ def test_a_3x3_array_is_one_matrix_also_for_three_points():
 @pytest.mark.parametrize("fix_scale", [False, True])
 def test_shared_covariance_equals_per_point_at_geodetic_scale(radius, method, fix_scale):
     src, dst, _ = geodetic_problem(1, radius)
-    fits = {name: sim3fit.fit_similarity(src, dst, Vs, Vd, method=method, fix_scale=fix_scale)
+    fits = {name: sim3fit.fit_similarity(src, dst, Vs, Vd, method=method, parameters="rigid" if fix_scale else "similarity")
             for name, (Vs, Vd) in forms(len(src)).items()}
     ref = fits["per-point"]
     assert ref.converged

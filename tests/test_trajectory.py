@@ -93,7 +93,7 @@ def test_crossing_candidates_are_not_paired_and_the_pairs_keep_time_order():
     ref, est = tj.read_tum(CORPUS / "assoc_cross_ref.tum"), tj.read_tum(CORPUS / "assoc_cross_est.tum")
     a = tj.associate(ref, est, max_diff=0.05)
     assert list(zip(a.ref_indices.tolist(), a.est_indices.tolist())) == [(1, 0), (2, 2), (3, 3)]
-    ev = tj.evaluate(ref, est, kind="se3", max_diff=0.05)  # stopped with "timestamps must increase" before
+    ev = tj.evaluate(ref, est, parameters="rigid", max_diff=0.05)  # stopped with "timestamps must increase" before
     assert len(ev.association) == 3
 
 
@@ -239,8 +239,9 @@ def test_posyaw_ml_with_isotropic_covariances_equals_the_closed_form():
     ref = tj.Trajectory(dst, covariances=np.broadcast_to(0.01 * np.eye(3), (len(dst), 3, 3)))
     est = tj.Trajectory(src)
     for scale in (False, True):
-        ml = tj.align(ref, est, kind="posyaw", estimator="ml", scale=scale)
-        ls = tj.align(ref, est, kind="posyaw", estimator="isotropic", scale=scale)
+        p = "similarity" if scale else "rigid"
+        ml = tj.align(ref, est, parameters=p, rotation_axis=(0, 0, 1), method="ml")
+        ls = tj.align(ref, est, parameters=p, rotation_axis=(0, 0, 1), method="isotropic")
         assert ml.converged and ml.dof == ls.dof == 3 * 30 - (5 if scale else 4)
         np.testing.assert_allclose(ml.R, ls.R, atol=1e-12)
         np.testing.assert_allclose(ml.t, ls.t, atol=1e-11)
@@ -400,10 +401,15 @@ def test_cli_traj_alignment_that_does_not_converge_says_so(tum_pair, monkeypatch
 def test_method_names_the_estimator_as_in_fit_similarity_and_estimator_still_works(tum_pair):
     # one name across the package (docs/conventions.md, "Vocabulary"); estimator= is the older one
     ref, est = tj.read_tum(tum_pair[0]), tj.read_tum(tum_pair[1])
-    a = tj.evaluate(ref, est, kind="se3", method="isotropic")
-    b = tj.evaluate(ref, est, kind="se3", estimator="isotropic")
-    assert np.array_equal(a.alignment.R, b.alignment.R) and a.estimator == "isotropic"
-    with pytest.raises(ValueError, match=r"^method='ml' and estimator='isotropic' name the same choice: give one"):
+    a = tj.evaluate(ref, est, parameters="rigid", method="isotropic")
+    with pytest.warns(DeprecationWarning, match=r"^evaluate\(estimator=...\) is deprecated: use method="):
+        b = tj.evaluate(ref, est, parameters="rigid", estimator="isotropic")
+    assert np.array_equal(a.alignment.R, b.alignment.R) and a.estimator == a.method == "isotropic"
+    with pytest.warns(DeprecationWarning, match=r"^align\(estimator=...\) is deprecated: use method="):
+        c = tj.align(*tj.associate(ref, est).apply(ref, est), parameters="rigid", estimator="isotropic")
+    assert np.array_equal(a.alignment.R, c.R)
+    with pytest.raises(ValueError, match=r"^method='ml' and estimator='isotropic' name the same choice: give one"), \
+            pytest.warns(DeprecationWarning):
         tj.evaluate(ref, est, method="ml", estimator="isotropic")
     with pytest.raises(ValueError, match=r"^method must be one of \('isotropic', 'ml', 'robust'\), got 'lsq'$"):
         tj.align(*tj.associate(ref, est).apply(ref, est), method="lsq")

@@ -87,7 +87,7 @@ def test_lm_about_an_axis_reaches_the_scipy_optimum(k, nfree):
 @pytest.mark.parametrize("fix_scale", [False, True])
 def test_fit_similarity_about_an_axis_against_scipy_and_its_covariance(axis, fix_scale):
     src, dst, Vs, Vd, T, a = _problem(3, n=15, axis=axis)
-    fit = sim3fit.fit_similarity(src, dst, Vs, Vd, rotation_axis=axis, fix_scale=fix_scale)
+    fit = sim3fit.fit_similarity(src, dst, Vs, Vd, rotation_axis=axis, parameters="rigid" if fix_scale else "similarity")
     assert fit.converged and fit.dof == 3 * 15 - (4 if fix_scale else 5)
     np.testing.assert_allclose(fit.R @ a, a, atol=1e-12)
     np.testing.assert_allclose(fit.rotation_axis, a)

@@ -63,11 +63,11 @@ def _evo_pair(ref_path, est_path, max_diff=0.01, offset=0.0):
     return sync.associate_trajectories(r, e, max_diff=max_diff, offset_2=offset)
 
 
-@pytest.mark.parametrize("kind,correct_scale", [("sim3", True), ("se3", False)])
+@pytest.mark.parametrize("parameters,correct_scale", [("similarity", True), ("rigid", False)])
 @pytest.mark.parametrize("n_align", [None, 40])
-def test_alignment_and_ate_equal_evo_ape(files, kind, correct_scale, n_align):
+def test_alignment_and_ate_equal_evo_ape(files, parameters, correct_scale, n_align):
     ref_path, est_path = files
-    ev = tj.evaluate(tj.read_tum(ref_path), tj.read_tum(est_path), kind=kind, n_align=n_align)
+    ev = tj.evaluate(tj.read_tum(ref_path), tj.read_tum(est_path), parameters=parameters, n_align=n_align)
     r, e = _evo_pair(ref_path, est_path)
     n = -1 if n_align is None else n_align
     # the alignment itself (PoseTrajectory3D.align: Umeyama on the positions)
@@ -91,7 +91,7 @@ def test_alignment_and_ate_equal_evo_ape(files, kind, correct_scale, n_align):
 
 def test_unaligned_and_origin_free_ate_equal_evo(files):
     ref_path, est_path = files
-    ev = tj.evaluate(tj.read_tum(ref_path), tj.read_tum(est_path), kind="none")
+    ev = tj.evaluate(tj.read_tum(ref_path), tj.read_tum(est_path), align=False)
     r, e = _evo_pair(ref_path, est_path)
     res = main_ape.ape(r, e, metrics.PoseRelation.translation_part)
     assert ev.ate.translation_stats.rmse == pytest.approx(res.stats["rmse"], rel=REL)
@@ -217,5 +217,5 @@ def test_association_at_wide_max_diff_is_ordered_and_equals_evo_where_evo_is_one
     assert one_to_one == (rate_est < 50)  # the sparse estimate: evo's nearest poses are distinct
     if one_to_one:
         assert ours == evo_pairs
-    ev = tj.evaluate(ref, est, kind="sim3", max_diff=max_diff, offset=offset)  # stopped here before
+    ev = tj.evaluate(ref, est, parameters="similarity", max_diff=max_diff, offset=offset)  # stopped here before
     assert ev.alignment.converged and ev.alignment.s == pytest.approx(1 / 0.8, rel=0.01)

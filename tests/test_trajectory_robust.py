@@ -35,29 +35,29 @@ def rotation_error_deg(T):
     return np.degrees(Rotation.from_matrix(T.R @ TRUTH.R.T).magnitude())
 
 
-@pytest.mark.parametrize("kind", ["sim3", "se3"])
+@pytest.mark.parametrize("kind", ["similarity", "rigid"])
 def test_failed_poses_are_left_out_and_do_not_bend_the_alignment(kind):
     worst_robust, worst_plain = 0.0, 0.0
     for seed in range(5):
         ref, est, bad = tracked(seed)
-        if kind == "se3":  # a rigid truth for the rigid alignment
+        if kind == "rigid":  # a rigid truth for the rigid alignment
             ref = Trajectory(ref.positions / TRUTH.s, timestamps=ref.timestamps)
-        r = align_robust(ref, est, kind=kind, seed=seed)
+        r = align_robust(ref, est, parameters=kind, seed=seed)
         assert np.array_equal(~r.inliers, bad), seed  # exactly the failed poses are left out
-        plain = align(ref, est, kind=kind)  # Umeyama over all poses: bent by the failures
+        plain = align(ref, est, parameters=kind)  # Umeyama over all poses: bent by the failures
         worst_robust = max(worst_robust, rotation_error_deg(r.transform))
         worst_plain = max(worst_plain, rotation_error_deg(plain.transform))
         assert r.fit.n_points == (~bad).sum() and r.fit.converged
         # the robust fit is the ML fit on the poses it kept
         f = sim3fit.fit_similarity(est.positions[~bad], ref.positions[~bad], est.covariances[~bad], 0.0,
-                                   fix_scale=kind == "se3")
+                                   parameters=kind)
         assert np.abs(f.R - r.R).max() < 1e-12
     assert worst_robust < 0.05 and worst_plain > 10 * worst_robust, (worst_robust, worst_plain)
 
 
 def test_evaluate_and_the_command_line_report_the_kept_pairs(tmp_path):
     ref, est, bad = tracked(7)
-    ev = evaluate(ref, est, kind="sim3", estimator="robust", seed=3)
+    ev = evaluate(ref, est, parameters="similarity", method="robust", seed=3)
     assert ev.robust is not None and np.array_equal(~ev.robust.inliers, bad)
     assert ev.n_align == len(ref) and ev.alignment.n_points == (~bad).sum()
     d = ev.to_dict()
@@ -81,9 +81,10 @@ def test_evaluate_and_the_command_line_report_the_kept_pairs(tmp_path):
 
 def test_the_robust_alignment_refuses_what_it_cannot_do():
     ref, est, _ = tracked(1)
-    with pytest.raises(ValueError, match="the robust alignment is for kind 'sim3' or 'se3'"):
+    with pytest.raises(ValueError, match="the robust alignment is for kind 'sim3' or 'se3'"), \
+            pytest.warns(DeprecationWarning):
         align_robust(ref, est, kind="posyaw")
-    with pytest.raises(ValueError, match="the robust alignment is for kind 'sim3' or 'se3'"):
-        align(ref, est, kind="posyaw", estimator="robust")
+    with pytest.raises(ValueError, match="the robust alignment has no rotation axis"):
+        align(ref, est, rotation_axis=(0, 0, 1), method="robust")
     with pytest.raises(ValueError, match="needs at least 4"):
         align_robust(ref, est, n_align=3)

@@ -402,7 +402,7 @@ def _frame(src, dst):
     return c, cp, a if a > 0 else 1.0, b if b > 0 else 1.0
 
 
-def _per_point_start(fit_similarity, src, dst, src_side, dst_side, a, b, fix_scale, init, max_iter):
+def _per_point_start(fit_similarity, src, dst, src_side, dst_side, a, b, parameters, init, max_iter):
     """The per-point ML fit (`fit_similarity`) with the diagonal blocks (symmetric, negative
     eigenvalues of rounding clipped), which also checks the geometry; Method 1 where those blocks
     give no usable weight. Returns (R, t, s, geometry warnings)."""
@@ -415,17 +415,17 @@ def _per_point_start(fit_similarity, src, dst, src_side, dst_side, a, b, fix_sca
     with _warnings.catch_warnings(record=True) as caught:
         _warnings.simplefilter("always")
         try:
-            f = fit_similarity(src, dst, blocks(src_side, a * a), blocks(dst_side, b * b), fix_scale=fix_scale,
+            f = fit_similarity(src, dst, blocks(src_side, a * a), blocks(dst_side, b * b), parameters=parameters,
                                init=init, max_iter=max_iter)
         except GeometryError:
             raise
         except ValueError:  # e.g. blocks singular together although the full Σ is not
-            f = fit_similarity(src, dst, method="isotropic", fix_scale=fix_scale)
+            f = fit_similarity(src, dst, method="isotropic", parameters=parameters)
     texts = tuple(str(w.message) for w in caught if issubclass(w.category, GeometryWarning))
     return f.R, f.t, f.s, texts
 
 
-def fit_similarity_correlated(src, dst, src_cov, dst_cov, *, per_point_fit, method="ml", fix_scale=False,
+def fit_similarity_correlated(src, dst, src_cov, dst_cov, *, per_point_fit, method="ml", parameters="similarity",
                               init=None, max_iter=100, gtol=0.0) -> SimilarityFit:
     """Method 3 (ML) with src_cov and/or dst_cov given as one (3N, 3N) matrix (point-major), the
     other in any form of fit_similarity. Options as validated by fit_similarity; per_point_fit is
@@ -441,17 +441,18 @@ def fit_similarity_correlated(src, dst, src_cov, dst_cov, *, per_point_fit, meth
     if src.shape != dst.shape:
         raise ValueError(f"src and dst must have the same shape, got {src.shape} and {dst.shape}")
     n = src.shape[0]
-    npar = 6 if fix_scale else 7
+    rigid = parameters != "similarity"
+    npar = 6 if rigid else 7
     prob = _prepared(src, dst, src_cov, dst_cov)
     c, cp, a, b = prob.c, prob.cp, prob.a, prob.b
-    R0, t0, s0, texts = _per_point_start(per_point_fit, src, dst, prob.src_side, prob.dst_side, a, b, fix_scale, init, max_iter)
+    R0, t0, s0, texts = _per_point_start(per_point_fit, src, dst, prob.src_side, prob.dst_side, a, b, parameters, init, max_iter)
     for w in texts:
         _warnings.warn(w, GeometryWarning, stacklevel=3)
     sigma0 = s0 * a / b
     tau0 = (s0 * (R0 @ c) + t0 - cp) / b
     R, tau, sigma, cur, iterations, status = _lm(prob, R0, tau0, sigma0, npar, int(max_iter), float(gtol))
     R = _nearest_rotation(R)
-    s = 1.0 if fix_scale else sigma * b / a
+    s = 1.0 if rigid else sigma * b / a
     t = b * tau - s * (R @ c) + cp
     J = cur["J"]
     Jm = _frame_jacobian(R, s, c, a, b, npar)
@@ -476,7 +477,7 @@ def fit_similarity_correlated(src, dst, src_cov, dst_cov, *, per_point_fit, meth
         J = math.inf
     return SimilarityFit(R=R, t=t, s=float(s), cost=float(J), dof=3 * n - npar, covariance=cov,
                          covariance_apriori=cov_ap, iterations=int(iterations), converged=status == _CONVERGED,
-                         message=messages[status], method="ml", n_points=n, fix_scale=fix_scale, gradient=grad,
+                         message=messages[status], method="ml", n_points=n, parameters=parameters, gradient=grad,
                          warnings=texts)
 
 

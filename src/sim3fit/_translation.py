@@ -137,4 +137,4 @@ def fit_translation(src, dst, src_cov, dst_cov) -> SimilarityFit:
     gradient[3:] = g
     return SimilarityFit(R=np.eye(3), t=t, s=1.0, cost=J, dof=dof, covariance=cov,
                          covariance_apriori=cov_ap, iterations=0, converged=converged, message=message,
-                         method="ml", n_points=n, fix_scale=True, gradient=gradient, parameters="translation")
+                         method="ml", n_points=n, gradient=gradient, parameters="translation")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import scipy.linalg as sla
@@ -370,10 +371,19 @@ def check_gtol(gtol):
 PARAMETER_SETS = ("similarity", "rigid", "translation")
 
 
-def parameter_set(parameters, fix_scale, allowed=PARAMETER_SETS, where="fit_similarity"):
-    """The parameter set of ``parameters=`` and ``fix_scale`` (which must agree): "rigid" with
-    fix_scale, else "similarity", when parameters is None. `allowed`: the sets `where` fits."""
-    fix_scale = bool(fix_scale)
+def deprecated(old, new, stacklevel=3):
+    """Warn that the spelling `old` is deprecated in favour of `new` (docs/conventions.md,
+    "Vocabulary"). stacklevel 3: the caller of the public function that calls this."""
+    warnings.warn(f"{old} is deprecated: use {new} (docs/conventions.md, 'Vocabulary')", DeprecationWarning,
+                  stacklevel=stacklevel)
+
+
+def parameter_set(parameters, fix_scale=None, allowed=PARAMETER_SETS, where="fit_similarity", stacklevel=4):
+    """The parameter set of ``parameters=`` (default "similarity") and of the deprecated
+    ``fix_scale`` (a warning; both given must agree). `allowed`: the sets `where` fits."""
+    if fix_scale is not None:
+        deprecated(f"{where}(fix_scale=...)", "parameters='rigid' (or 'similarity')", stacklevel)
+        fix_scale = bool(fix_scale)
     if parameters is None:
         return "rigid" if fix_scale else "similarity"
     if not isinstance(parameters, str) or parameters not in PARAMETER_SETS:
@@ -381,6 +391,7 @@ def parameter_set(parameters, fix_scale, allowed=PARAMETER_SETS, where="fit_simi
     if parameters not in allowed:
         raise ValueError(f"{where} estimates parameters {' or '.join(map(repr, allowed))}; parameters={parameters!r} "
                          "is fitted by sim3fit.fit_similarity")
-    if fix_scale and parameters == "similarity":
-        raise ValueError("fix_scale=True fixes s = 1, but parameters='similarity' estimates it; give one of them")
+    if fix_scale is not None and fix_scale != (parameters != "similarity"):
+        raise ValueError(f"fix_scale={fix_scale} and parameters={parameters!r} disagree (fix_scale=True is "
+                         "parameters='rigid'); give parameters only")
     return parameters

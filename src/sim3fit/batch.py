@@ -82,7 +82,7 @@ class SimilarityFitBatch(_FitStatistics):
     message: tuple
     method: str
     n_points: int | np.ndarray
-    fix_scale: bool = False
+    parameters: str = "similarity"
     warnings: tuple = ()
 
     def __post_init__(self):
@@ -111,6 +111,11 @@ class SimilarityFitBatch(_FitStatistics):
         return self.R.shape[0]
 
     @property
+    def fix_scale(self) -> bool:
+        """True for parameters "rigid": the older name, derived from ``parameters``."""
+        return self.parameters != "similarity"
+
+    @property
     def parameter_names(self):
         return PARAMETER_NAMES[:6] if self.fix_scale else PARAMETER_NAMES
 
@@ -118,7 +123,8 @@ class SimilarityFitBatch(_FitStatistics):
         """Plain-Python dictionary (JSON-ready): the keys of SimilarityFit.to_dict, each a list over
         the problems (dof and n_points a number unless the batch is ragged), and the status."""
         keys = ("R", "t", "s", "cost", "dof", "noise_level", "covariance", "covariance_apriori", "std_errors",
-                "p_value", "iterations", "converged", "status", "message", "method", "n_points", "fix_scale")
+                "p_value", "iterations", "converged", "status", "message", "method", "n_points", "parameters",
+                "fix_scale")
         d = {k: _jsonable(getattr(self, k)) for k in keys}
         d["message"] = list(self.message)
         d["warnings"] = [list(w) for w in self.warnings] if self.warnings else [[] for _ in range(len(self))]
@@ -140,7 +146,7 @@ class SimilarityFitBatch(_FitStatistics):
         n = self.n_points
         sizes = n if np.ndim(n) == 0 else span(str, int(np.min(n)), int(np.max(n))) if B else "[]"
         text = (f"SimilarityFitBatch(B={B}, method={self.method!r}, n_points={sizes}, "
-                f"fix_scale={self.fix_scale}, converged={int(ok.sum())}/{B}, status={{{status}}}")
+                f"parameters={self.parameters!r}, converged={int(ok.sum())}/{B}, status={{{status}}}")
         if ok.any():
             idx = np.flatnonzero(ok)
             s = self.s[idx]
@@ -166,7 +172,7 @@ class SimilarityFitBatch(_FitStatistics):
                              iterations=int(self.iterations[i]), converged=bool(self.converged[i]),
                              message=self.message[i], method=self.method,
                              n_points=int(self.n_points[i]) if ragged else self.n_points,
-                             fix_scale=self.fix_scale,
+                             parameters=self.parameters,
                              warnings=self.warnings[i] if self.warnings else ())
 
 
@@ -235,7 +241,7 @@ def _warn_if_dask(**arrays):
             return
 
 
-def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_scale=False,
+def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_scale=None,
                          max_iter=100, gtol=0.0, threads=None, n_points=None, parameters=None) -> SimilarityFitBatch:
     """Fit B independent problems dst[b] ≈ s_b·R_b·src[b] + t_b.
 
@@ -245,10 +251,12 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
     src_cov, dst_cov : any form of :func:`sim3fit.fit_similarity`'s covariances (None, a scalar,
         (N,), (N, 3), (3, 3), (N, 3, 3)), shared by the problems; or per problem (B, N) variances,
         (B, N, 3) per-axis variances, (B, 1, 3, 3) one matrix per problem, (B, N, 3, 3).
-    method, fix_scale, max_iter, gtol : as in :func:`sim3fit.fit_similarity`; every method runs
+    method, max_iter, gtol : as in :func:`sim3fit.fit_similarity`; every method runs
         the problems' compiled pipelines in parallel in one call.
     parameters : {"similarity", "rigid"}, optional
-        As in :func:`sim3fit.fit_similarity` ("rigid" is fix_scale=True).
+        As in :func:`sim3fit.fit_similarity` (default "similarity").
+    fix_scale : bool, deprecated
+        True is ``parameters="rigid"`` (a DeprecationWarning; both given must agree).
     threads : int, optional
         Threads over the problems (default: see :func:`sim3fit.set_num_threads`); the results do
         not depend on it.
@@ -268,7 +276,7 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
     max_iter = check_max_iter(max_iter)
     check_gtol(gtol)
     nthreads = thread_count(threads)
-    fix_scale = parameter_set(parameters, fix_scale, ("similarity", "rigid"), "fit_similarity_batch") == "rigid"
+    parameters = parameter_set(parameters, fix_scale, ("similarity", "rigid"), "fit_similarity_batch")
     _warn_if_dask(src=src, dst=dst, src_cov=src_cov, dst_cov=dst_cov)
     src = core_array(_as_float_array(src, "src"))
     dst = core_array(_as_float_array(dst, "dst"))
@@ -282,7 +290,7 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
         raise ValueError(f"src has {N} points per problem; at least 3 are needed")
     Vs = _batch_covariances(src_cov, "src_cov", B, N, "dst_cov", dst_cov is not None)
     Vd = _batch_covariances(dst_cov, "dst_cov", B, N, "src_cov", src_cov is not None)
-    npar = 6 if fix_scale else 7
+    npar = 6 if parameters == "rigid" else 7
     # (a ragged problem of fewer than 3 points, reported on its row, has no degrees of freedom)
     dof = 3 * N - npar if counts is None else np.maximum(3 * counts - npar, 0)
     out = _core.fit_batch(src, dst, Vs, Vd, _METHOD_NUMBERS[method], npar, max_iter, float(gtol), nthreads,
@@ -326,4 +334,4 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
     return SimilarityFitBatch._trusted(
         R=R, t=t, s=s, cost=cost, dof=dof, covariance=cov, covariance_apriori=cov_ap,
         iterations=info[:, 4].astype(np.int64), converged=converged, status=status, message=tuple(messages),
-        method=method, n_points=N if counts is None else counts, fix_scale=fix_scale, warnings=tuple(warns))
+        method=method, n_points=N if counts is None else counts, parameters=parameters, warnings=tuple(warns))

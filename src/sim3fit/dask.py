@@ -39,7 +39,7 @@ class DaskSimilarityFitBatch:
     input along the problems — R (B, 3, 3), t (B, 3), s (B,), cost (B,), covariance and
     covariance_apriori (B, 7, 7) (6×6 rigid), iterations (B,), converged (B,), status (B,) and,
     as object arrays, message (B,) and warnings (B,) — plus dof and n_points (ints, or (B,)
-    Dask arrays for a ragged batch), method and fix_scale.
+    Dask arrays for a ragged batch), method and parameters (``fix_scale``: derived, the older name).
 
     Every field of one block comes from one fit of that block: compute several fields together
     (``dask.compute(res.R, res.t)``, :meth:`compute`, or :meth:`persist` first), or each
@@ -59,7 +59,7 @@ class DaskSimilarityFitBatch:
     dof: object
     n_points: object
     method: str
-    fix_scale: bool
+    parameters: str
     _blocks: tuple = field(repr=False)  # the delayed SimilarityFitBatch of each block, in order
     _sizes: tuple = field(repr=False)  # problems per block
     _npar: int = field(repr=False)
@@ -67,6 +67,11 @@ class DaskSimilarityFitBatch:
 
     def __len__(self):
         return int(self.s.shape[0])
+
+    @property
+    def fix_scale(self) -> bool:
+        """True for parameters "rigid": the older name, derived from ``parameters``."""
+        return self.parameters != "similarity"
 
     @property
     def noise_level(self):
@@ -85,21 +90,21 @@ class DaskSimilarityFitBatch:
         client; keyword arguments go to dask.compute (e.g. scheduler=)."""
         dask, _ = _dask()
         parts = dask.compute(*self._blocks, **kwargs)
-        return _concatenate(parts, self.method, self.fix_scale)
+        return _concatenate(parts, self.method, self.parameters)
 
     def persist(self, **kwargs) -> "DaskSimilarityFitBatch":
         """The same result with the block fits computed and kept on the workers (dask.persist)."""
         dask, _ = _dask()
         blocks = dask.persist(*self._blocks, **kwargs)
-        return _lazy_result(blocks, self._sizes, self.method, self.fix_scale, self._npar, self._ragged,
+        return _lazy_result(blocks, self._sizes, self.method, self.parameters, self._npar, self._ragged,
                             n_fixed=None if self._ragged else self.n_points)
 
     def __repr__(self):
         return (f"DaskSimilarityFitBatch(B={len(self)}, blocks={len(self._blocks)}, method={self.method!r}, "
-                f"fix_scale={self.fix_scale}, lazy)")
+                f"parameters={self.parameters!r}, lazy)")
 
 
-def _concatenate(parts, method, fix_scale):
+def _concatenate(parts, method, parameters):
     """One SimilarityFitBatch of the blocks' results, in order."""
     ragged = any(np.ndim(p.n_points) == 1 for p in parts)
 
@@ -116,7 +121,7 @@ def _concatenate(parts, method, fix_scale):
         covariance=rows("covariance"), covariance_apriori=rows("covariance_apriori"),
         iterations=rows("iterations"), converged=rows("converged"), status=rows("status"),
         message=tuple(m for p in parts for m in p.message), method=method, n_points=per_problem("n_points"),
-        fix_scale=fix_scale, warnings=tuple(w for p in parts for w in (p.warnings or ((),) * len(p))))
+        parameters=parameters, warnings=tuple(w for p in parts for w in (p.warnings or ((),) * len(p))))
 
 
 def _block_field(fit, name):
@@ -132,7 +137,7 @@ def _block_field(fit, name):
     return np.asarray(v)
 
 
-def _lazy_result(blocks, sizes, method, fix_scale, npar, ragged, n_fixed=None):
+def _lazy_result(blocks, sizes, method, parameters, npar, ragged, n_fixed=None):
     dask, da = _dask()
     shapes = {"R": (3, 3), "t": (3,), "covariance": (npar, npar), "covariance_apriori": (npar, npar)}
     dtypes = {"iterations": np.int64, "status": np.int64, "converged": bool, "message": object,
@@ -147,7 +152,7 @@ def _lazy_result(blocks, sizes, method, fix_scale, npar, ragged, n_fixed=None):
     if not ragged:
         fields["n_points"] = n_fixed
         fields["dof"] = 3 * n_fixed - npar
-    return DaskSimilarityFitBatch(method=method, fix_scale=fix_scale, _blocks=tuple(blocks), _sizes=tuple(sizes),
+    return DaskSimilarityFitBatch(method=method, parameters=parameters, _blocks=tuple(blocks), _sizes=tuple(sizes),
                                   _npar=npar, _ragged=ragged, **fields)
 
 
@@ -171,7 +176,7 @@ def _per_problem_covariance(c, B, N):
         shape not in ((N, 3, 3), (3, 3), (N, 3), (N,))
 
 
-def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_scale=False, max_iter=100,
+def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_scale=None, max_iter=100,
                          gtol=0.0, threads=1, n_points=None, chunks=None, parameters=None) -> DaskSimilarityFitBatch:
     """:func:`sim3fit.fit_similarity_batch` over Dask arrays: B problems in blocks along B.
 
@@ -184,7 +189,7 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
         per problem ((B, N), (B, N, 3), (B, 1, 3, 3), (B, N, 3, 3); rechunked to src's blocks).
     n_points : (B,) ints, optional
         A ragged batch padded to N (see :func:`sim3fit.fit_similarity_batch`).
-    method, fix_scale, max_iter, gtol, parameters : as for the in-memory batch.
+    method, max_iter, gtol, parameters : as for the in-memory batch (fix_scale: deprecated, as there).
     threads : int
         Core threads per block (default 1: Dask runs the blocks in parallel).
     chunks : int, optional
@@ -212,9 +217,9 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
         raise ValueError(f"src and dst must have the same shape, got {src.shape} and {dst.shape}")
     B, N = src.shape[:2]
     dst = dst.rechunk({0: src.chunks[0]})
-    fix_scale = parameter_set(parameters, fix_scale, ("similarity", "rigid"), "fit_similarity_batch") == "rigid"
-    npar = 6 if fix_scale else 7
-    opts = dict(method=method, fix_scale=fix_scale, max_iter=max_iter, gtol=gtol, threads=threads)
+    parameters = parameter_set(parameters, fix_scale, ("similarity", "rigid"), "sim3fit.dask.fit_similarity_batch")
+    npar = 6 if parameters == "rigid" else 7
+    opts = dict(method=method, parameters=parameters, max_iter=max_iter, gtol=gtol, threads=threads)
 
     def aligned(a, name):  # per-problem input: Dask, in src's blocks
         return _as_dask(a, name, chunks, da).rechunk({0: src.chunks[0]})
@@ -255,7 +260,7 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
         vd = per_block["dst_cov"][i] if "dst_cov" in per_block else covs["dst_cov"]
         n_blk = count_blocks[i] if count_blocks is not None else None
         blocks.append(fit(s_blk, d_blk, vs, vd, n_blk, opts))
-    return _lazy_result(blocks, src.chunks[0], method, fix_scale, npar, counts is not None, n_fixed=N)
+    return _lazy_result(blocks, src.chunks[0], method, parameters, npar, counts is not None, n_fixed=N)
 
 
 def _fit_block(src, dst, src_cov, dst_cov, n_points, opts):

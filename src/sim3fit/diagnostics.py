@@ -32,7 +32,7 @@ import numpy as np
 from . import _core
 from ._arrays import core_array, read_only
 from ._provided import provide
-from ._validate import _as_float_array, as_covariances, as_points, thread_count
+from ._validate import _as_float_array, as_covariances, as_points, parameter_set, thread_count
 from .batch import SimilarityFitBatch, _batch_covariances
 from .fit import fit_similarity
 from .results import SimilarityFit
@@ -342,13 +342,15 @@ class DataSnooping:
 
 
 def data_snooping(src, dst, src_cov=None, dst_cov=None, *, alpha=0.001, test="tau", noise_level=1.0,
-                  fix_scale=False, max_removals=None, max_iter=100) -> DataSnooping:
+                  fix_scale=None, max_removals=None, max_iter=100, parameters=None) -> DataSnooping:
     """Iterative data snooping (Baarda): fit, test every point, remove the one with the smallest
     p-value if it is rejected, refit, until none is rejected.
 
     test : "tau" (Pope: ε estimated from each fit; needs dof > 3) or "w" (Baarda: ε =
         noise_level known, 1 when the covariances are absolute).
     alpha : per-point significance level of each round.
+    parameters : "similarity" (default) or "rigid", as in :func:`sim3fit.fit_similarity`
+        (``fix_scale=True``: the deprecated spelling of "rigid").
     max_removals : stop after this many removals (default: while the fit keeps dof > 3 for the
         τ-test, or 4 points for the w-test).
     Returns a :class:`DataSnooping`.
@@ -364,7 +366,8 @@ def data_snooping(src, dst, src_cov=None, dst_cov=None, *, alpha=0.001, test="ta
         raise ValueError(f"max_removals must be an integer >= 0 or None, got {max_removals!r}")
     src, dst, Vs, Vd = checked_inputs(src, dst, src_cov, dst_cov)
     n = src.shape[0]
-    npar = 6 if fix_scale else 7
+    parameters = parameter_set(parameters, fix_scale, ("similarity", "rigid"), "data_snooping")
+    npar = 6 if parameters == "rigid" else 7
     keep = np.ones(n, bool)
     removed, steps = [], []
 
@@ -372,7 +375,7 @@ def data_snooping(src, dst, src_cov=None, dst_cov=None, *, alpha=0.001, test="ta
         return V if V.shape[0] == 1 else V[mask]
 
     while True:
-        fit = fit_similarity(src[keep], dst[keep], subset(Vs, keep), subset(Vd, keep), fix_scale=fix_scale,
+        fit = fit_similarity(src[keep], dst[keep], subset(Vs, keep), subset(Vd, keep), parameters=parameters,
                              max_iter=max_iter)
         diag = point_diagnostics(fit, src, dst, Vs, Vd, in_fit=keep.copy())
         result = diag.w_test(alpha, noise_level) if test == "w" else diag.tau_test(alpha)

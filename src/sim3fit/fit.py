@@ -101,7 +101,7 @@ def _check_init(init):
         raise ValueError(f"init.t has components of magnitude {big:.3g} > {RANGE_MAX:g}; rescale the data")
 
 
-def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_scale=False,
+def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_scale=None,
                    init=None, max_iter=100, gtol=_DEFAULT_GTOL, threads=None, rotation_axis=None,
                    covariance_model=None, max_reevaluations=20, parameters=None) -> SimilarityFit:
     """Estimate the similarity dst ≈ s·R·src + t from corresponding points with covariances.
@@ -124,10 +124,8 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
         Levenberg–Marquardt over so(3) × R³ × R (§5), started from Method 1.
         "isotropic": Method 1 of §6, the closed form (centroids, RMS scale, SVD rotation).
         "ml-rotation": Method 2 of §6, Method 1's t and s with the ML rotation.
-    fix_scale : bool
-        Fit a rigid motion (s = 1); the same as ``parameters="rigid"``.
     parameters : {"similarity", "rigid", "translation"}, optional
-        Which parameters to estimate (default: "rigid" with fix_scale, else "similarity"):
+        Which parameters to estimate (default "similarity"):
         the 7 of (R, t, s), the 6 of (R, t) with s = 1, or the 3 of t with R = I and s = 1
         (dst ≈ src + t). "translation" is method "ml"'s closed form, the weighted mean
         t = (Σ W_α)⁻¹ Σ W_α (r'_α − r_α) with W_α = (V0[r_α] + V0[r'_α])⁻¹ (or its (3N, 3N)
@@ -139,6 +137,9 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
         none).
     max_iter : int
         Iteration limit of the LM.
+    fix_scale : bool, deprecated
+        The older switch: True is ``parameters="rigid"`` (a DeprecationWarning; both given must
+        agree).
     gtol : float
         Stop when the Newton decrement gᵀH⁻¹g (twice the predicted remaining decrease of J)
         is below gtol·J; the default 0 iterates until float64 allows no further progress.
@@ -183,10 +184,10 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
     the core computes.
     """
     parameters = parameter_set(parameters, fix_scale)
-    fix_scale = parameters != "similarity"
+    rigid = parameters != "similarity"
     if covariance_model is not None:
         return _fit_reevaluated(src, dst, src_cov, dst_cov, covariance_model, max_reevaluations, method=method,
-                                fix_scale=fix_scale, init=init, max_iter=max_iter, gtol=gtol, threads=threads,
+                                init=init, max_iter=max_iter, gtol=gtol, threads=threads,
                                 rotation_axis=rotation_axis, parameters=parameters)
     max_iter = _check_options(method, max_iter, gtol)
     if parameters == "translation":
@@ -201,30 +202,30 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
         if rotation_axis is not None:
             raise ValueError("rotation_axis is not available with a (3N, 3N) covariance; give per-point covariances")
         return fit_similarity_correlated(src, dst, src_cov, dst_cov, per_point_fit=fit_similarity, method=method,
-                                         fix_scale=fix_scale, init=init,
+                                         parameters=parameters, init=init,
                                          max_iter=max_iter, gtol=gtol)
     if rotation_axis is not None:
         if method != "ml":
             raise ValueError(f"rotation_axis is an option of method 'ml', got method {method!r}")
-        return _fit_about_axis(src, dst, src_cov, dst_cov, _unit_axis(rotation_axis), fix_scale, init,
+        return _fit_about_axis(src, dst, src_cov, dst_cov, _unit_axis(rotation_axis), rigid, init,
                                max_iter, gtol, nthreads)
     src, dst, Vs, Vd = _compiled_inputs(src, dst, src_cov, dst_cov)
     n = src.shape[0]
-    npar = 6 if fix_scale else 7
+    npar = 6 if rigid else 7
     if method == "ml":
         if init is None:
             fields = _core.fit_ml(src, dst, Vs, Vd, npar, int(max_iter), float(gtol), nthreads)
         else:
             fields = _core.fit_ml_from(src, dst, Vs, Vd, npar, int(max_iter), float(gtol), nthreads,
                                        np.ascontiguousarray(init.R), np.ascontiguousarray(init.t), init.s)
-        return _compiled_result(*fields, Vs, Vd, method, max_iter, fix_scale, npar, n)
+        return _compiled_result(*fields, Vs, Vd, method, max_iter, rigid, npar, n)
     if method == "isotropic":
         fields = _core.fit_isotropic(src, dst, Vs, Vd, npar, nthreads)
-        return _compiled_result(*fields, Vs, Vd, method, 0, fix_scale, npar, n)
+        return _compiled_result(*fields, Vs, Vd, method, 0, rigid, npar, n)
     # Method 2 (§6): the ML rotation of {r̃_α} and {r̃'_α/s} with V0[r_α] and V0[r'_α]/s², by FNS
     fields, run = _core.fit_ml_rotation(src, dst, Vs, Vd, npar, max(int(max_iter), 1), nthreads)
     converged, message = fns_outcome(run, max_iter=max_iter)
-    return _compiled_result(*fields, Vs, Vd, method, max_iter, fix_scale, npar, n,
+    return _compiled_result(*fields, Vs, Vd, method, max_iter, rigid, npar, n,
                             fns=(converged, f"FNS rotation (Method 2): {message}"))
 
 
@@ -269,11 +270,11 @@ def _axis_frame(axis):
     return 2, Rotation.from_rotvec(w / sin * np.arctan2(sin, axis[2])).as_matrix()
 
 
-def _fit_about_axis(src, dst, src_cov, dst_cov, axis, fix_scale, init, max_iter, gtol, nthreads):
+def _fit_about_axis(src, dst, src_cov, dst_cov, axis, rigid, init, max_iter, gtol, nthreads):
     """fit_similarity's "ml" with R turning about `axis` only (see rotation_axis there)."""
     src, dst, Vs, Vd = _compiled_inputs(src, dst, src_cov, dst_cov)
     n = src.shape[0]
-    npar = 6 if fix_scale else 7
+    npar = 6 if rigid else 7
     if init is not None and not np.allclose(init.R @ axis, axis, rtol=0.0, atol=1e-9):
         raise ValueError("init.R is not a rotation about rotation_axis (init.R @ axis != axis); start from a "
                          "rotation about the axis, or give no init")
@@ -306,7 +307,7 @@ def _fit_about_axis(src, dst, src_cov, dst_cov, axis, fix_scale, init, max_iter,
         grad = np.linalg.solve(T.T, grad)  # g' = Tᵀ·g
         cov_ap, cov = (np.where(np.isfinite(C), T @ np.where(np.isfinite(C), C, 0.0) @ T.T, np.inf)
                        for C in (cov_ap, cov))
-    fit = _compiled_result(info, R, t, s, J, cov_ap, cov, grad, Vs, Vd, "ml", max_iter, fix_scale, npar, n,
+    fit = _compiled_result(info, R, t, s, J, cov_ap, cov, grad, Vs, Vd, "ml", max_iter, rigid, npar, n,
                            nfit=npar - 2)
     object.__setattr__(fit, "rotation_axis", read_only(axis))
     return fit
@@ -496,7 +497,7 @@ def _raise_problem(info, Vs, Vd, names=("src", "dst"), centred=True):
         raise err
 
 
-def _compiled_result(info, R, t, s, J, cov_ap, cov, grad, Vs, Vd, method, max_iter, fix_scale, npar, n,
+def _compiled_result(info, R, t, s, J, cov_ap, cov, grad, Vs, Vd, method, max_iter, rigid, npar, n,
                      fns=None, names=("src", "dst"), nfit=None):
     """The SimilarityFit of a core result (its arrays are fresh and read-only), or the error."""
     if info.code != ProblemCode.OK:
@@ -515,7 +516,7 @@ def _compiled_result(info, R, t, s, J, cov_ap, cov, grad, Vs, Vd, method, max_it
     return SimilarityFit._trusted(
         R=R, t=t, s=s, cost=J, dof=3 * n - (npar if nfit is None else nfit), covariance=cov, covariance_apriori=cov_ap,
         iterations=info.iterations, converged=converged, message=message, method=method, n_points=n,
-        fix_scale=fix_scale, gradient=grad, warnings=geometry_warnings)
+        parameters="rigid" if rigid else "similarity", gradient=grad, warnings=geometry_warnings)
 
 
 def _issue_warnings(info, centred=True, stacklevel=4):
@@ -569,15 +570,17 @@ def fit_rotation(src, dst, src_cov=None, dst_cov=None, *, solver="lm", max_iter=
                        n_points=n, warnings=geometry_warnings)
 
 
-def kcr_bound(src_true, src_cov, dst_cov, transform, *, fix_scale=False, rotation_axis=None) -> np.ndarray:
+def kcr_bound(src_true, src_cov, dst_cov, transform, *, fix_scale=None, rotation_axis=None,
+              parameters=None) -> np.ndarray:
     """The KCR lower bound H̄⁻¹ on the covariance of (ω, t, s), per unit ε².
 
     H̄ is the Gauss–Newton Hessian (30) at the true points and the true similarity, where it is
     the Fisher information: no unbiased estimator has covariance smaller than ε²·H̄⁻¹ to first
     order. Covariances take the forms of :func:`fit_similarity`. Returns (7, 7), or (6, 6) over
-    (ω, t) with fix_scale. With ``rotation_axis`` (a unit axis a, as in fit_similarity) the rotation
-    has one parameter θ (ω = θ·a): the bound of (θ, t, s) expressed over (ω, t, s), its ω block
-    var(θ)·a·aᵀ; transform.R must turn about the axis.
+    (ω, t) with ``parameters="rigid"`` (``fix_scale=True``, the deprecated spelling). With
+    ``rotation_axis`` (a unit axis a, as in fit_similarity) the rotation has one parameter θ
+    (ω = θ·a): the bound of (θ, t, s) expressed over (ω, t, s), its ω block var(θ)·a·aᵀ;
+    transform.R must turn about the axis.
     """
     if not isinstance(transform, Similarity):
         raise ValueError(f"transform must be a sim3fit.Similarity, got {type(transform).__name__}")
@@ -586,7 +589,7 @@ def kcr_bound(src_true, src_cov, dst_cov, transform, *, fix_scale=False, rotatio
     n = src.shape[0]
     Vs = covariance_array(src_cov, "src_cov", n, "dst_cov", dst_cov is not None)
     Vd = covariance_array(dst_cov, "dst_cov", n, "src_cov", src_cov is not None)
-    npar = 6 if fix_scale else 7
+    npar = 6 if parameter_set(parameters, fix_scale, ("similarity", "rigid"), "kcr_bound") == "rigid" else 7
     R, t, k, T = transform.R, transform.t, -1, None
     if rotation_axis is not None:
         axis = _unit_axis(rotation_axis)

@@ -103,7 +103,9 @@ class SimilarityFit(_FitStatistics):
         (``fit_similarity(rotation_axis=...)``; dof counts one rotation parameter), else None
         (``to_dict()`` always has the key: a list of 3, or None).
     parameters : which parameters were estimated: "similarity" (ω, t, s), "rigid" (ω, t; s = 1)
-        or "translation" (t; R = I, s = 1). fix_scale is True for the last two.
+        or "translation" (t; R = I, s = 1).
+    fix_scale : read-only, derived: True unless parameters is "similarity" (the older name;
+        ``to_dict()`` keeps its key).
     """
 
     R: np.ndarray
@@ -118,37 +120,41 @@ class SimilarityFit(_FitStatistics):
     message: str
     method: str
     n_points: int
-    fix_scale: bool = False
     gradient: np.ndarray = field(default=None, repr=False)
     warnings: tuple = ()
     reevaluations: int = 0
     rotation_axis: np.ndarray = None
-    parameters: str = None
+    parameters: str = "similarity"
 
     def __post_init__(self):
         for name in _ARRAY_FIELDS:
             v = getattr(self, name)
             if v is not None:
                 object.__setattr__(self, name, read_only(v))
-        if self.parameters is None:
-            object.__setattr__(self, "parameters", "rigid" if self.fix_scale else "similarity")
+        if self.parameters not in PARAMETER_SETS:
+            raise ValueError(f"parameters must be one of {PARAMETER_SETS}, got {self.parameters!r}")
 
     @classmethod
     def _trusted(cls, R, t, s, cost, dof, covariance, covariance_apriori, iterations, converged, message,
-                 method, n_points, fix_scale, gradient, warnings):
+                 method, n_points, parameters, gradient, warnings):
         """Build from the core's fresh, read-only float64 arrays without copying them (the fields
         in their order; what the frozen dataclass's __init__ would store)."""
         obj = cls.__new__(cls)
         obj.__dict__.update(R=R, t=t, s=s, cost=cost, dof=dof, covariance=covariance,
                             covariance_apriori=covariance_apriori, iterations=iterations, converged=converged,
-                            message=message, method=method, n_points=n_points, fix_scale=fix_scale,
+                            message=message, method=method, n_points=n_points,
                             gradient=gradient, warnings=warnings, reevaluations=0, rotation_axis=None,
-                            parameters="rigid" if fix_scale else "similarity")
+                            parameters=parameters)
         return obj
 
     @property
     def transform(self) -> Similarity:
         return Similarity(self.R, self.t, self.s)
+
+    @property
+    def fix_scale(self) -> bool:
+        """True unless parameters is "similarity": the older name, derived from ``parameters``."""
+        return self.parameters != "similarity"
 
     @property
     def parameter_names(self) -> tuple[str, ...]:

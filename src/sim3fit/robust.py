@@ -53,7 +53,7 @@ def _count(x, name, minimum):
 
 
 def _options(noise_level, inlier_probability, confidence, max_trials, min_trials, seed, min_inlier_ratio, max_iter):
-    """The checked options as the core takes them (after fix_scale's npar)."""
+    """The checked options as the core takes them (after the parameter set's npar)."""
     from scipy.special import chdtri  # the χ² quantile without importing scipy.stats (~1 s)
 
     if noise_level is not None:
@@ -197,7 +197,7 @@ def _raise_no_model(stop, n):
 
 
 def fit_similarity_robust(src, dst, src_cov=None, dst_cov=None, *, noise_level=None, inlier_probability=0.999,
-                          confidence=0.999, max_trials=100_000, min_trials=0, seed=0, fix_scale=False,
+                          confidence=0.999, max_trials=100_000, min_trials=0, seed=0, fix_scale=None,
                           min_inlier_ratio=0.3, max_iter=100, parameters=None) -> RobustFit:
     """Robust ML similarity dst ≈ s·R·src + t from correspondences with outliers, every point
     tested in the metric of its own covariance.
@@ -220,9 +220,10 @@ def fit_similarity_robust(src, dst, src_cov=None, dst_cov=None, *, noise_level=N
     seed : int in [0, 2**64)
         Seed of the sampler (xoshiro256** seeded by splitmix64): the same seed gives the same
         result on every platform.
-    fix_scale : fit a rigid motion (s = 1).
     parameters : {"similarity", "rigid"}, optional
-        As in :func:`sim3fit.fit_similarity` ("rigid" is fix_scale=True).
+        As in :func:`sim3fit.fit_similarity` (default "similarity"; "rigid": s = 1).
+    fix_scale : bool, deprecated
+        True is ``parameters="rigid"`` (a DeprecationWarning; both given must agree).
     min_inlier_ratio : float in (0, 1]
         κ: with noise_level None, the hypotheses are scored by the κ-quantile of the sizes
         e_αᵀW_αe_α; at least this fraction of the points must be inliers.
@@ -259,15 +260,15 @@ def fit_similarity_robust(src, dst, src_cov=None, dst_cov=None, *, noise_level=N
                        max_iter)
     src, dst, Vs, Vd = checked_inputs(src, dst, src_cov, dst_cov, min_points=4)
     n = src.shape[0]
-    fix_scale = parameter_set(parameters, fix_scale, ("similarity", "rigid"), "fit_similarity_robust") == "rigid"
-    npar = 6 if fix_scale else 7
+    rigid = parameter_set(parameters, fix_scale, ("similarity", "rigid"), "fit_similarity_robust") == "rigid"
+    npar = 6 if rigid else 7
     fields, mask, n_in, trials, lo, stop, eps, refinements, refined = _core.fit_robust(src, dst, Vs, Vd, npar, **opts)
     if stop in (_core.RobustStop.NO_MODEL, _core.RobustStop.FEW_INLIERS):
         _raise_no_model(stop, n)
     inliers = read_only(mask.view(bool), None)
     sub = lambda V: V if V.shape[0] == 1 else V[inliers]
     try:
-        fit = _compiled_result(*fields, sub(Vs), sub(Vd), "ml", opts["max_iter"], fix_scale, npar, int(n_in),
+        fit = _compiled_result(*fields, sub(Vs), sub(Vd), "ml", opts["max_iter"], rigid, npar, int(n_in),
                                names=("src[inliers]", "dst[inliers]"))
     except ValueError as exc:  # degenerate inliers (GeometryError is a ValueError)
         raise type(exc)(f"the {int(n_in)} inliers of the robust fit: {exc}") from None
@@ -302,7 +303,7 @@ class RobustFitBatch:
 
 def fit_similarity_robust_batch(src, dst, src_cov=None, dst_cov=None, *, noise_level=None,
                                 inlier_probability=0.999, confidence=0.999, max_trials=100_000, min_trials=0,
-                                seed=0, fix_scale=False, min_inlier_ratio=0.3, max_iter=100,
+                                seed=0, fix_scale=None, min_inlier_ratio=0.3, max_iter=100,
                                 threads=None, parameters=None) -> RobustFitBatch:
     """:func:`fit_similarity_robust` of B problems (src, dst (B, N, 3); covariances in the forms
     of :func:`sim3fit.fit_similarity_batch`) in parallel over the core's threads; problem b is
@@ -328,8 +329,8 @@ def fit_similarity_robust_batch(src, dst, src_cov=None, dst_cov=None, *, noise_l
     for name, V in (("src_cov", Vs), ("dst_cov", Vd)):
         if covariance_defects(V.reshape(-1, 3, 3)).any():
             raise ValueError(f"{name} has matrices that are not finite, symmetric positive semi-definite")
-    fix_scale = parameter_set(parameters, fix_scale, ("similarity", "rigid"), "fit_similarity_robust_batch") == "rigid"
-    npar = 6 if fix_scale else 7
+    rigid = parameter_set(parameters, fix_scale, ("similarity", "rigid"), "fit_similarity_robust_batch") == "rigid"
+    npar = 6 if rigid else 7
     out = _core.fit_robust_batch(src, dst, Vs, Vd, npar, **opts, threads=nthreads)
     info = out["info"]  # stop, problem code, LM status, refinement converged
     stop = info[:, 0].astype(int)

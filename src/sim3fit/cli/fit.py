@@ -50,7 +50,10 @@ def add_fit_parser(sub):
     f.add_argument("--method", choices=["ml", "isotropic", "ml-rotation"], default="ml",
                    help="ml: Method 3, joint ML of R, t, s (default); isotropic: Method 1, closed form; "
                    "ml-rotation: Method 2, ML rotation with Method 1's t and s")
-    f.add_argument("--rigid", action="store_true", help="fix the scale s = 1 (rigid motion)")
+    f.add_argument("--parameters", choices=["similarity", "rigid", "translation"], default=None,
+                   help="what to estimate: similarity (7: rotation, translation, scale; default), rigid (6: s = 1), "
+                   "translation (3: R = I, s = 1; --method ml)")
+    f.add_argument("--rigid", action="store_true", help="fix the scale s = 1: short for --parameters rigid")
     f.add_argument("--json", action="store_true", help="print the result as JSON")
     f.add_argument("--allow-unmatched", action="store_true",
                    help="with id columns, fit the ids present in both files and report the others "
@@ -184,13 +187,16 @@ def _residuals(fit, inp):
     return e, norm, weighted
 
 
+_SET_NOTES = {"similarity": "", "rigid": " (rigid, s = 1)", "translation": " (translation only, R = I, s = 1)"}
+
+
 def _print_fit_table(fit, inp, out):
     axis, angle = fit.axis_angle
     se = fit.std_errors
     names = ["ω_x [rad]", "ω_y [rad]", "ω_z [rad]", "t_x", "t_y", "t_z", "s"][: len(se)]
     origin = {"file": "from the file", "exact": "exact (--exact)", "identity": "identity"}
     w = out.write
-    w(f"method      {fit.method}{' (rigid, s = 1)' if fit.fix_scale else ''}\n")
+    w(f"method      {fit.method}{_SET_NOTES[fit.parameters]}\n")
     w(f"points      {fit.n_points}{'  matched by id' if inp.ids is not None else '  matched by row order'}\n")
     if inp.unmatched:
         w(f"unmatched   {len(inp.unmatched)} id(s) left out: {', '.join(inp.unmatched)}\n")
@@ -261,7 +267,7 @@ def run_fit(args, out):
                 fit = robust.fit
             else:
                 fit = fit_similarity(inp.src, inp.dst, inp.src_cov, inp.dst_cov, method=args.method,
-                                     fix_scale=args.rigid, max_iter=args.max_iter)
+                                     parameters=parameters(args), max_iter=args.max_iter)
     except GeometryError:
         raise
     except ValueError as exc:
@@ -273,7 +279,7 @@ def run_fit(args, out):
         d = fit.to_dict()
         keep = ("R", "t", "s", "cost", "dof", "noise_level", "covariance", "covariance_apriori",
                 "std_errors", "p_value", "iterations", "converged", "method", "message",
-                "parameter_names", "n_points", "fix_scale", "warnings")
+                "parameter_names", "n_points", "parameters", "fix_scale", "warnings")
         d = {k: d[k] for k in keep}
         if not inp.real_covariances:
             d["p_value"] = None
@@ -304,6 +310,14 @@ def run_fit(args, out):
     return EXIT_OK
 
 
+def parameters(args):
+    """The parameter set of --parameters and of its shorthand --rigid (which must agree)."""
+    if args.rigid and args.parameters not in (None, "rigid"):
+        raise ValueError(f"--rigid is short for --parameters rigid; give one of --rigid and --parameters "
+                         f"{args.parameters}")
+    return "rigid" if args.rigid else args.parameters or "similarity"
+
+
 def robust_options(args):
     """The --robust options' own checks (before the files are read)."""
     if not args.robust:
@@ -313,6 +327,8 @@ def robust_options(args):
         return
     if args.method != "ml":
         raise ValueError(f"--robust fits by the ML method; --method {args.method} cannot be combined with it")
+    if parameters(args) == "translation":
+        raise ValueError("--robust estimates --parameters similarity or rigid, not translation")
     if args.noise_level is not None and not (math.isfinite(args.noise_level) and args.noise_level > 0):
         raise ValueError(f"--noise-level must be a finite number > 0, got {args.noise_level}")
     if args.seed < 0:
@@ -327,7 +343,8 @@ def robust_fit(args, inp):
     if n < 4:
         raise ValueError(f"{inp.a.source} and {inp.b.source} have {n} paired point(s); --robust needs at least 4")
     return fit_similarity_robust(inp.src, inp.dst, inp.src_cov, inp.dst_cov, noise_level=args.noise_level,
-                                 seed=args.seed, fix_scale=args.rigid, max_iter=args.max_iter)
+                                 seed=args.seed, parameters=parameters(args),
+                                 max_iter=args.max_iter)
 
 
 def _robust_points(robust, inp):

@@ -35,8 +35,9 @@ def add_traj_parser(sub):
     t.add_argument("ref", metavar="REF", help="reference trajectory (ground truth)")
     t.add_argument("est", metavar="EST", help="estimated trajectory")
     t.add_argument("--align", choices=["sim3", "se3", "posyaw", "none"], default="sim3",
-                   help="sim3: rotation, translation and scale (default); se3: rigid; posyaw: yaw about z "
-                   "and translation (with --scale also scale); none: as they are")
+                   help="rpg_trajectory_evaluation's / evo's names: sim3: rotation, translation and scale "
+                   "(parameters similarity; default); se3: rigid (parameters rigid); posyaw: yaw about z and "
+                   "translation (rigid about rotation axis z; with --scale similarity about it); none: as they are")
     t.add_argument("--scale", action="store_true", help="with --align posyaw: also fit the scale")
     t.add_argument("--method", "--estimator", dest="estimator", choices=["isotropic", "ml", "robust"],
                    default="isotropic",
@@ -63,12 +64,13 @@ def add_traj_parser(sub):
 
 def run_traj(args, out):
     """Run ``sim3fit traj``; returns the exit code (errors raise ValueError / GeometryError)."""
-    from ..trajectory import TrajectoryWarning, evaluate, plot, read_trajectory
+    from ..trajectory import TrajectoryWarning, evaluate, kind_parameters, plot, read_trajectory
 
     if args.n_align is not None and args.n_align < 3:
         raise ValueError(f"--n-align must be an integer >= 3, got {args.n_align}")
     if args.scale and args.align != "posyaw":
         raise ValueError("--scale is for --align posyaw (sim3 always fits the scale, se3 never)")
+    alignment = kind_parameters(args.align, args.scale)  # rpg/evo's names -> parameters, rotation_axis
     ref_format, est_format = (_file_format(args, "ref"), _file_format(args, "est"))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", TrajectoryWarning)  # printed below from ..warnings, one line each
@@ -78,9 +80,10 @@ def run_traj(args, out):
         print(f"sim3fit: warning: {w}", file=sys.stderr)
     if args.estimator == "ml" and args.align != "none" and ref.covariances is None and est.covariances is None:
         raise ValueError("--method ml needs position covariances (cxx..czz columns) in REF or EST")
-    ev = evaluate(ref, est, kind=args.align, method=args.estimator, n_align=args.n_align, scale=args.scale,
-                  seed=args.seed,
-                  max_diff=args.max_diff, offset=args.offset)
+    parameters, axis = alignment if alignment is not None else (None, None)
+    ev = evaluate(ref, est, parameters=parameters, rotation_axis=axis, align=alignment is not None,
+                  method=args.estimator, n_align=args.n_align, seed=args.seed, max_diff=args.max_diff,
+                  offset=args.offset)
     converged = ev.alignment is None or ev.alignment.converged
     if args.plot:
         plot(ev, args.plot)
@@ -115,7 +118,7 @@ def _report(ev, args):
         lines.append("alignment: none")
     else:
         se = fit.std_errors
-        lines.append(f"alignment: {ev.kind} ({ev.estimator}) on {fit.n_points} pairs, REF ≈ s·R·EST + t; "
+        lines.append(f"alignment: {ev.kind} ({ev.method}) on {fit.n_points} pairs, REF ≈ s·R·EST + t; "
                      f"{fit.message}")
         if ev.robust is not None:
             out_pairs = np.flatnonzero(~ev.robust.inliers)
@@ -126,7 +129,7 @@ def _report(ev, args):
                             if out_pairs.size else "none"))
         lines.append(f"  rotation vector [rad]: {_vec(fit.transform.rotvec)}  ± {_vec(se[:3])}")
         lines.append(f"  t [m]:                 {_vec(fit.t)}  ± {_vec(se[3:6])}")
-        if not fit.fix_scale:
+        if fit.parameters == "similarity":
             lines.append(f"  s:                     {fit.s:.9g}  ± {se[6]:.3g}")
     for name, stats, unit in (("translation", ev.ate.translation_stats, "m"),
                               ("rotation", ev.ate.rotation_stats, "deg")):

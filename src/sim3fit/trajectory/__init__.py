@@ -1,15 +1,16 @@
-"""Trajectories: TUM, KITTI and EuRoC files, timestamp association, alignment (sim3, se3, posyaw;
-least squares or maximum likelihood with per-pose covariances) and the absolute trajectory error.
+"""Trajectories: TUM, KITTI and EuRoC files, timestamp association, alignment (similarity or rigid,
+optionally about a rotation axis: rpg/evo's sim3, se3, posyaw; least squares or maximum likelihood
+with per-pose covariances) and the absolute trajectory error.
 
 Model: ref ≈ s·R·est + t (the estimate is moved onto the reference, as evo does); positions in the
 files' unit (metres), timestamps in seconds, rotation errors in degrees. See docs/trajectory.md.
 
     from sim3fit.trajectory import read_tum, evaluate
-    ev = evaluate(read_tum("groundtruth.txt"), read_tum("estimate.txt"), kind="sim3")
+    ev = evaluate(read_tum("groundtruth.txt"), read_tum("estimate.txt"), parameters="similarity")
     print(ev.ate.translation_stats.rmse, ev.alignment.s, ev.alignment.std_errors)
 """
 
-from ._align import ESTIMATORS, KINDS, align, align_robust, posyaw_closed_form, umeyama
+from ._align import ESTIMATORS, KINDS, align, align_robust, kind_name, kind_parameters, posyaw_closed_form, umeyama
 from ._associate import Association, associate
 from ._ate import ATE, ErrorStatistics, TrajectoryEvaluation, ate, evaluate
 from ._plot import plot
@@ -17,5 +18,6 @@ from ._readers import COV_COLUMNS, FORMATS, read_euroc, read_kitti, read_traject
 from ._trajectory import Trajectory, TrajectoryWarning
 
 __all__ = ["align_robust", "Trajectory", "TrajectoryWarning", "read_tum", "read_kitti", "read_euroc", "read_trajectory", "FORMATS", "COV_COLUMNS",
-           "Association", "associate", "align", "umeyama", "posyaw_closed_form", "KINDS", "ESTIMATORS", "ATE",
+           "Association", "associate", "align", "umeyama", "posyaw_closed_form", "KINDS", "kind_parameters",
+           "kind_name", "ESTIMATORS", "ATE",
            "ErrorStatistics", "ate", "TrajectoryEvaluation", "evaluate", "plot"]

@@ -1,11 +1,14 @@
 """Alignment of an estimated trajectory to a reference: ref ≈ s·R·est + t.
 
-Kinds: "sim3" (rotation, translation, scale: monocular), "se3" (rigid), "posyaw" (rotation about
-the gravity axis z and translation, optionally scale: visual-inertial odometry, whose roll and
-pitch are observable), "none". Estimators: "isotropic" — least squares on the positions, the closed
-forms (Umeyama 1991 for sim3/se3, exactly evo's; the 2-D Procrustes across z for posyaw) — and
-"ml" — maximum likelihood with the per-pose position covariances (sim3fit.fit_similarity, Method 3) —
-and "robust" — the same ML fit on the poses that LO-RANSAC in each pose's own metric keeps
+What is estimated is said as for :func:`sim3fit.fit_similarity`: ``parameters="similarity"``
+(rotation, translation, scale: monocular) or ``"rigid"`` (s = 1), and ``rotation_axis=`` to turn
+about a fixed axis only ((0, 0, 1): yaw about gravity, for visual-inertial odometry, whose roll and
+pitch are observable). rpg_trajectory_evaluation's and evo's names ("sim3", "se3", "posyaw",
+"none": ``KINDS``, the command line's ``--align``) map onto them (:func:`kind_parameters`).
+Estimators (``method=``): "isotropic" — least squares on the positions, the closed forms (Umeyama
+1991, exactly evo's; the 2-D Procrustes across the axis for a rotation axis) — and "ml" — maximum
+likelihood with the per-pose position covariances (sim3fit.fit_similarity, Method 3) — and
+"robust" — the same ML fit on the poses that LO-RANSAC in each pose's own metric keeps
 (sim3fit.fit_similarity_robust: bad poses, where tracking failed, do not bend the alignment).
 """
 
@@ -14,17 +17,74 @@ from __future__ import annotations
 import numpy as np
 
 from .. import fit as _fit
-from .._validate import GeometryError
+from .._validate import GeometryError, deprecated, parameter_set
 from ..results import SimilarityFit
 from .._arrays import read_only
 from ..transform import Similarity
 from ._trajectory import Trajectory, _check_trajectory
 
-__all__ = ["KINDS", "ESTIMATORS", "align", "align_robust", "umeyama", "posyaw_closed_form"]
+__all__ = ["KINDS", "ESTIMATORS", "align", "align_robust", "umeyama", "posyaw_closed_form", "kind_parameters",
+           "kind_name"]
 
+#: rpg_trajectory_evaluation's / evo's alignment names (``sim3fit traj --align``); see kind_parameters.
 KINDS = ("sim3", "se3", "posyaw", "none")
 ESTIMATORS = ("isotropic", "ml", "robust")
 GRAVITY_AXIS = (0.0, 0.0, 1.0)
+_ALIGNED = ("similarity", "rigid")
+
+
+def kind_parameters(kind, scale=False):
+    """(parameters, rotation_axis) of an rpg/evo alignment name, or None for "none": "sim3" is
+    ("similarity", None), "se3" ("rigid", None), "posyaw" ("rigid", (0, 0, 1)) and, with
+    ``scale=True`` (``--scale``), ("similarity", (0, 0, 1))."""
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+    if scale and kind != "posyaw":
+        raise ValueError(f"scale=True is for kind 'posyaw' ('sim3' always fits the scale, 'se3' never), got "
+                         f"kind {kind!r}")
+    if kind == "none":
+        return None
+    if kind == "posyaw":
+        return ("similarity" if scale else "rigid"), GRAVITY_AXIS
+    return ("similarity" if kind == "sim3" else "rigid"), None
+
+
+def kind_name(parameters, rotation_axis):
+    """The rpg/evo name of an alignment ("sim3", "se3", "posyaw"; "none" for parameters None), or
+    None when it has none (a rotation axis other than z)."""
+    if parameters is None:
+        return "none"
+    if rotation_axis is None:
+        return "sim3" if parameters == "similarity" else "se3"
+    return "posyaw" if np.array_equal(rotation_axis, GRAVITY_AXIS) else None
+
+
+def alignment_argument(parameters, rotation_axis, kind, scale, where, stacklevel=4):
+    """(parameters, unit rotation axis or None) of an alignment, or None for no alignment, from the
+    package's names (parameters, rotation_axis) or the deprecated kind= / scale= (both given must
+    agree)."""
+    if kind is not None or scale is not None:
+        old = ", ".join(f"{k}={v!r}" for k, v in (("kind", kind), ("scale", scale)) if v is not None)
+        try:
+            mapped = kind_parameters("sim3" if kind is None else kind, bool(scale))
+        except ValueError:
+            mapped = ("similarity' or 'rigid", None)  # the message of the check below follows
+        new = ("evaluate(..., align=False)" if mapped is None else f"parameters={mapped[0]!r}"
+               + ("" if mapped[1] is None else f", rotation_axis={mapped[1]}"))
+        deprecated(f"{where}({old})", new, stacklevel)
+    axis = None if rotation_axis is None else tuple(_fit._unit_axis(rotation_axis))
+    if kind is None and scale is None:
+        return parameter_set(parameters, None, _ALIGNED, where), axis
+    mapped = kind_parameters("sim3" if kind is None else kind, bool(scale))
+    if mapped is None:
+        if parameters is not None or rotation_axis is not None:
+            raise ValueError("kind='none' aligns nothing: it takes no parameters or rotation_axis")
+        return None
+    if parameters is not None and parameter_set(parameters, None, _ALIGNED, where) != mapped[0]:
+        raise ValueError(f"kind={kind!r} is parameters={mapped[0]!r}, not {parameters!r}: give parameters only")
+    if rotation_axis is not None and (mapped[1] is None or not np.allclose(axis, mapped[1], rtol=0.0, atol=1e-12)):
+        raise ValueError(f"kind={kind!r} is rotation_axis={mapped[1]}, not {rotation_axis!r}: give rotation_axis only")
+    return mapped
 
 
 def umeyama(src, dst, with_scale=True):
@@ -75,9 +135,11 @@ def _check_n_align(n_align, n):
     return int(min(n_align, n))
 
 
-def estimator_argument(method, estimator):
+def estimator_argument(method, estimator, where, stacklevel=4):
     """The estimator of ``method=`` (the package's name for it, as in fit_similarity) or of
-    ``estimator=`` (this module's older name, still taken); both given must agree."""
+    ``estimator=`` (this module's older name: a DeprecationWarning); both given must agree."""
+    if estimator is not None:
+        deprecated(f"{where}(estimator=...)", "method=", stacklevel)
     if method is not None and estimator is not None and method != estimator:
         raise ValueError(f"method={method!r} and estimator={estimator!r} name the same choice: give one of them")
     chosen = method if method is not None else estimator if estimator is not None else "isotropic"
@@ -86,20 +148,25 @@ def estimator_argument(method, estimator):
     return chosen
 
 
-def align(ref: Trajectory, est: Trajectory, *, kind="sim3", method=None, n_align=None, scale=False,
-          max_iter=100, estimator=None) -> SimilarityFit | None:
+def align(ref: Trajectory, est: Trajectory, *, parameters=None, rotation_axis=None, method=None, n_align=None,
+          max_iter=100, kind=None, scale=None, estimator=None) -> SimilarityFit | None:
     """The similarity T with ref ≈ T(est) = s·R·est + t, from associated trajectories (pose k of
     `ref` with pose k of `est`: see :func:`associate` and ``Association.apply``).
 
-    kind : "sim3", "se3", "posyaw" (R about z; ``scale=True`` adds s) or "none" (returns None).
-    method : "isotropic" — least squares on the positions (Umeyama for sim3/se3, identical to
-        evo's ``align``; the closed form of :func:`posyaw_closed_form`); "ml" — the maximum-likelihood
-        alignment with the position covariances of both trajectories (a trajectory without them
-        counts as exact; neither: the identity for both), by :func:`sim3fit.fit_similarity`
-        started from the isotropic solution.
-        "robust" — :func:`align_robust`'s ML fit on the inlier poses (sim3 and se3).
+    parameters : "similarity" (R, t, s; default) or "rigid" (s = 1), as in
+        :func:`sim3fit.fit_similarity`.
+    rotation_axis : (3,) optional: R turns about this axis only, as in fit_similarity ((0, 0, 1):
+        yaw about gravity, rpg's "posyaw").
+    method : "isotropic" — least squares on the positions (Umeyama, identical to evo's ``align``;
+        about a rotation axis the closed form of :func:`posyaw_closed_form`); "ml" — the
+        maximum-likelihood alignment with the position covariances of both trajectories (a
+        trajectory without them counts as exact; neither: the identity for both), by
+        :func:`sim3fit.fit_similarity` started from the isotropic solution.
+        "robust" — :func:`align_robust`'s ML fit on the inlier poses (no rotation axis).
     n_align : align on the first n pose pairs only (evo's ``--n_to_align``; default all).
-    estimator : the older name of ``method`` (docs/conventions.md, "Vocabulary").
+    kind, scale : deprecated: rpg/evo's names ("sim3", "se3", "posyaw" with ``scale``, "none",
+        which returns None), see :func:`kind_parameters`; estimator : deprecated, ``method``
+        (docs/conventions.md, "Vocabulary").
 
     Returns a :class:`sim3fit.SimilarityFit`: R, t [the reference's unit], s, and their standard
     errors over (ω, t, s) (ω rad, left perturbation). For "isotropic" the covariance is that of
@@ -108,37 +175,51 @@ def align(ref: Trajectory, est: Trajectory, *, kind="sim3", method=None, n_align
     """
     _check_trajectory(ref, "ref")
     _check_trajectory(est, "est")
-    if kind not in KINDS:
-        raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
-    estimator = estimator_argument(method, estimator)
-    if scale and kind != "posyaw":
-        raise ValueError(f"scale=True is for kind 'posyaw' ('sim3' always fits the scale, 'se3' never), got "
-                         f"kind {kind!r}")
+    alignment = alignment_argument(parameters, rotation_axis, kind, scale, "align")
+    estimator = estimator_argument(method, estimator, "align")
     if len(ref) != len(est):
         raise ValueError(f"ref and est must be associated pose by pose (same length), got {len(ref)} and {len(est)} "
                          "poses; see associate()")
-    if kind == "none":
+    if alignment is None:
         return None
+    return _aligned(ref, est, *alignment, estimator, n_align, max_iter)
+
+
+def _aligned(ref, est, parameters, axis, estimator, n_align, max_iter):
+    """align() with its arguments checked."""
     n = _check_n_align(n_align, len(ref))
     if n < 3:
         raise ValueError(f"{n} associated pose pair(s): at least 3 are needed to align")
     if estimator == "robust":
-        return align_robust(ref, est, kind=kind, n_align=n_align, max_iter=max_iter).fit
+        return _robust(ref, est, parameters, n_align, None, 0, max_iter, axis).fit
     dst, src = ref.positions[:n], est.positions[:n]
-    with_scale = kind == "sim3" or (kind == "posyaw" and scale)
-    axis = GRAVITY_AXIS if kind == "posyaw" else None
-    if kind == "posyaw":
-        R, t, s = posyaw_closed_form(src, dst, with_scale)
+    with_scale = parameters == "similarity"
+    if axis is not None:
+        R, t, s = _closed_form_about(src, dst, np.array(axis), with_scale)
     else:
         R, t, s = umeyama(src, dst, with_scale)
     if estimator == "isotropic":
-        return _least_squares_fit(src, dst, R, t, s, with_scale, axis, kind)
+        return _least_squares_fit(src, dst, R, t, s, parameters, axis)
     src_cov, dst_cov = _pose_covariances(ref, est, n)
     try:
-        return _fit.fit_similarity(src, dst, src_cov, dst_cov, method="ml", fix_scale=not with_scale,
+        return _fit.fit_similarity(src, dst, src_cov, dst_cov, method="ml", parameters=parameters,
                                    init=Similarity(R, t, s), rotation_axis=axis, max_iter=max_iter)
     except GeometryError as exc:
         raise GeometryError(f"cannot align the first {n} poses of est to ref: {exc} (src: est, dst: ref)") from None
+
+
+def _closed_form_about(src, dst, axis, with_scale):
+    """posyaw_closed_form about any unit axis: in a frame Q whose z is the axis, then back."""
+    if np.array_equal(axis, GRAVITY_AXIS):
+        return posyaw_closed_form(src, dst, with_scale)
+    w = np.cross(axis, [0.0, 0.0, 1.0])
+    sin = float(np.linalg.norm(w))
+    if sin == 0.0:  # −z: a half turn about x
+        Q = np.diag([1.0, -1.0, -1.0])
+    else:
+        Q = Similarity.from_rotvec(w / sin * np.arctan2(sin, axis[2]), np.zeros(3)).R
+    R, t, s = posyaw_closed_form(src @ Q.T, dst @ Q.T, with_scale)
+    return Q.T @ R @ Q, Q.T @ t, s
 
 
 def _pose_covariances(ref, est, n):
@@ -151,35 +232,46 @@ def _pose_covariances(ref, est, n):
     return src_cov, dst_cov
 
 
-def align_robust(ref: Trajectory, est: Trajectory, *, kind="sim3", n_align=None, noise_level=None, seed=0,
-                 max_iter=100):
-    """The robust alignment ref ≈ s·R·est + t (kind "sim3" or "se3"): :func:`sim3fit.fit_similarity_robust`
-    on the first n pose pairs with the position covariances (as for estimator "ml"), so that poses
-    where tracking failed are found in each pose's own metric and left out. noise_level: ε when the
-    covariances are absolute (None: estimated robustly). Returns the :class:`sim3fit.RobustFit`
-    (``.fit`` the ML fit on the inliers, ``.inliers`` the kept pairs, deterministic for `seed`)."""
-    from ..robust import fit_similarity_robust
-
+def align_robust(ref: Trajectory, est: Trajectory, *, parameters=None, n_align=None, noise_level=None, seed=0,
+                 max_iter=100, kind=None):
+    """The robust alignment ref ≈ s·R·est + t (parameters "similarity", the default, or "rigid"):
+    :func:`sim3fit.fit_similarity_robust` on the first n pose pairs with the position covariances
+    (as for method "ml"), so that poses where tracking failed are found in each pose's own metric
+    and left out. noise_level: ε, the scale of the covariances, when it is known (1: they are
+    absolute); None: estimated robustly. kind: deprecated ("sim3" / "se3"). Returns the
+    :class:`sim3fit.RobustFit` (``.fit`` the ML fit on the inliers, ``.inliers`` the kept pairs,
+    deterministic for `seed`)."""
     _check_trajectory(ref, "ref")
     _check_trajectory(est, "est")
-    if kind not in ("sim3", "se3"):
+    alignment = alignment_argument(parameters, None, kind, None, "align_robust")
+    if alignment is None or alignment[1] is not None:
         raise ValueError(f"the robust alignment is for kind 'sim3' or 'se3' (the robust fit has no fixed rotation "
                          f"axis), got kind {kind!r}")
     if len(ref) != len(est):
         raise ValueError(f"ref and est must be associated pose by pose (same length), got {len(ref)} and {len(est)} "
                          "poses; see associate()")
+    return _robust(ref, est, alignment[0], n_align, noise_level, seed, max_iter)
+
+
+def _robust(ref, est, parameters, n_align, noise_level, seed, max_iter, axis=None):
+    """align_robust() with its arguments checked."""
+    from ..robust import fit_similarity_robust
+
+    if axis is not None:
+        raise ValueError("the robust alignment has no rotation axis (the robust fit turns freely): "
+                         "use method 'ml' or 'isotropic'")
     n = _check_n_align(n_align, len(ref))
     if n < 4:
         raise ValueError(f"{n} associated pose pair(s): the robust alignment needs at least 4")
     src_cov, dst_cov = _pose_covariances(ref, est, n)
     try:
         return fit_similarity_robust(est.positions[:n], ref.positions[:n], src_cov, dst_cov, noise_level=noise_level,
-                                     seed=seed, fix_scale=kind == "se3", max_iter=max_iter)
+                                     seed=seed, parameters=parameters, max_iter=max_iter)
     except GeometryError as exc:
         raise GeometryError(f"cannot align the first {n} poses of est to ref: {exc} (src: est, dst: ref)") from None
 
 
-def _least_squares_fit(src, dst, R, t, s, with_scale, axis, kind):
+def _least_squares_fit(src, dst, R, t, s, parameters, axis):
     """The SimilarityFit of a least-squares estimate: J = ½Σ|e|², its Gauss–Newton H⁻¹ (the KCR
     machinery at the estimate, unit weights on ref, est exact) and ε̂² = 2J/dof."""
     n = src.shape[0]
@@ -187,17 +279,18 @@ def _least_squares_fit(src, dst, R, t, s, with_scale, axis, kind):
     e = dst - T.apply(src)
     J = 0.5 * float(np.sum(e * e))
     try:
-        H_inv = _fit.kcr_bound(src, 0.0, 1.0, T, fix_scale=not with_scale, rotation_axis=axis)
+        H_inv = _fit.kcr_bound(src, 0.0, 1.0, T, parameters=parameters, rotation_axis=axis)
     except GeometryError as exc:
         raise GeometryError(f"cannot align the first {n} poses of est to ref: {exc} (src_true: est's "
                             "positions)") from None
-    npar = 7 if with_scale else 6
+    npar = 7 if parameters == "similarity" else 6
     dof = 3 * n - (npar - 2 if axis is not None else npar)
     eps2 = 2.0 * J / dof if dof > 0 else np.inf
+    message = ("closed form (Umeyama 1991)" if axis is None else "closed form (yaw Procrustes)"
+               if kind_name(parameters, axis) == "posyaw" else "closed form (Procrustes about rotation_axis)")
     fit = SimilarityFit(R=T.R, t=T.t, s=T.s, cost=J, dof=dof, covariance=eps2 * H_inv, covariance_apriori=H_inv,
-                        iterations=0, converged=True,
-                        message="closed form (Umeyama 1991)" if kind != "posyaw" else "closed form (yaw Procrustes)",
-                        method="isotropic", n_points=n, fix_scale=not with_scale)
+                        iterations=0, converged=True, message=message, method="isotropic", n_points=n,
+                        parameters=parameters)
     if axis is not None:
-        object.__setattr__(fit, "rotation_axis", read_only(axis))
+        object.__setattr__(fit, "rotation_axis", read_only(np.array(axis)))
     return fit

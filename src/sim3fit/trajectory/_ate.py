@@ -9,7 +9,7 @@ import numpy as np
 from ..results import SimilarityFit, no_p_value_note
 from .._arrays import read_only
 from ..transform import Similarity
-from ._align import align, align_robust, estimator_argument
+from ._align import _aligned, _robust, alignment_argument, estimator_argument, kind_name
 from ._associate import Association, associate
 from ._trajectory import Trajectory, _check_trajectory
 
@@ -81,19 +81,22 @@ class TrajectoryEvaluation:
     """What :func:`evaluate` found.
 
     association : the pose pairs (:class:`Association`).
-    kind, estimator, n_align : the alignment asked for (n_align: the pairs it used).
+    parameters, rotation_axis, method, n_align : the alignment asked for (parameters None: no
+        alignment; n_align: the pairs it used). ``kind`` (rpg/evo's name: "sim3", "se3",
+        "posyaw", "none"; None for another axis) and ``estimator`` (= method) are derived.
     alignment : the :class:`sim3fit.SimilarityFit` of ref ≈ s·R·est + t with its standard errors,
-        or None for kind "none".
-    transform : the :class:`sim3fit.Similarity` applied to est (the identity for "none").
+        or None without alignment.
+    transform : the :class:`sim3fit.Similarity` applied to est (the identity without alignment).
     ref, est_aligned : the associated reference poses and the aligned estimated ones.
     ate : the :class:`ATE` over all pairs.
-    robust : for estimator "robust", the :class:`sim3fit.RobustFit` (``.inliers``: the pairs the
+    robust : for method "robust", the :class:`sim3fit.RobustFit` (``.inliers``: the pairs the
         alignment kept; the ATE is still over all pairs), else None.
     """
 
     association: Association
-    kind: str
-    estimator: str
+    parameters: str | None
+    rotation_axis: tuple | None
+    method: str
     n_align: int
     alignment: SimilarityFit | None
     transform: Similarity
@@ -103,16 +106,28 @@ class TrajectoryEvaluation:
     robust: object = None
 
     @property
+    def kind(self):
+        """rpg_trajectory_evaluation's / evo's name of the alignment (``sim3fit traj --align``)."""
+        return kind_name(self.parameters, self.rotation_axis)
+
+    @property
+    def estimator(self) -> str:
+        """The older name of ``method``."""
+        return self.method
+
+    @property
     def covariances_used(self) -> bool:
-        """True when the alignment weighed the poses by the files' position covariances (estimator
+        """True when the alignment weighed the poses by the files' position covariances (method
         "ml" or "robust" with covariances in ref or est): only then is its χ² p-value meaningful."""
-        return self.estimator in ("ml", "robust") and (self.ref.covariances is not None
+        return self.method in ("ml", "robust") and (self.ref.covariances is not None
                                                        or self.est_aligned.covariances is not None)
 
     def to_dict(self):
         a = self.association
         out = {"pairs": len(a), "ref_poses": a.n_ref, "est_poses": a.n_est, "max_diff": a.max_diff,
-               "offset": a.offset, "align": self.kind, "estimator": self.estimator, "n_align": self.n_align,
+               "offset": a.offset, "align": self.kind, "estimator": self.method, "n_align": self.n_align,
+               "parameters": self.parameters, "method": self.method,
+               "rotation_axis": None if self.rotation_axis is None else list(self.rotation_axis),
                "transform": {"R": self.transform.R.tolist(), "t": self.transform.t.tolist(), "s": self.transform.s},
                "alignment": None if self.alignment is None else self.alignment.to_dict(),
                "ate": self.ate.to_dict(), "notes": []}
@@ -120,7 +135,7 @@ class TrajectoryEvaluation:
             out["alignment"]["p_value"] = None
             out["notes"].append(no_p_value_note(
                 "the alignment used no position covariances (least squares on the positions: equal isotropic "
-                "noise of unknown size)" if self.estimator == "isotropic" else
+                "noise of unknown size)" if self.method == "isotropic" else
                 "neither trajectory has position covariances: every pose was given the identity (equal isotropic "
                 "noise)"))
         if self.robust is not None:
@@ -130,29 +145,42 @@ class TrajectoryEvaluation:
         return out
 
 
-def evaluate(ref: Trajectory, est: Trajectory, *, kind="sim3", method=None, n_align=None, scale=False,
-             max_diff=0.01, offset=0.0, seed=0, estimator=None) -> TrajectoryEvaluation:
+def evaluate(ref: Trajectory, est: Trajectory, *, parameters=None, rotation_axis=None, align=True, method=None,
+             n_align=None, max_diff=0.01, offset=0.0, seed=0, kind=None, scale=None,
+             estimator=None) -> TrajectoryEvaluation:
     """Associate (:func:`associate`: max_diff, offset in seconds), align est to ref (:func:`align`:
-    kind, method — or its older name estimator —, n_align, scale; seed for method "robust") and
-    measure the ATE (:func:`ate`) —
+    parameters, rotation_axis, method, n_align; seed for method "robust"; ``align=False``: no
+    alignment, the ATE of the trajectories as they are) and measure the ATE (:func:`ate`) —
     what ``evo_ape`` does with
-    ``--align`` / ``--correct_scale`` / ``--n_to_align`` / ``--t_max_diff`` / ``--t_offset``."""
-    estimator = estimator_argument(method, estimator)
+    ``--align`` / ``--correct_scale`` / ``--n_to_align`` / ``--t_max_diff`` / ``--t_offset``.
+    kind, scale and estimator are deprecated spellings, as in :func:`align` (kind "none" is
+    ``align=False``)."""
+    alignment = alignment_argument(parameters, rotation_axis, kind, scale, "evaluate")
+    estimator = estimator_argument(method, estimator, "evaluate")
+    if not isinstance(align, bool):
+        raise ValueError(f"align must be True or False, got {align!r}")
+    if not align and (parameters is not None or rotation_axis is not None or kind not in (None, "none")):
+        raise ValueError("align=False aligns nothing: it takes no parameters, rotation_axis or kind")
+    if not align:
+        alignment = None
     assoc = associate(ref, est, max_diff=max_diff, offset=offset)
     if len(assoc) == 0:
         raise ValueError(f"no poses of {ref.name} and {est.name} are within max_diff = {max_diff} s of each other "
                          f"(offset {offset} s; ref {_span(ref)}, est {_span(est)})")
     r, e = assoc.apply(ref, est)
-    robust = None
-    if estimator == "robust" and kind != "none":
-        robust = align_robust(r, e, kind=kind, n_align=n_align, seed=seed)
+    robust = fit = None
+    if alignment is not None and estimator == "robust":
+        robust = _robust(r, e, alignment[0], n_align, None, seed, 100, alignment[1])
         fit, used = robust.fit, robust.n_points
+    elif alignment is not None:
+        fit = _aligned(r, e, *alignment, estimator, n_align, 100)
+        used = fit.n_points
     else:
-        fit = align(r, e, kind=kind, method=estimator, n_align=n_align, scale=scale)
-        used = 0 if fit is None else fit.n_points
+        used = 0
     T = Similarity(np.eye(3), np.zeros(3), 1.0) if fit is None else fit.transform
     aligned = e.transformed(T)
-    return TrajectoryEvaluation(assoc, kind, estimator, used, fit, T, r, aligned, ate(r, aligned), robust)
+    p, axis = alignment if alignment is not None else (None, None)
+    return TrajectoryEvaluation(assoc, p, axis, estimator, used, fit, T, r, aligned, ate(r, aligned), robust)
 
 
 def _span(traj):

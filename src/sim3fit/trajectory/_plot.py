@@ -37,7 +37,7 @@ def plot(evaluation, path):
     top.set_xlabel("x [m]")
     top.set_ylabel("y [m]")
     rmse = evaluation.ate.translation_stats.rmse
-    top.set_title(f"top view: align {evaluation.kind} ({evaluation.estimator}), ATE rmse {rmse:.4g} m")
+    top.set_title(f"top view: align {evaluation.kind} ({evaluation.method}), ATE rmse {rmse:.4g} m")
     top.legend(loc="best")
     fig.colorbar(lines, ax=top, label="translation error [m]", shrink=0.8)
     for k, name in enumerate("xyz"):
