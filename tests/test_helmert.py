@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 import sim3fit
 from sim3fit.geodesy import geodetic_to_ecef
 from sim3fit.helmert import (ARCSEC, CONVENTIONS, HELMERT_NAMES, HelmertEstimate, HelmertParameters,
-                             helmert_from_similarity, helmert_jacobian, helmert_matrix)
+                             helmert_jacobian, helmert_matrix)
 from reference import skew
 
 MODES = [(c, e) for c in CONVENTIONS for e in (True, False)]
@@ -63,7 +63,7 @@ def test_scale_and_translation_definitions():
 def test_parameters_round_trip(convention, exact):
     T = _transform()
     p = T.to_helmert(convention=convention, exact=exact)
-    back = sim3fit.Similarity.from_helmert(p, orthonormalize=not exact)
+    back = p.to_similarity(orthonormalize=not exact)
     np.testing.assert_allclose(back.R, T.R, atol=1e-15)
     np.testing.assert_array_equal(back.t, T.t)
     assert abs(back.s - T.s) <= 2e-16
@@ -107,10 +107,10 @@ def test_small_angle_set_is_tan_of_the_rotation_vector():
 def test_small_angle_set_is_refused_as_a_similarity_without_orthonormalize():
     p = HelmertParameters(1.0, 2.0, 3.0, 0.5, 0.0, 0.0, 1.0, "position_vector", False)
     with pytest.raises(ValueError, match=r"small-angle \(exact=False\).*not a rotation.*orthonormalize=True"):
-        sim3fit.Similarity.from_helmert(p)
+        p.to_similarity()
     # a small-angle set without rotation is a similarity as it stands
     q = HelmertParameters(1.0, 2.0, 3.0, 0.0, 0.0, 0.0, 1.0, "coordinate_frame", False)
-    assert sim3fit.Similarity.from_helmert(q) == sim3fit.Similarity(np.eye(3), [1, 2, 3], 1 + 1e-6)
+    assert q.to_similarity() == sim3fit.Similarity(np.eye(3), [1, 2, 3], 1 + 1e-6)
 
 
 def test_to_helmert_requires_convention_and_mode():
@@ -171,7 +171,7 @@ def test_inverse_is_the_inverse_map(convention, exact):
 # --- the Jacobian and the propagated covariance ---------------------------------------------------
 
 def _helmert_values(T, convention, exact, reference_point=None):
-    return np.array(helmert_from_similarity(T, convention, exact, reference_point).values)
+    return np.array(T.to_helmert(convention=convention, exact=exact, reference_point=reference_point).values)
 
 
 @pytest.mark.parametrize("convention,exact", MODES)

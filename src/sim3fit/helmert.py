@@ -33,7 +33,7 @@ import numpy as np
 from ._arrays import read_only
 from ._numbers import parse_number
 from ._provided import provide
-from ._validate import RANGE_MAX, OptionError, _as_float_array, range_message
+from ._validate import RANGE_MAX, OptionError, _as_float_array, deprecated, range_message
 from .results import SimilarityFit
 from .transform import Similarity
 
@@ -344,7 +344,7 @@ class HelmertParameters:
         which takes R = the nearest rotation to M (its polar factor: the rotation by atan|r|
         about ±r) and keeps T and the scale; the result then differs from PROJ's small-angle
         transformation by ≈ |r|²·|X|/2 (docs/helmert.md, "Small-angle sets")."""
-        return similarity_from_helmert(self, orthonormalize=orthonormalize)
+        return _similarity_from_helmert(self, orthonormalize=orthonormalize)
 
     def to_proj(self, *, ellps=None) -> str:
         """The PROJ string of these parameters (docs/helmert.md, "PROJ strings").
@@ -384,7 +384,13 @@ def _translation_about(transform, P):
 
 
 def helmert_from_similarity(transform, convention=None, exact=None, reference_point=None) -> HelmertParameters:
-    """The Helmert parameters (m, arc-seconds, ppm) of a similarity x -> s·R·x + t.
+    """Deprecated: ``transform.to_helmert(convention=, exact=, reference_point=)``."""
+    deprecated("sim3fit.helmert.helmert_from_similarity(T, ...)", "T.to_helmert(convention=, exact=)")
+    return _helmert_from_similarity(transform, convention, exact, reference_point)
+
+
+def _helmert_from_similarity(transform, convention=None, exact=None, reference_point=None) -> HelmertParameters:
+    """Similarity.to_helmert: the Helmert parameters (m, arc-seconds, ppm) of a similarity x -> s·R·x + t.
 
     ``exact=True``: the exact angles, M = R (docs/helmert.md). ``exact=False``: the small-angle
     set whose nearest rotation is R, r = tan θ · n for R the rotation by θ about n (|r| ≈ θ to
@@ -401,7 +407,15 @@ def helmert_from_similarity(transform, convention=None, exact=None, reference_po
 
 
 def similarity_from_helmert(params, *, orthonormalize=False) -> Similarity:
-    """The Similarity of Helmert parameters (a :class:`HelmertParameters` or a PROJ string);
+    """Deprecated: ``params.to_similarity(orthonormalize=)``."""
+    deprecated("sim3fit.helmert.similarity_from_helmert(p)", "p.to_similarity() (HelmertParameters.to_similarity; "
+               "a PROJ string: parse_proj_helmert(text).to_similarity())")
+    return _similarity_from_helmert(params, orthonormalize=orthonormalize)
+
+
+def _similarity_from_helmert(params, *, orthonormalize=False) -> Similarity:
+    """HelmertParameters.to_similarity (and the deprecated Similarity.from_helmert): the Similarity
+    of Helmert parameters (a :class:`HelmertParameters` or a PROJ string);
     see :meth:`HelmertParameters.to_similarity` for small-angle sets."""
     if isinstance(params, str):
         params = parse_proj_helmert(params)
@@ -436,7 +450,7 @@ def helmert_jacobian(transform, convention=None, exact=None, reference_point=Non
 
     Columns in sim3fit's tangent order (ω, t, s), ω the left perturbation R <- exp([ω]×)R
     (docs/conventions.md); rows in :data:`HELMERT_NAMES` order, for the parameterisation of
-    :func:`helmert_from_similarity` (docs/helmert.md, "Uncertainties"); with a reference point
+    :meth:`Similarity.to_helmert` (docs/helmert.md, "Uncertainties"); with a reference point
     P, T = t + s·R·P − P has ∂T/∂ω = −s·[R·P]×, ∂T/∂t = I, ∂T/∂s = R·P (docs/geodesy.md)."""
     if not isinstance(transform, Similarity):
         raise ValueError(f"transform must be a sim3fit.Similarity, got {type(transform).__name__}")
@@ -543,7 +557,7 @@ def helmert_estimate(fit, convention=None, exact=None, *, apriori=False, referen
     if not isinstance(apriori, (bool, np.bool_)):
         raise ValueError(f"apriori must be True or False, got {apriori!r}")
     transform = fit.transform
-    params = helmert_from_similarity(transform, convention, exact, reference_point)
+    params = _helmert_from_similarity(transform, convention, exact, reference_point)
     C = np.asarray(fit.covariance_apriori if apriori else fit.covariance, dtype=float)
     if not np.all(np.isfinite(C)):
         raise ValueError(f"the fit's covariance is not finite ({fit.message}): the parameters are "
@@ -807,6 +821,6 @@ def parse_proj_helmert(text, *, epoch=None) -> HelmertParameters:
 
 
 # the methods Similarity.to_helmert / from_helmert and SimilarityFit.helmert (_provided.py)
-provide("Similarity.to_helmert", helmert_from_similarity)
-provide("Similarity.from_helmert", similarity_from_helmert)
+provide("Similarity.to_helmert", _helmert_from_similarity)
+provide("Similarity.from_helmert", _similarity_from_helmert)
 provide("SimilarityFit.helmert", helmert_estimate)

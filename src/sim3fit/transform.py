@@ -17,7 +17,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ._provided import provided
-from ._validate import OptionError, _as_float_array
+from ._validate import OptionError, _as_float_array, deprecated
 
 __all__ = ["Similarity", "rotation_from_rotvec", "rotation_angle"]
 
@@ -251,10 +251,16 @@ class Similarity:
 
     @classmethod
     def from_helmert(cls, helmert, *, orthonormalize=False) -> "Similarity":
-        """From Helmert parameters (a :class:`sim3fit.helmert.HelmertParameters` or a PROJ
+        """Deprecated: ``helmert.to_similarity(orthonormalize=)`` (a PROJ string:
+        ``sim3fit.helmert.parse_proj_helmert(text).to_similarity()``), the one way from Helmert
+        parameters to a Similarity (docs/conventions.md, "Vocabulary").
+
+        From Helmert parameters (a :class:`sim3fit.helmert.HelmertParameters` or a PROJ
         string): R = M, t = (tx, ty, tz) [m], s = 1 + s_ppm·1e-6 (docs/helmert.md); a
         Molodensky–Badekas set about P gives t = T + P − s·R·P (docs/geodesy.md). A small-angle
         set (no +exact) is refused unless orthonormalize=True, which takes the nearest rotation."""
+        deprecated("Similarity.from_helmert(p)", "p.to_similarity() (a PROJ string: "
+                   "sim3fit.helmert.parse_proj_helmert(text).to_similarity())")
         return provided("Similarity.from_helmert")(helmert, orthonormalize=orthonormalize)
 
     def to_helmert(self, *, convention=None, exact=None, reference_point=None):
