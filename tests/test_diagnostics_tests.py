@@ -162,9 +162,15 @@ def test_bad_options():
     for alpha in (0, 1, -0.1, float("nan"), True, "0.05"):
         with pytest.raises(ValueError, match=r"alpha must be a number in \(0, 1\)"):
             d.w_test(alpha)
-    for eps in (0, -1, float("inf"), None):
+    for eps in (0, -1, float("inf")):
         with pytest.raises(ValueError, match="noise_level must be a finite number > 0"):
             d.w_test(0.01, noise_level=eps)
+    # None is "ε unknown, estimated" (docs/conventions.md): that test is the τ-test
+    with pytest.raises(ValueError, match=r"^noise_level=None: the w-test needs the noise level ε known .*use the "
+                                         r"τ-test \(tau_test, test='tau'\)$"):
+        d.w_test(0.01, noise_level=None)
+    with pytest.raises(ValueError, match=r"^noise_level=None: the w-test needs"):
+        sim3fit.data_snooping(p.src, p.dst, p.src_cov, p.dst_cov, test="w", noise_level=None)
     with pytest.raises(ValueError, match=r"test must be one of \('w', 'tau'\)"):
         sim3fit.data_snooping(p.src, p.dst, p.src_cov, p.dst_cov, test="baarda")
     with pytest.raises(ValueError, match="max_removals must be an integer >= 0 or None"):

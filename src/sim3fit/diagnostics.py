@@ -57,6 +57,9 @@ def _check_alpha(alpha):
 
 
 def _check_noise_level(noise_level, name="noise_level"):
+    if noise_level is None:  # ε unknown: the w-test's statistic is then Pope's τ (another distribution)
+        raise ValueError(f"{name}=None: the w-test needs the noise level ε known (1: the covariances are "
+                         "absolute); with ε estimated from the fit, use the τ-test (tau_test, test='tau')")
     if not (isinstance(noise_level, (int, float, np.integer, np.floating)) and not isinstance(noise_level, bool)
             and math.isfinite(noise_level) and noise_level > 0):
         raise ValueError(f"{name} must be a finite number > 0, got {noise_level!r}")
@@ -156,7 +159,8 @@ class PointDiagnostics:
 
     def w_test(self, alpha=0.001, noise_level=1.0) -> OutlierTest:
         """Baarda's w-test of every point: T_α/ε² against χ²_q(1 − alpha), ε = noise_level known
-        (1: the covariances given are absolute). Exact to first order in the noise."""
+        (1: the covariances given are absolute). Exact to first order in the noise. None (ε
+        unknown) is refused: with ε estimated, the test is Pope's :meth:`tau_test`."""
         from scipy.special import chdtrc, chdtri  # χ² tails without importing scipy.stats (~1 s)
 
         alpha = _check_alpha(alpha)
@@ -348,6 +352,8 @@ def data_snooping(src, dst, src_cov=None, dst_cov=None, *, alpha=0.001, test="ta
 
     test : "tau" (Pope: ε estimated from each fit; needs dof > 3) or "w" (Baarda: ε =
         noise_level known, 1 when the covariances are absolute).
+    noise_level : ε, the scale of the covariances, for the w-test (default 1: absolute); the
+        τ-test estimates ε and does not read it (None is refused for the w-test: use "tau").
     alpha : per-point significance level of each round.
     parameters : "similarity" (default) or "rigid", as in :func:`sim3fit.fit_similarity`
         (``fix_scale=True``: the deprecated spelling of "rigid").
