@@ -7,8 +7,7 @@ from scipy.optimize import minimize
 import sim3fit
 from sim3fit._reevaluate import estimated_true_points
 from sim3fit.experiments.montecarlo import run_fig2, trial_rng
-from sim3fit.experiments.simulation import (covariance_model, default_scene, simulate_trial, true_covariances,
-                                            true_points)
+from sim3fit.experiments.simulation import (covariance_model, default_scene, simulate_trial, true_points)
 from sim3fit.problems import random_problem
 from sim3fit.stereo import point_covariance, triangulate
 

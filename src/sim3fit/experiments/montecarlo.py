@@ -25,6 +25,7 @@ draw on an Agg canvas without touching pyplot's global state.
 from __future__ import annotations
 
 import csv
+import importlib
 import json
 import math
 import multiprocessing
@@ -784,7 +785,7 @@ def plot_fig1(scene=None, out_dir=".", sigma=1.0, exaggeration=None) -> tuple:
     if not (np.isfinite(sigma) and sigma > 0):
         raise ValueError(f"sigma must be a finite positive number, got {sigma}")
     Figure, Canvas = _mpl()
-    from mpl_toolkits.mplot3d import Axes3D  # noqa: F401  (registers the 3-D projection)
+    importlib.import_module("mpl_toolkits.mplot3d")  # registers the 3-D projection (no name is used)
 
     pts = true_points(scene)
     covs = true_covariances(scene)
