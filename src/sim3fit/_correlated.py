@@ -88,7 +88,7 @@ def _sides(src, dst, src_cov, dst_cov):
             _Side(dst_cov, "dst_cov", n, "src_cov", src_cov is not None))
 
 
-def _per_point_start(fit_similarity, src, dst, src_side, dst_side, fix_scale, init, max_iter):
+def _per_point_start(fit_similarity, src, dst, src_side, dst_side, parameters, init, max_iter):
     """The per-point ML fit (`fit_similarity`) with the diagonal blocks (symmetric, negative
     eigenvalues of rounding clipped), which also checks the geometry; Method 1 where those blocks
     give no usable weight. Returns (R, t, s, geometry warnings)."""
@@ -100,17 +100,17 @@ def _per_point_start(fit_similarity, src, dst, src_side, dst_side, fix_scale, in
     with _warnings.catch_warnings(record=True) as caught:
         _warnings.simplefilter("always")
         try:
-            f = fit_similarity(src, dst, blocks(src_side), blocks(dst_side), fix_scale=fix_scale, init=init,
+            f = fit_similarity(src, dst, blocks(src_side), blocks(dst_side), parameters=parameters, init=init,
                                max_iter=max_iter)
         except GeometryError:
             raise
         except ValueError:  # e.g. blocks singular together although the full Σ is not
-            f = fit_similarity(src, dst, method="isotropic", fix_scale=fix_scale)
+            f = fit_similarity(src, dst, method="isotropic", parameters=parameters)
     texts = tuple(str(w.message) for w in caught if issubclass(w.category, GeometryWarning))
     return f.R, f.t, f.s, texts
 
 
-def fit_similarity_correlated(src, dst, src_cov, dst_cov, *, per_point_fit, method="ml", fix_scale=False,
+def fit_similarity_correlated(src, dst, src_cov, dst_cov, *, per_point_fit, method="ml", parameters="similarity",
                               init=None, max_iter=100, gtol=0.0):
     """Method 3 (ML) with src_cov and/or dst_cov given as one (3N, 3N) matrix (point-major), the
     other in any form of fit_similarity. Options as validated by fit_similarity; per_point_fit is
@@ -124,11 +124,11 @@ def fit_similarity_correlated(src, dst, src_cov, dst_cov, *, per_point_fit, meth
         raise ValueError(f"method {method!r} takes per-point covariances; {name} of shape (3N, 3N), correlating "
                          "all points, is fitted by method 'ml' only")
     src, dst, src_side, dst_side = _sides(src, dst, src_cov, dst_cov)
-    R0, t0, s0, texts = _per_point_start(per_point_fit, src, dst, src_side, dst_side, fix_scale, init, max_iter)
+    R0, t0, s0, texts = _per_point_start(per_point_fit, src, dst, src_side, dst_side, parameters, init, max_iter)
     for w in texts:
         _warnings.warn(w, GeometryWarning, stacklevel=3)
     fields, _, _ = _core.fit_dense(src, dst, src_side.core, dst_side.core, np.ascontiguousarray(R0),
-                                   np.ascontiguousarray(t0), float(s0), 6 if fix_scale else 7, int(max_iter),
+                                   np.ascontiguousarray(t0), float(s0), 6 if parameters != "similarity" else 7, int(max_iter),
                                    float(gtol), *BLAS_LAPACK)
     if fields[0].code == ProblemCode.SINGULAR_START:
         raise ValueError(_SINGULAR_START)

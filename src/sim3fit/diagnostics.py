@@ -32,7 +32,7 @@ import numpy as np
 from . import _core
 from ._arrays import core_array, read_only
 from ._provided import provide
-from ._validate import _as_float_array, as_covariances, as_points, thread_count
+from ._validate import _as_float_array, as_covariances, as_points, parameter_set, thread_count
 from .batch import SimilarityFitBatch, _batch_covariances
 from .fit import fit_similarity
 from .results import SimilarityFit
@@ -57,6 +57,9 @@ def _check_alpha(alpha):
 
 
 def _check_noise_level(noise_level, name="noise_level"):
+    if noise_level is None:  # ε unknown: the w-test's statistic is then Pope's τ (another distribution)
+        raise ValueError(f"{name}=None: the w-test needs the noise level ε known (1: the covariances are "
+                         "absolute); with ε estimated from the fit, use the τ-test (tau_test, test='tau')")
     if not (isinstance(noise_level, (int, float, np.integer, np.floating)) and not isinstance(noise_level, bool)
             and math.isfinite(noise_level) and noise_level > 0):
         raise ValueError(f"{name} must be a finite number > 0, got {noise_level!r}")
@@ -156,7 +159,8 @@ class PointDiagnostics:
 
     def w_test(self, alpha=0.001, noise_level=1.0) -> OutlierTest:
         """Baarda's w-test of every point: T_α/ε² against χ²_q(1 − alpha), ε = noise_level known
-        (1: the covariances given are absolute). Exact to first order in the noise."""
+        (1: the covariances given are absolute). Exact to first order in the noise. None (ε
+        unknown) is refused: with ε estimated, the test is Pope's :meth:`tau_test`."""
         from scipy.special import chdtrc, chdtri  # χ² tails without importing scipy.stats (~1 s)
 
         alpha = _check_alpha(alpha)
@@ -342,13 +346,17 @@ class DataSnooping:
 
 
 def data_snooping(src, dst, src_cov=None, dst_cov=None, *, alpha=0.001, test="tau", noise_level=1.0,
-                  fix_scale=False, max_removals=None, max_iter=100) -> DataSnooping:
+                  fix_scale=None, max_removals=None, max_iter=100, parameters=None) -> DataSnooping:
     """Iterative data snooping (Baarda): fit, test every point, remove the one with the smallest
     p-value if it is rejected, refit, until none is rejected.
 
     test : "tau" (Pope: ε estimated from each fit; needs dof > 3) or "w" (Baarda: ε =
         noise_level known, 1 when the covariances are absolute).
+    noise_level : ε, the scale of the covariances, for the w-test (default 1: absolute); the
+        τ-test estimates ε and does not read it (None is refused for the w-test: use "tau").
     alpha : per-point significance level of each round.
+    parameters : "similarity" (default) or "rigid", as in :func:`sim3fit.fit_similarity`
+        (``fix_scale=True``: the deprecated spelling of "rigid").
     max_removals : stop after this many removals (default: while the fit keeps dof > 3 for the
         τ-test, or 4 points for the w-test).
     Returns a :class:`DataSnooping`.
@@ -364,7 +372,8 @@ def data_snooping(src, dst, src_cov=None, dst_cov=None, *, alpha=0.001, test="ta
         raise ValueError(f"max_removals must be an integer >= 0 or None, got {max_removals!r}")
     src, dst, Vs, Vd = checked_inputs(src, dst, src_cov, dst_cov)
     n = src.shape[0]
-    npar = 6 if fix_scale else 7
+    parameters = parameter_set(parameters, fix_scale, ("similarity", "rigid"), "data_snooping")
+    npar = 6 if parameters == "rigid" else 7
     keep = np.ones(n, bool)
     removed, steps = [], []
 
@@ -372,7 +381,7 @@ def data_snooping(src, dst, src_cov=None, dst_cov=None, *, alpha=0.001, test="ta
         return V if V.shape[0] == 1 else V[mask]
 
     while True:
-        fit = fit_similarity(src[keep], dst[keep], subset(Vs, keep), subset(Vd, keep), fix_scale=fix_scale,
+        fit = fit_similarity(src[keep], dst[keep], subset(Vs, keep), subset(Vd, keep), parameters=parameters,
                              max_iter=max_iter)
         diag = point_diagnostics(fit, src, dst, Vs, Vd, in_fit=keep.copy())
         result = diag.w_test(alpha, noise_level) if test == "w" else diag.tau_test(alpha)
