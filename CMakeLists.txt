@@ -30,6 +30,7 @@ set(SIM3FIT_BINDINGS
   cpp/bindings/dense.cpp
   cpp/bindings/fit.cpp
   cpp/bindings/fns.cpp
+  cpp/bindings/results.cpp
   cpp/bindings/robust.cpp
   cpp/bindings/stereo.cpp)
 

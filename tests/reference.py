@@ -373,10 +373,10 @@ def fit_stepwise(src, dst, src_cov, dst_cov, method, fix_scale, init, max_iter, 
         tau0, sigma0 = P.to_normalised(R0, init.t, s0)
     else:
         R0, tau0, sigma0 = R1, tau1, sigma1
-    R, tau, sigma, acc, iters, status = _core.lm_fit(
-        *P.args(), np.ascontiguousarray(R0, dtype=float), np.ascontiguousarray(tau0, dtype=float),
-        float(sigma0), npar, int(max_iter), float(gtol))
-    J, _, nbad, g, H = unpack(acc)
+    run = _core.lm_fit(*P.args(), np.ascontiguousarray(R0, dtype=float), np.ascontiguousarray(tau0, dtype=float),
+                       float(sigma0), npar, int(max_iter), float(gtol))
+    R, tau, sigma, iters, status = run.R, run.tau, run.sigma, run.iterations, run.status
+    J, _, nbad, g, H = unpack(run.evaluation)
     if status == LmStatus.SINGULAR_WEIGHT and iters == 0:
         raise ValueError(P.singular_point(nbad))
     R = orthonormalise(R)
@@ -443,9 +443,10 @@ def fit_rotation_reference(src, dst, src_cov=None, dst_cov=None, *, solver="lm",
         if nbad:
             raise ValueError(P.singular_point(nbad))
     else:
-        R, tau, sigma, acc, iters, status = _core.lm_fit(
-            *P.args(), np.ascontiguousarray(R0, dtype=float), np.zeros(3), 1.0, 3, int(max_iter), float(gtol))
-        J, _, nbad, g, H = unpack(acc)
+        run = _core.lm_fit(*P.args(), np.ascontiguousarray(R0, dtype=float), np.zeros(3), 1.0, 3, int(max_iter),
+                           float(gtol))
+        R, iters, status = run.R, run.iterations, run.status
+        J, _, nbad, g, H = unpack(run.evaluation)
         if status == LmStatus.SINGULAR_WEIGHT and iters == 0:
             raise ValueError(P.singular_point(nbad))
         converged = status == LmStatus.CONVERGED

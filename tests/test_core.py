@@ -47,7 +47,8 @@ def test_shared_covariance_equals_per_point(problem):
     shared = _core.evaluate(*args, p.truth.R.copy(), p.truth.t.copy(), p.truth.s)
     args = (p.src, p.dst, np.zeros((15, 3, 3)), np.repeat(C[None], 15, axis=0)) + IDENTITY_FRAME
     per_point = _core.evaluate(*args, p.truth.R.copy(), p.truth.t.copy(), p.truth.s)
-    np.testing.assert_allclose(shared, per_point, rtol=1e-14, atol=0)
+    for x, y in zip(unpack(shared), unpack(per_point)):
+        np.testing.assert_allclose(x, y, rtol=1e-14, atol=0)
 
 
 def test_normalised_frame_gives_the_same_cost(problem):

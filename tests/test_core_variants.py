@@ -62,15 +62,15 @@ def test_every_variant_of_the_build_gives_the_same_fit_to_rounding():
     results = {v: m.fit_ml(src, dst, Vs, Vd, 7, 100, 0.0, 1) for v, m in variants.items()}
     ref = results.pop(_core.VARIANT)
     fit = sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov)
-    np.testing.assert_array_equal(fit.R, ref[1])  # the Python layer runs on the loaded core
-    assert fit.cost == ref[4]
-    for variant, fields in results.items():
-        info, R, t, s, cost, cov, cov_apriori, gradient = fields
-        assert (info.status, info.iterations) == (ref[0].status, ref[0].iterations), variant
+    np.testing.assert_array_equal(fit.R, ref.R)  # the Python layer runs on the loaded core
+    assert fit.cost == ref.cost
+    for variant, other in results.items():
+        assert (other.info.status, other.info.iterations) == (ref.info.status, ref.info.iterations), variant
         # measured between base and x86-64-v3: 1e-16 in R, 1e-17 in t, 4e-19 in the covariance
-        np.testing.assert_allclose(R, ref[1], rtol=0, atol=1e-14, err_msg=variant)
-        np.testing.assert_allclose(t, ref[2], rtol=1e-12, atol=1e-14, err_msg=variant)
-        assert s == pytest.approx(ref[3], rel=1e-13) and cost == pytest.approx(ref[4], rel=1e-12), variant
-        np.testing.assert_allclose(cov, ref[5], rtol=1e-10, atol=1e-12 * np.abs(ref[5]).max(), err_msg=variant)
-        np.testing.assert_allclose(cov_apriori, ref[6], rtol=1e-10, atol=1e-12 * np.abs(ref[6]).max())
-        assert np.abs(gradient).max() < 1e-9 and np.abs(ref[7]).max() < 1e-9  # both at the minimum
+        np.testing.assert_allclose(other.R, ref.R, rtol=0, atol=1e-14, err_msg=variant)
+        np.testing.assert_allclose(other.t, ref.t, rtol=1e-12, atol=1e-14, err_msg=variant)
+        assert other.s == pytest.approx(ref.s, rel=1e-13) and other.cost == pytest.approx(ref.cost, rel=1e-12), variant
+        for name in ("covariance_apriori", "covariance"):
+            C, C0 = getattr(other, name), getattr(ref, name)
+            np.testing.assert_allclose(C, C0, rtol=1e-10, atol=1e-12 * np.abs(C0).max(), err_msg=variant)
+        assert np.abs(other.gradient).max() < 1e-9 and np.abs(ref.gradient).max() < 1e-9  # both at the minimum

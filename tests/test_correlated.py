@@ -301,11 +301,11 @@ def test_the_reused_factor_gives_the_minimum(seed, src_kind):
         per_point = sim3fit.fit_similarity(src, dst, blocks(Vs), blocks(Vd))
         start = per_point.transform
     s_src, s_dst, side_s, side_d = _sides(src, dst, Vs, Vd)
-    fields, factorizations, sweeps = _core.fit_dense(s_src, s_dst, side_s.core, side_d.core, start.R, start.t,
-                                                     start.s, 7, 100, 0.0, *BLAS_LAPACK)
-    assert sweeps > 0
-    assert factorizations >= (2 if src_kind == "dense, far start" else 1)
-    assert fields[4] == pytest.approx(fit.cost, rel=1e-12)
+    run = _core.fit_dense(s_src, s_dst, side_s.core, side_d.core, start.R, start.t, start.s, 7, 100, 0.0,
+                          *BLAS_LAPACK)
+    assert run.sweeps > 0
+    assert run.factorizations >= (2 if src_kind == "dense, far start" else 1)
+    assert run.cost == pytest.approx(fit.cost, rel=1e-12)
 
     def eliminated(p):
         return kron_cost(src, dst, Vs, Vd, Rotation.from_rotvec(p[:3]).as_matrix(), p[3:6], p[6])

@@ -514,8 +514,9 @@ def test_core_fns_matrices_match_numpy_twin(k):
         qs.append(matrix_to_quat(R))
     for q in qs:
         q = q / np.linalg.norm(q)
-        M, L, J, status = _core.fns_accumulate(*arrays, q)
-        assert status == _core.FNS_OK
+        at = _core.fns_accumulate(*arrays, q)
+        M, L, J = at["M"], at["L"], at["cost"]
+        assert at["status"] == _core.FNS_OK
         assert M.shape == L.shape == (4, 4) and isinstance(J, float)
         Mt, Lt, Jt = twin_matrices(u, up, V, Vp, q)
         assert J == pytest.approx(Jt, rel=1e-10)
@@ -533,8 +534,8 @@ def test_core_fns_accumulate_reports_singular_weights():
     rng = np.random.default_rng(31)
     u, up, V, Vp, _ = make_problem(rng, 6)
     V[4], Vp[4] = 0.0, 0.0
-    *_, status = _core.fns_accumulate(*_core_arrays(u, up, V, Vp), np.array([1.0, 0, 0, 0]))
-    assert status == _core.FNS_SINGULAR
+    at = _core.fns_accumulate(*_core_arrays(u, up, V, Vp), np.array([1.0, 0, 0, 0]))
+    assert at["status"] == _core.FNS_SINGULAR
     with pytest.raises(np.linalg.LinAlgError):
         fns_matrices(u, up, V, Vp, np.array([1.0, 0, 0, 0]))
     assert fns_cost(u, up, V, Vp, np.array([1.0, 0, 0, 0])) == float("inf")
@@ -604,18 +605,19 @@ def test_core_fns_kernel_counts_and_statuses():
     u, up, V, Vp, _ = make_problem(rng, 30, cond=1e3, sigma=0.05)
     arrays = _core_arrays(u, up, V, Vp)
     start = np.array([1.0, 0.0, 0.0, 0.0])
-    q, it, n_rw, st, dq, J, best_q, best_J, floor, mu = _core.fns_kernel(*arrays, start, True, 100, 1e-12,
-                                                                        1e-2, 20)
+    run = _core.fns_kernel(*arrays, start, True, 100, 1e-12, 1e-2, 20)
+    q, it, n_rw, st, dq, J = run.q, run.iterations, run.reweighting, run.status, run.dq, run.cost
+    best_q, best_J, mu = run.best_q, run.best_cost, run.mu
     assert st == _core.FNS_OK and 0 < n_rw < it and dq < 1e-12 and mu == 1.0
     assert q.shape == best_q.shape == (4,) and abs(np.linalg.norm(q) - 1.0) < 1e-15
     assert J == pytest.approx(fns_cost(u, up, V, Vp, q), rel=1e-13) and best_J <= J * (1 + 1e-14)
     # pure FNS (no warm-up; from the unweighted start (D10), since pure FNS from the identity
     # may not converge) and a cap on the iterations
     r = _core.fns_kernel(*arrays, start, False, 100, 1e-12, 0.0, 20)
-    assert r[3] == _core.FNS_OK and r[2] == 0
+    assert r.status == _core.FNS_OK and r.reweighting == 0
     r = _core.fns_kernel(*arrays, start, True, 2, 1e-12, 1e-2, 20)
-    assert r[3] == _core.FNS_MAXITER and r[1] == 2
+    assert r.status == _core.FNS_MAXITER and r.iterations == 2
     # zero covariances: singular at the first pass, nothing evaluated
     Z = np.zeros_like(arrays[2])
     r = _core.fns_kernel(arrays[0], arrays[1], Z, Z, start, False, 100, 1e-12, 1e-2, 20)
-    assert r[3] == _core.FNS_SINGULAR and r[1] == 0 and r[7] == float("inf")
+    assert r.status == _core.FNS_SINGULAR and r.iterations == 0 and r.best_cost == float("inf")

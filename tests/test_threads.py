@@ -22,12 +22,14 @@ def _arrays(p, shared_src=False, shared_dst=False):
 
 
 def _assert_identical(a, b):
-    """Two results of the core: FitInfo first, then arrays and numbers."""
-    assert len(a) == len(b)
+    """Two results of the core (sim3fit._core.Fit): their FitInfo, arrays and numbers."""
     for name in ("code", "index", "iterations", "status", "nbad", "reflection", "collinearity", "singular_h"):
-        assert getattr(a[0], name) == getattr(b[0], name), name
-    for x, y in zip(a[1:], b[1:]):
-        np.testing.assert_array_equal(x, y)
+        assert getattr(a.info, name) == getattr(b.info, name), name
+    for name in ("R", "t", "s", "cost", "covariance_apriori", "covariance", "gradient"):
+        x, y = getattr(a, name), getattr(b, name)
+        assert (x is None) == (y is None), name
+        if x is not None:
+            np.testing.assert_array_equal(x, y)
 
 
 @pytest.mark.parametrize("n", SIZES)
@@ -37,7 +39,7 @@ def test_fits_are_bit_identical_on_one_two_and_three_threads(n, shared):
     args = _arrays(p, *shared)
     for nfree in (7, 6):
         serial = _core.fit_ml(*args, nfree, 100, 0.0, 1)
-        assert serial[0].code == _core.ProblemCode.OK and serial[0].status == _core.LmStatus.CONVERGED
+        assert serial.info.code == _core.ProblemCode.OK and serial.info.status == _core.LmStatus.CONVERGED
         for threads in (2, 3):
             _assert_identical(serial, _core.fit_ml(*args, nfree, 100, 0.0, threads))
             _assert_identical(_core.fit_isotropic(*args, nfree, 1), _core.fit_isotropic(*args, nfree, threads))
@@ -80,7 +82,7 @@ def test_first_problem_is_reported_whatever_the_chunk(threads):
     n = fit_module.THREADS_MIN_POINTS + 7  # beyond the threshold: the checks run on threads
 
     def fit(src, dst, Vs, Vd, *options):
-        info = _core.fit_ml(src, dst, Vs, Vd, *options, threads)[0]
+        info = _core.fit_ml(src, dst, Vs, Vd, *options, threads).info
         return (info.code, info.index, info.defect, info.ratio)
 
     src, dst, Vs, Vd = _bad_problem(n)
@@ -163,8 +165,8 @@ def test_concurrent_large_fits_from_python_threads():
         fits = list(ex.map(lambda p: sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov), problems))
     for p, f in zip(problems, fits):
         ref = _core.fit_ml(p.src, p.dst, p.src_cov, p.dst_cov, 7, 100, 0.0, 1)
-        np.testing.assert_array_equal(f.R, ref[1])
-        assert f.cost == ref[4] and f.converged
+        np.testing.assert_array_equal(f.R, ref.R)
+        assert f.cost == ref.cost and f.converged
 
 
 def test_readonly_and_strided_inputs_give_the_same_fit():

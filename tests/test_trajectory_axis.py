@@ -60,11 +60,12 @@ def test_lm_about_an_axis_reaches_the_scipy_optimum(k, nfree):
     with_scale, with_t = nfree == 7, nfree >= 6
     if not with_t:  # rotation only: dst ≈ R·src about the axis
         dst = dst - T.t
-    R, tau, sigma, acc, iters, status = _core.lm_fit(src, dst, Vs, Vd, np.zeros(3), 1.0, np.zeros(3), 1.0, E,
-                                                      np.zeros(3), 1.0, nfree, 100, 0.0, 1, k)
-    assert status == _core.LmStatus.CONVERGED
+    run = _core.lm_fit(src, dst, Vs, Vd, np.zeros(3), 1.0, np.zeros(3), 1.0, E, np.zeros(3), 1.0, nfree, 100, 0.0, 1,
+                       k)
+    R, tau, sigma = run.R, run.tau, run.sigma
+    assert run.status == _core.LmStatus.CONVERGED
     np.testing.assert_allclose(R @ E[k], E[k], atol=1e-14)  # still a rotation about the axis
-    J, _, _, g, _ = twins.unpack(acc)
+    J, _, _, g, _ = twins.unpack(run.evaluation)
     free = [k] + list(range(3, nfree))
     assert np.abs(g[free]).max() < 1e-8 * max(1.0, np.abs(g).max())
 

@@ -73,13 +73,8 @@ def umeyama(src, dst):
     return R, mu_d - s * R @ mu_s, s
 
 
-# Layout of the core's accumulator row (cpp/include/sim3fit/cost.hpp, sim3fit._core.evaluate and
-# lm_fit): J, J-scale, singular points, gradient (7), H (7×7).
-_ACC_G = 3
-_ACC_H = 10
-
-
-def unpack(row):
-    """(J, jscale, nbad, gradient (7,), H (7, 7)) from an accumulator row of sim3fit._core."""
-    return (float(row[0]), float(row[1]), int(row[2]), np.array(row[_ACC_G:_ACC_H]),
-            np.array(row[_ACC_H:_ACC_H + 49]).reshape(7, 7))
+def unpack(evaluation):
+    """(J, jscale, nbad, gradient (7,), H (7, 7)) of a sim3fit._core.Evaluation (what
+    _core.evaluate returns, and LmRun.evaluation)."""
+    e = evaluation
+    return float(e.cost), float(e.jscale), int(e.nbad), np.array(e.gradient), np.array(e.hessian)

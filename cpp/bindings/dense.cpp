@@ -10,6 +10,7 @@
 #include <vector>
 
 #include "arrays.hpp"
+#include "results.hpp"
 
 using namespace sim3fit;
 
@@ -88,13 +89,14 @@ void bind_dense(nb::module_& m) {
           fit_dense(src.data(), dst.data(), static_cast<int64_t>(n), vs, vd, start, npar, max_iter, gtol, la, r,
                     work);
         }
-        return nb::make_tuple(fit_fields(r, static_cast<int64_t>(n), npar, true), work.factorizations,
-                              work.sweeps);
+        CoreFit out(r, static_cast<int64_t>(n), npar, true);
+        out.dense = work;
+        return out;
       },
       nb::arg("src"), nb::arg("dst"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("R0"), nb::arg("t0"), nb::arg("s0"),
       nb::arg("npar"), nb::arg("max_iter"), nb::arg("gtol"), nb::arg("potrf"), nb::arg("potrs"), nb::arg("gemm"),
-      "Method 3 with (3N, 3N) covariances from (R0, t0, s0): (the fields of fit_ml, factorizations of "
-      "Sigma, sweeps of the split iteration).");
+      "Method 3 with (3N, 3N) covariances from (R0, t0, s0): a Fit, with the factorizations of Sigma and the "
+      "sweeps of the split iteration it took.");
 
   m.def(
       "dense_evaluate",

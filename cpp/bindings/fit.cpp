@@ -10,6 +10,7 @@
 #include <limits>
 
 #include "arrays.hpp"
+#include "results.hpp"
 
 using namespace sim3fit;
 
@@ -31,35 +32,17 @@ void as_mat3(const CArray& a, double out[3][3]) {
     for (int c = 0; c < 3; ++c) out[r][c] = a.data()[3 * r + c];
 }
 
-// An FNS run as sim3fit._core.fns_kernel returns it (sim3fit._fns builds its message).
-nb::tuple fns_tuple(const FnsResult& f) {
-  return nb::make_tuple(new_array({4}, f.q), f.iterations, f.reweighting, static_cast<int>(f.status), f.dq, f.J,
-                        new_array({4}, f.best_q), f.best_J, f.floor, f.mu);
-}
+// The accumulator row of cost.hpp, named.
+struct Evaluation {
+  double row[acc::SIZE];
+};
+
+// The LM's end state in its frame, named.
+struct LmRun {
+  LmState st;
+};
 
 }  // namespace
-
-// The fields of a SimilarityFit, read-only: (info, R, t, s, cost, covariance_apriori,
-// covariance, gradient), the matrices npar × npar. The a-posteriori covariance is ε̂²·H⁻¹ with
-// ε̂² = 2J/dof, dof = 3N − npar (npar − 2 with a rotation axis: one rotation parameter); where J
-// or H⁻¹ is not finite both covariances are inf and J is inf (the status says why: never a bare NaN).
-nb::tuple fit_fields(FitResult& r, int64_t n, int npar, bool with_gradient, int rotation_axis) {
-  const size_t k = static_cast<size_t>(npar);
-  bool finite = std::isfinite(r.cost);
-  if (!finite) r.cost = std::numeric_limits<double>::infinity();
-  double post[49];
-  for (int i = 0; i < npar; ++i)
-    for (int j = 0; j < npar; ++j) finite = finite && std::isfinite(r.cov[7 * i + j]);
-  const int nest = rotation_axis < 0 ? npar : npar - 2;
-  const double eps2 = 2.0 * r.cost / static_cast<double>(3 * n - nest);
-  for (int i = 0; i < 49; ++i) {
-    if (!finite) r.cov[i] = std::numeric_limits<double>::infinity();
-    post[i] = finite ? eps2 * r.cov[i] : std::numeric_limits<double>::infinity();
-  }
-  nb::object grad = with_gradient ? nb::cast(new_readonly({k}, r.grad)) : nb::none();
-  return nb::make_tuple(r.info, new_readonly({3, 3}, &r.R[0][0]), new_readonly({3}, r.t), r.s, r.cost,
-                        leading_block(r.cov, k), leading_block(post, k), grad);
-}
 
 void bind_fit(nb::module_& m) {
   nb::enum_<ProblemCode>(m, "ProblemCode", nb::is_arithmetic(), "What is wrong with a problem before fitting.")
@@ -102,6 +85,27 @@ void bind_fit(nb::module_& m) {
       .def_ro("collinearity", &FitInfo::collinearity)
       .def_ro("singular_h", &FitInfo::singular_h);
 
+  nb::class_<Evaluation>(m, "Evaluation", "J, its gradient and the Gauss-Newton H at one state (cost.hpp).")
+      .def_prop_ro("cost", [](const Evaluation& e) { return e.row[acc::J]; })
+      .def_prop_ro("jscale", [](const Evaluation& e) { return e.row[acc::JSCALE]; },
+                   "the size J would have with residuals as large as the data (the rounding floor)")
+      .def_prop_ro("nbad", [](const Evaluation& e) { return e.row[acc::NBAD]; }, "points with a singular weight")
+      .def_prop_ro("gradient", [](const Evaluation& e) { return new_readonly({7}, e.row + acc::G); },
+                   nb::rv_policy::automatic)
+      .def_prop_ro("hessian", [](const Evaluation& e) { return new_readonly({7, 7}, e.row + acc::H); },
+                   nb::rv_policy::automatic);
+  nb::class_<LmRun>(m, "LmRun", "The LM's end state in its frame (R, tau, sigma) and the evaluation there.")
+      .def_prop_ro("R", [](const LmRun& l) { return new_readonly({3, 3}, &l.st.R[0][0]); }, nb::rv_policy::automatic)
+      .def_prop_ro("tau", [](const LmRun& l) { return new_readonly({3}, l.st.tau); }, nb::rv_policy::automatic)
+      .def_prop_ro("sigma", [](const LmRun& l) { return l.st.sigma; })
+      .def_prop_ro("iterations", [](const LmRun& l) { return l.st.iterations; })
+      .def_prop_ro("status", [](const LmRun& l) { return static_cast<LmStatus>(l.st.status); })
+      .def_prop_ro("evaluation", [](const LmRun& l) {
+        Evaluation e;
+        std::copy(l.st.acc, l.st.acc + acc::SIZE, e.row);
+        return e;
+      }, nb::rv_policy::automatic);
+
   // The tolerances of the checks, defined once in the core (checks.hpp, frame.hpp) and read by
   // the public layer's own checks (sim3fit._validate).
   m.attr("RANGE_MIN") = kRangeMin;
@@ -122,12 +126,11 @@ void bind_fit(nb::module_& m) {
           nb::gil_scoped_release release;
           fit_ml(p, npar, max_iter, gtol, threads, r, nullptr, rotation_axis);
         }
-        return fit_fields(r, p.n, npar, true, rotation_axis);
+        return CoreFit(r, p.n, npar, true, rotation_axis);
       },
       nb::arg("src"), nb::arg("dst"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("npar"), nb::arg("max_iter"),
       nb::arg("gtol"), nb::arg("threads"), nb::arg("rotation_axis") = -1,
-      "Method 3 for one problem: (info, R, t, s, cost, covariance_apriori, covariance, gradient), "
-      "read-only, the matrices npar x npar. rotation_axis 0, 1, 2: R turns about that axis only "
+      "Method 3 for one problem: a Fit. rotation_axis 0, 1, 2: R turns about that axis only "
       "(zero rows and columns of the covariances for the other components of omega).");
 
   m.def(
@@ -144,7 +147,7 @@ void bind_fit(nb::module_& m) {
           nb::gil_scoped_release release;
           fit_ml(p, npar, max_iter, gtol, threads, r, &start, rotation_axis);
         }
-        return fit_fields(r, p.n, npar, true, rotation_axis);
+        return CoreFit(r, p.n, npar, true, rotation_axis);
       },
       nb::arg("src"), nb::arg("dst"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("npar"), nb::arg("max_iter"),
       nb::arg("gtol"), nb::arg("threads"), nb::arg("R0"), nb::arg("t0"), nb::arg("s0"), nb::arg("rotation_axis") = -1,
@@ -161,11 +164,14 @@ void bind_fit(nb::module_& m) {
           nb::gil_scoped_release release;
           fit_ml_rotation(p, npar, max_iter, threads, r, f);
         }
-        return nb::make_tuple(fit_fields(r, p.n, npar, false), fns_tuple(f));
+        CoreFit out(r, p.n, npar, false);
+        out.has_fns = true;
+        out.fns = f;
+        return out;
       },
       nb::arg("src"), nb::arg("dst"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("npar"), nb::arg("max_iter"),
       nb::arg("threads"),
-      "Method 2 for one problem: (fields as fit_isotropic, the FNS run as fns_kernel returns it).");
+      "Method 2 for one problem: a Fit (no gradient) with its FNS run.");
 
   m.def(
       "fit_rotation",
@@ -178,11 +184,14 @@ void bind_fit(nb::module_& m) {
           nb::gil_scoped_release release;
           fit_rotation(p, solver, max_iter, gtol, threads, r, f);
         }
-        return nb::make_tuple(fit_fields(r, p.n, 3, false), fns_tuple(f));
+        CoreFit out(r, p.n, 3, false);
+        out.has_fns = solver == 1;
+        out.fns = f;
+        return out;
       },
       nb::arg("src"), nb::arg("dst"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("solver"), nb::arg("max_iter"),
       nb::arg("gtol"), nb::arg("threads"),
-      "dst ~ R src: solver 0 the LM, 1 FNS. (fields with 3x3 covariances over omega, the FNS run).");
+      "dst ~ R src: solver 0 the LM, 1 FNS. A Fit with 3x3 covariances over omega (and the FNS run).");
 
   m.def(
       "kcr_bound",
@@ -198,11 +207,12 @@ void bind_fit(nb::module_& m) {
           nb::gil_scoped_release release;
           kcr_bound(p, truth, npar, r, rotation_axis);
         }
-        return nb::make_tuple(r.info, leading_block(r.cov, static_cast<size_t>(npar)));
+        return CoreFit(r, p.n, npar, false, rotation_axis);
       },
       nb::arg("src_true"), nb::arg("dst_true"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("npar"), nb::arg("R"),
       nb::arg("t"), nb::arg("s"), nb::arg("rotation_axis") = -1,
-      "(info, the KCR bound H^-1 over (omega, t, s), npar x npar; rotation_axis as for fit_ml).");
+      "A Fit at the truth whose covariance_apriori is the KCR bound H^-1 over (omega, t, s), npar x npar "
+      "(rotation_axis as for fit_ml).");
 
   m.def(
       "fit_isotropic",
@@ -213,10 +223,10 @@ void bind_fit(nb::module_& m) {
           nb::gil_scoped_release release;
           fit_isotropic(p, npar, threads, r);
         }
-        return fit_fields(r, p.n, npar, false);
+        return CoreFit(r, p.n, npar, false);
       },
       nb::arg("src"), nb::arg("dst"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("npar"), nb::arg("threads"),
-      "Method 1 for one problem: (info, R, t, s, cost, covariance_apriori, covariance, None), read-only.");
+      "Method 1 for one problem: a Fit (no gradient).");
 
   m.def(
       "evaluate",
@@ -224,19 +234,20 @@ void bind_fit(nb::module_& m) {
          const CArray& cp, double inv_b, const CArray& R, const CArray& tau, double sigma, int threads) {
         const Problem p = as_problem(src, dst, Vs, Vd);
         const Frame f = as_frame(c, inv_a, cp, inv_b);
-        double Rm[3][3], row[acc::SIZE];
+        double Rm[3][3];
+        Evaluation out;
         as_mat3(R, Rm);
         {
           nb::gil_scoped_release release;
           Passes passes(p.n, threads);
-          evaluate(p, f, Rm, tau.data(), sigma, passes, row);
+          evaluate(p, f, Rm, tau.data(), sigma, passes, out.row);
         }
-        return new_array({static_cast<size_t>(acc::SIZE)}, row);
+        return out;
       },
       nb::arg("src"), nb::arg("dst"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("c"), nb::arg("inv_a"), nb::arg("cp"),
       nb::arg("inv_b"), nb::arg("R"), nb::arg("tau"), nb::arg("sigma"), nb::arg("threads") = 1,
-      "The accumulator row (J, J-scale, singular points, gradient (7), H (49)) at (R, tau, sigma) in the "
-      "frame u = (r - c)*inv_a, u' = (r' - cp)*inv_b.");
+      "The Evaluation (J, J-scale, singular points, gradient, H) at (R, tau, sigma) in the frame "
+      "u = (r - c)*inv_a, u' = (r' - cp)*inv_b.");
 
   m.def(
       "lm_fit",
@@ -252,24 +263,21 @@ void bind_fit(nb::module_& m) {
         opt.max_iter = max_iter;
         opt.gtol = gtol;
         opt.rotation_axis = rotation_axis;
-        LmState st;
+        LmRun out;
         {
           nb::gil_scoped_release release;
           Passes passes(p.n, threads);
           lm_minimise([&](const double R[3][3], const double tau[3], double sigma,
                           double* row) { evaluate(p, f, R, tau, sigma, passes, row); },
-                      Rm, tau0.data(), sigma0, opt, st);
+                      Rm, tau0.data(), sigma0, opt, out.st);
         }
-        return nb::make_tuple(new_array({3, 3}, &st.R[0][0]), new_array({3}, st.tau), st.sigma,
-                              new_array({static_cast<size_t>(acc::SIZE)}, st.acc), st.iterations,
-                              static_cast<LmStatus>(st.status));
+        return out;
       },
       nb::arg("src"), nb::arg("dst"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("c"), nb::arg("inv_a"), nb::arg("cp"),
       nb::arg("inv_b"), nb::arg("R0"), nb::arg("tau0"), nb::arg("sigma0"), nb::arg("nfree"), nb::arg("max_iter"),
       nb::arg("gtol"), nb::arg("threads") = 1, nb::arg("rotation_axis") = -1,
       "The LM of section 5 over (omega, tau, sigma)[:nfree] in the given frame (rotation_axis 0, 1, 2: "
-      "omega_k only, free parameters (omega_k, tau, sigma)[:nfree - 2]): (R, tau, sigma, acc row, "
-      "iterations, status).");
+      "omega_k only, free parameters (omega_k, tau, sigma)[:nfree - 2]): an LmRun.");
 
   m.def(
       "fit_batch",
@@ -287,42 +295,48 @@ void bind_fit(nb::module_& m) {
         const size_t k = static_cast<size_t>(npar);
         NumpyArray R = new_array({B, 3, 3}), t = new_array({B, 3}), s = new_array({B}), cost = new_array({B}),
                    cov = new_array({B, k, k}), cov_post = new_array({B, k, k}), grad = new_array({B, 7});
-        // diagnostics per problem: code, index, defect, ratio, iterations, status, nbad, reflection,
-        // collinearity, singular_h
-        NumpyArray info = new_array({B, 10});
-        // Method 2's FNS run per problem: iterations, reweighting, status, dq, J, best J, floor, mu
-        NumpyArray fns_runs = new_array({B, 8});
-        double* pf = fns_runs.data();
-        double *pR = R.data(), *pt = t.data(), *ps = s.data(), *pc = cost.data(), *pv = cov.data(),
-               *pp = cov_post.data(), *pg = grad.data(), *pi = info.data();
+        // the FitInfo and (Method 2) the FNS run of every problem, one named array per field
+        NumpyArray ratio = new_array({B}), nbad = new_array({B}), collinearity = new_array({B}),
+                   dq = new_array({B}), fns_cost = new_array({B}), best_cost = new_array({B}),
+                   floor = new_array({B}), mu = new_array({B});
+        auto ints = [&] { return owned_array<int64_t>(&B, 1); };
+        auto flags = [&] { return owned_array<bool>(&B, 1); };
+        auto code = ints(), index = ints(), defect = ints(), iterations = ints(), status = ints(),
+             fns_iterations = ints(), reweighting = ints(), fns_status = ints();
+        auto reflection = flags(), singular_h = flags();
         {
           nb::gil_scoped_release release;
           fit_batch(in, method, npar, max_iter, gtol, threads, [&](int64_t b, const FitResult& r, const FnsResult& f) {
-            const double run[8] = {double(f.iterations), double(f.reweighting), double(f.status), f.dq, f.J,
-                                   f.best_J, f.floor, f.mu};
-            std::copy(run, run + 8, pf + 8 * b);
-            std::copy(&r.R[0][0], &r.R[0][0] + 9, pR + 9 * b);
-            std::copy(r.t, r.t + 3, pt + 3 * b);
-            ps[b] = r.s;
-            // as for one fit (fit_fields): inf, never NaN, where J or H⁻¹ is not finite
-            bool finite = std::isfinite(r.cost);
-            for (int i = 0; i < npar; ++i)
-              for (int j = 0; j < npar; ++j) finite = finite && std::isfinite(r.cov[7 * i + j]);
-            pc[b] = std::isfinite(r.cost) ? r.cost : std::numeric_limits<double>::infinity();
-            const double dof = static_cast<double>(3 * (in.counts ? in.counts[b] : in.N) - npar);
-            const double eps2 = finite ? 2.0 * r.cost / dof : 0.0;
+            const CoreFit c(r, in.counts ? in.counts[b] : in.N, npar, true);  // inf, never NaN, as for one fit
+            std::copy(&r.R[0][0], &r.R[0][0] + 9, R.data() + 9 * b);
+            std::copy(r.t, r.t + 3, t.data() + 3 * b);
+            s.data()[b] = r.s;
+            cost.data()[b] = c.r.cost;
             for (int i = 0; i < npar; ++i)
               for (int j = 0; j < npar; ++j) {
-                const double v = finite ? r.cov[7 * i + j] : std::numeric_limits<double>::infinity();
-                pv[(b * npar + i) * npar + j] = v;
-                pp[(b * npar + i) * npar + j] = finite ? eps2 * v : v;
+                cov.data()[(b * npar + i) * npar + j] = c.r.cov[7 * i + j];
+                cov_post.data()[(b * npar + i) * npar + j] = c.post[7 * i + j];
               }
-            std::copy(r.grad, r.grad + 7, pg + 7 * b);
+            std::copy(r.grad, r.grad + 7, grad.data() + 7 * b);
             const FitInfo& i = r.info;
-            const double row[10] = {double(i.code),   double(i.index),  double(i.defect), i.ratio,
-                                    double(i.iterations), double(i.status), i.nbad,
-                                    double(i.reflection), i.collinearity, double(i.singular_h)};
-            std::copy(row, row + 10, pi + 10 * b);
+            code.data()[b] = i.code;
+            index.data()[b] = i.index;
+            defect.data()[b] = i.defect;
+            ratio.data()[b] = i.ratio;
+            iterations.data()[b] = i.iterations;
+            status.data()[b] = i.status;
+            nbad.data()[b] = i.nbad;
+            reflection.data()[b] = i.reflection;
+            collinearity.data()[b] = i.collinearity;
+            singular_h.data()[b] = i.singular_h;
+            fns_iterations.data()[b] = f.iterations;
+            reweighting.data()[b] = f.reweighting;
+            fns_status.data()[b] = static_cast<int>(f.status);
+            dq.data()[b] = f.dq;
+            fns_cost.data()[b] = f.J;
+            best_cost.data()[b] = f.best_J;
+            floor.data()[b] = f.floor;
+            mu.data()[b] = f.mu;
           });
         }
         nb::dict out;
@@ -330,20 +344,36 @@ void bind_fit(nb::module_& m) {
         out["t"] = t;
         out["s"] = s;
         out["cost"] = cost;
-        out["cov"] = cov;
-        out["cov_post"] = cov_post;
-        out["grad"] = grad;
-        out["info"] = info;
-        out["fns"] = fns_runs;
+        out["covariance_apriori"] = cov;
+        out["covariance"] = cov_post;
+        out["gradient"] = grad;
+        out["code"] = code;
+        out["index"] = index;
+        out["defect"] = defect;
+        out["ratio"] = ratio;
+        out["iterations"] = iterations;
+        out["status"] = status;
+        out["nbad"] = nbad;
+        out["reflection"] = reflection;
+        out["collinearity"] = collinearity;
+        out["singular_h"] = singular_h;
+        out["fns_iterations"] = fns_iterations;
+        out["fns_reweighting"] = reweighting;
+        out["fns_status"] = fns_status;
+        out["fns_dq"] = dq;
+        out["fns_cost"] = fns_cost;
+        out["fns_best_cost"] = best_cost;
+        out["fns_floor"] = floor;
+        out["fns_mu"] = mu;
         return out;
       },
       nb::arg("src"), nb::arg("dst"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("method"), nb::arg("npar"),
       nb::arg("max_iter"), nb::arg("gtol"), nb::arg("threads"), nb::arg("counts") = nb::none(),
       "B problems in parallel by method 0 (Method 3), 1 (Method 1) or 2 (Method 2), one per thread "
-      "(problem b its first counts[b] points, when counts (B,) int64 is given): a "
-      "dict of stacked R, t, s, cost (inf where not finite), cov "
-      "(a priori) and cov_post (a posteriori), npar x npar, inf where not finite, grad and info rows "
-      "(code, index, defect, ratio, iterations, status, nbad, reflection, collinearity, singular_h), and "
-      "fns rows of Method 2's runs (iterations, reweighting, status, dq, J, best J, floor, mu).");
+      "(problem b its first counts[b] points, when counts (B,) int64 is given): a dict of named arrays "
+      "with a leading B: the fields of Fit (R, t, s, cost, covariance_apriori, covariance, gradient (B, 7)), "
+      "of FitInfo (code, index, defect, ratio, iterations, status, nbad, reflection, collinearity, "
+      "singular_h) and of Method 2's FnsRun (fns_iterations, fns_reweighting, fns_status, fns_dq, fns_cost, "
+      "fns_best_cost, fns_floor, fns_mu).");
 }
 

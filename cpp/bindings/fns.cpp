@@ -1,6 +1,7 @@
 // Bindings of Method 2's FNS (cpp/include/sim3fit/fns.hpp): the whole iteration, the pass that
 // builds the FNS matrices (for fns_cost / fns_matrices), and R(q). Quaternions are scalar first.
 #include "arrays.hpp"
+#include "results.hpp"
 
 #include <nanobind/ndarray.h>
 
@@ -25,7 +26,7 @@ sim3fit::FnsData fns_data(const Points& u, const Points& up, const Covariances& 
   return {u.data(), up.data(), V.data(), Vp.data(), static_cast<int64_t>(n)};
 }
 
-nb::tuple fns_kernel(const Points& u, const Points& up, const Covariances& V, const Covariances& Vp,
+sim3fit::FnsResult fns_kernel(const Points& u, const Points& up, const Covariances& V, const Covariances& Vp,
                      const Quaternion& q_init, bool use_init, int64_t max_iter, double tol, double rw_tol,
                      int64_t rw_max) {
   const sim3fit::FnsData data = fns_data(u, up, V, Vp);
@@ -41,11 +42,10 @@ nb::tuple fns_kernel(const Points& u, const Points& up, const Covariances& V, co
     nb::gil_scoped_release release;
     r = sim3fit::fns_solve(data, use_init ? start : nullptr, options);
   }
-  return nb::make_tuple(new_array({4}, r.q), r.iterations, r.reweighting, static_cast<int>(r.status), r.dq,
-                        r.J, new_array({4}, r.best_q), r.best_J, r.floor, r.mu);
+  return r;
 }
 
-nb::tuple fns_accumulate(const Points& u, const Points& up, const Covariances& V, const Covariances& Vp,
+nb::dict fns_accumulate(const Points& u, const Points& up, const Covariances& V, const Covariances& Vp,
                          const Quaternion& q) {
   const sim3fit::FnsData data = fns_data(u, up, V, Vp);
   const double unit_q[4] = {q(0), q(1), q(2), q(3)};
@@ -55,7 +55,12 @@ nb::tuple fns_accumulate(const Points& u, const Points& up, const Covariances& V
     nb::gil_scoped_release release;
     status = sim3fit::fns_accumulate(data, unit_q, M, L, J);
   }
-  return nb::make_tuple(new_array({4, 4}, &M[0][0]), new_array({4, 4}, &L[0][0]), J, static_cast<int>(status));
+  nb::dict out;
+  out["M"] = new_array({4, 4}, &M[0][0]);
+  out["L"] = new_array({4, 4}, &L[0][0]);
+  out["cost"] = J;
+  out["status"] = static_cast<int>(status);
+  return out;
 }
 
 NumpyArray fns_quat_to_matrix(const Quaternion& q) {
@@ -76,13 +81,11 @@ void bind_fns(nb::module_& m) {
 
   m.def("fns_kernel", &fns_kernel, nb::arg("u"), nb::arg("up"), nb::arg("V"), nb::arg("Vp"), nb::arg("q_init"),
         nb::arg("use_init"), nb::arg("max_iter"), nb::arg("tol"), nb::arg("rw_tol"), nb::arg("rw_max"),
-        "The whole FNS run (D7)-(D10) on O(1)-scaled data; q_init is used only if use_init.\n"
-        "Returns (q, iterations, reweighting iterations, status, last |qe - q|, J(q), best q, best J,\n"
-        "rounding floor of |qe - q|, final step factor mu).");
+        "The whole FNS run (D7)-(D10) on O(1)-scaled data, an FnsRun; q_init is used only if use_init.");
   m.def("fns_accumulate", &fns_accumulate, nb::arg("u"), nb::arg("up"), nb::arg("V"), nb::arg("Vp"),
         nb::arg("q"),
-        "(M, L, J, status) of (D6) and (D4) at the unit quaternion q (scalar first). When status is\n"
-        "FNS_SINGULAR, M, L and J are partial sums.");
+        "A dict of M, L, cost (J) and status of (D6) and (D4) at the unit quaternion q (scalar first). When\n"
+        "status is FNS_SINGULAR, M, L and J are partial sums.");
   m.def("fns_quat_to_matrix", &fns_quat_to_matrix, nb::arg("q"),
         "R(q) for a unit quaternion q (scalar first, Hamilton).");
 }

@@ -24,6 +24,7 @@ NB_MODULE(SIM3FIT_MODULE_NAME, m) {
   m.attr("THREADS_MIN_POINTS") = sim3fit::kThreadsMinPoints;
   m.attr("CHUNK") = sim3fit::kChunk;
   m.attr("VARIANT") = SIM3FIT_VARIANT;
+  bind_results(m);
   bind_fit(m);
   bind_fns(m);
   bind_stereo(m);

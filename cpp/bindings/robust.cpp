@@ -10,6 +10,7 @@
 #include <vector>
 
 #include "arrays.hpp"
+#include "results.hpp"
 
 using namespace sim3fit;
 
@@ -177,16 +178,24 @@ void bind_robust(nb::module_& m) {
         }
         MaskOut inliers = new_mask({static_cast<size_t>(p.n)}, r.inlier.empty() ? nullptr : r.inlier.data());
         if (r.inlier.empty()) std::fill(inliers.data(), inliers.data() + p.n, uint8_t(0));
-        return nb::make_tuple(fit_fields(r.fit, std::max<int64_t>(r.n_inliers, 3), npar, true), inliers, r.n_inliers,
-                              r.trials, r.local_optimisations, static_cast<RobustStop>(r.stop), r.noise_level,
-                              r.refinements, r.refinement_converged);
+        nb::dict d;
+        d["fit"] = CoreFit(r.fit, std::max<int64_t>(r.n_inliers, 3), npar, true);
+        d["inliers"] = inliers;
+        d["n_inliers"] = r.n_inliers;
+        d["trials"] = r.trials;
+        d["local_optimisations"] = r.local_optimisations;
+        d["stop"] = static_cast<RobustStop>(r.stop);
+        d["noise_level"] = r.noise_level;
+        d["refinements"] = r.refinements;
+        d["refinement_converged"] = r.refinement_converged;
+        return d;
       },
       nb::arg("src"), nb::arg("dst"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("npar"), nb::arg("noise_level"),
       nb::arg("chi2"), nb::arg("confidence"), nb::arg("max_trials"),
       nb::arg("min_trials"), nb::arg("min_inlier_ratio"), nb::arg("seed"), nb::arg("max_iter"),
-      "LO-RANSAC with the per-point inlier test: (fit fields of the final ML fit on the inliers, inlier mask "
-      "(uint8), n_inliers, trials, local optimisations, stop, noise level of the test, refinements, "
-      "refinement converged).");
+      "LO-RANSAC with the per-point inlier test: a dict of fit (the Fit of the final ML fit on the inliers), "
+      "inliers (uint8 mask), n_inliers, trials, local_optimisations, stop, noise_level (of the test), "
+      "refinements and refinement_converged.");
 
   m.def(
       "fit_robust_batch",
@@ -198,25 +207,29 @@ void bind_robust(nb::module_& m) {
                                                min_trials, min_inlier_ratio, seed, max_iter);
         const size_t B = static_cast<size_t>(in.B), N = static_cast<size_t>(in.N);
         NumpyArray R = new_array({B, 3, 3}), t = new_array({B, 3}), s = new_array({B}), cost = new_array({B}),
-                   eps = new_array({B}), counts = new_array({B, 4}), info = new_array({B, 4});
+                   eps = new_array({B});
+        auto ints = [&] { return owned_array<int64_t>(&B, 1); };
+        auto n_inliers = ints(), trials = ints(), local = ints(), refinements = ints(), stop = ints(), code = ints(),
+             status = ints();
+        auto refined = owned_array<bool>(&B, 1);
         MaskOut inliers = new_mask({B, N});
-        double *pR = R.data(), *pt = t.data(), *ps = s.data(), *pc = cost.data(), *pe = eps.data(),
-               *pn = counts.data(), *pi = info.data();
         uint8_t* pm = inliers.data();
         {
           nb::gil_scoped_release release;
           fit_robust_batch(in, o, threads, [&](int64_t b, const RobustResult& r) {
-            std::copy(&r.fit.R[0][0], &r.fit.R[0][0] + 9, pR + 9 * b);
-            std::copy(r.fit.t, r.fit.t + 3, pt + 3 * b);
-            ps[b] = r.fit.s;
-            pc[b] = r.fit.cost;
-            pe[b] = r.noise_level;
-            const double c[4] = {double(r.n_inliers), double(r.trials), double(r.local_optimisations),
-                                 double(r.refinements)};
-            std::copy(c, c + 4, pn + 4 * b);
-            const double row[4] = {double(r.stop), double(r.fit.info.code), double(r.fit.info.status),
-                                   double(r.refinement_converged)};
-            std::copy(row, row + 4, pi + 4 * b);
+            std::copy(&r.fit.R[0][0], &r.fit.R[0][0] + 9, R.data() + 9 * b);
+            std::copy(r.fit.t, r.fit.t + 3, t.data() + 3 * b);
+            s.data()[b] = r.fit.s;
+            cost.data()[b] = r.fit.cost;
+            eps.data()[b] = r.noise_level;
+            n_inliers.data()[b] = r.n_inliers;
+            trials.data()[b] = r.trials;
+            local.data()[b] = r.local_optimisations;
+            refinements.data()[b] = r.refinements;
+            stop.data()[b] = r.stop;
+            code.data()[b] = r.fit.info.code;
+            status.data()[b] = r.fit.info.status;
+            refined.data()[b] = r.refinement_converged;
             for (int64_t i = 0; i < in.N; ++i) pm[b * in.N + i] = r.inlier.empty() ? 0 : r.inlier[static_cast<size_t>(i)];
           });
         }
@@ -226,15 +239,22 @@ void bind_robust(nb::module_& m) {
         d["s"] = s;
         d["cost"] = cost;
         d["noise_level"] = eps;
-        d["counts"] = counts;
-        d["info"] = info;
+        d["n_inliers"] = n_inliers;
+        d["trials"] = trials;
+        d["local_optimisations"] = local;
+        d["refinements"] = refinements;
+        d["stop"] = stop;
+        d["code"] = code;
+        d["status"] = status;
+        d["refinement_converged"] = refined;
         d["inliers"] = inliers;
         return d;
       },
       nb::arg("src"), nb::arg("dst"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("npar"), nb::arg("noise_level"),
       nb::arg("chi2"), nb::arg("confidence"), nb::arg("max_trials"),
       nb::arg("min_trials"), nb::arg("min_inlier_ratio"), nb::arg("seed"), nb::arg("max_iter"), nb::arg("threads"),
-      "fit_robust of B problems in parallel, problem b with seed + b: a dict of R, t, s, cost, noise_level, "
-      "counts rows (n_inliers, trials, local optimisations, refinements), info rows (stop, problem code, LM "
-      "status, refinement converged) and inliers (B, N) uint8.");
+      "fit_robust of B problems in parallel, problem b with seed + b: a dict of named arrays with a leading B: "
+      "R, t, s, cost, noise_level, n_inliers, trials, local_optimisations, refinements, stop (RobustStop), "
+      "code (ProblemCode of the final fit), status (its LmStatus), refinement_converged and inliers (B, N) "
+      "uint8.");
 }

@@ -116,7 +116,7 @@ def fit_similarity_correlated(src, dst, src_cov, dst_cov, *, per_point_fit, meth
     other in any form of fit_similarity. Options as validated by fit_similarity; per_point_fit is
     fit_similarity itself, which gives the start (passed in: this module sits below it).
 
-    Returns (the core's fields as fit_ml returns them, the start's geometry warnings): J of the
+    Returns (the core's Fit, as fit_ml returns it, and the start's geometry warnings): J of the
     cost above, H⁻¹ over (ω, t, s) [rad, user units, 1], for fit_similarity to make the
     SimilarityFit of every other fit (dof = 3N − 7, 3N − 6 rigid)."""
     if method != "ml":
@@ -127,12 +127,12 @@ def fit_similarity_correlated(src, dst, src_cov, dst_cov, *, per_point_fit, meth
     R0, t0, s0, texts = _per_point_start(per_point_fit, src, dst, src_side, dst_side, parameters, init, max_iter)
     for w in texts:
         _warnings.warn(w, GeometryWarning, stacklevel=3)
-    fields, _, _ = _core.fit_dense(src, dst, src_side.core, dst_side.core, np.ascontiguousarray(R0),
+    fit = _core.fit_dense(src, dst, src_side.core, dst_side.core, np.ascontiguousarray(R0),
                                    np.ascontiguousarray(t0), float(s0), 6 if parameters != "similarity" else 7, int(max_iter),
                                    float(gtol), *BLAS_LAPACK)
-    if fields[0].code == ProblemCode.SINGULAR_START:
+    if fit.info.code == ProblemCode.SINGULAR_START:
         raise ValueError(_SINGULAR_START)
-    return fields, texts
+    return fit, texts
 
 
 def _inverse_jacobi(H):

@@ -100,8 +100,8 @@ def fns_cost(u, up, V, Vp, q) -> float:
     u, up, V, Vp = _prep(u, up, V, Vp)
     q = np.asarray(q, dtype=np.float64)
     q = q / np.linalg.norm(q)
-    _M, _L, J, st = _core.fns_accumulate(u, up, V, Vp, q)
-    return float(J) if st == _OK else float("inf")
+    at = _core.fns_accumulate(u, up, V, Vp, q)
+    return float(at["cost"]) if at["status"] == _OK else float("inf")
 
 
 def fns_matrices(u, up, V, Vp, q):
@@ -112,10 +112,10 @@ def fns_matrices(u, up, V, Vp, q):
     Vp = np.ascontiguousarray(Vp, dtype=np.float64)
     q = np.asarray(q, dtype=np.float64)
     q = q / np.linalg.norm(q)
-    M, L, J, st = _core.fns_accumulate(u, up, V, Vp, q)
-    if st != _OK:
+    at = _core.fns_accumulate(u, up, V, Vp, q)
+    if at["status"] != _OK:
         raise np.linalg.LinAlgError("a weight matrix R V R^T + V' is singular at this q")
-    return M, L, float(J)
+    return at["M"], at["L"], float(at["cost"])
 
 
 def fns_rotation(u, up, V, Vp, *, q0=None, max_iter=100, tol=1e-12, reweight_tol=1e-2):
@@ -155,21 +155,21 @@ def fns_rotation(u, up, V, Vp, *, q0=None, max_iter=100, tol=1e-12, reweight_tol
             return np.eye(3), 0, False, "invalid initial quaternion q0 (zero or non-finite)"
     run = _core.fns_kernel(u, up, V, Vp, qi, use_init, int(max_iter), float(tol), float(reweight_tol), 20)
     converged, msg = fns_outcome(run, tol, max_iter)
-    q = run[0] if run[3] in (_OK, _DEGENERATE) else (
-        run[6] if run[3] == _MAXITER or np.isfinite(run[7]) else run[0])
+    q = run.q if run.status in (_OK, _DEGENERATE) else (
+        run.best_q if run.status == _MAXITER or np.isfinite(run.best_cost) else run.q)
     q = np.asarray(q)
     if not (np.all(np.isfinite(q)) and np.linalg.norm(q) > 0):
-        return np.eye(3), int(run[1]), False, msg + "; no finite iterate, returning the identity"
+        return np.eye(3), int(run.iterations), False, msg + "; no finite iterate, returning the identity"
     q = _canonical_sign(q / np.linalg.norm(q))
-    return _core.fns_quat_to_matrix(q), int(run[1]), converged, msg
+    return _core.fns_quat_to_matrix(q), int(run.iterations), converged, msg
 
 
 def fns_outcome(run, tol=1e-12, max_iter=100):
     """(converged, message) of an FNS run as the core returns it (sim3fit._core.fns_kernel, and
     the FNS part of fit_ml_rotation and fit_rotation); the rotation it stands for is its last
     iterate when converged or degenerate, else the iterate of lowest J."""
-    q, it, n_rw, st, dq, J, best_q, best_J, floor, mu = run
-    it = int(it)
+    it, n_rw, st, dq, J, best_J, floor, mu = (int(run.iterations), run.reweighting, run.status, run.dq, run.cost,
+                                              run.best_cost, run.floor, run.mu)
     path = f"{it} iterations ({n_rw} reweighting + {it - n_rw} FNS"
     path += ")" if mu == 1.0 else f", step factor reduced to {mu:g})"
     if st == _OK:

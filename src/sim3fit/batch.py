@@ -37,22 +37,33 @@ _FNS_STATUS = np.array([LmStatus.CONVERGED, LmStatus.MAX_ITER, LmStatus.SINGULAR
 
 
 class _RowInfo:
-    """A problem's row of the batch's diagnostics with the attributes of sim3fit._core.FitInfo."""
+    """Problem b of the batch's named FitInfo arrays, with the attributes of sim3fit._core.FitInfo."""
 
     __slots__ = ("code", "index", "defect", "ratio", "iterations", "status", "nbad", "reflection",
                  "collinearity", "singular_h")
 
-    def __init__(self, row):
-        self.code = ProblemCode(int(row[0]))
-        self.index = int(row[1])
-        self.defect = DefectKind(int(row[2]))
-        self.ratio = float(row[3])
-        self.iterations = int(row[4])
-        self.status = LmStatus(int(row[5]))
-        self.nbad = float(row[6])
-        self.reflection = bool(row[7])
-        self.collinearity = float(row[8])
-        self.singular_h = bool(row[9])
+    def __init__(self, out, b):
+        self.code = ProblemCode(int(out["code"][b]))
+        self.index = int(out["index"][b])
+        self.defect = DefectKind(int(out["defect"][b]))
+        self.ratio = float(out["ratio"][b])
+        self.iterations = int(out["iterations"][b])
+        self.status = LmStatus(int(out["status"][b]))
+        self.nbad = float(out["nbad"][b])
+        self.reflection = bool(out["reflection"][b])
+        self.collinearity = float(out["collinearity"][b])
+        self.singular_h = bool(out["singular_h"][b])
+
+
+class _RowFns:
+    """Problem b's FNS run (Method 2) of the batch's named arrays, with the attributes of
+    sim3fit._core.FnsRun that fns_outcome reads."""
+
+    __slots__ = ("iterations", "reweighting", "status", "dq", "cost", "best_cost", "floor", "mu")
+
+    def __init__(self, out, b):
+        for name in self.__slots__:
+            setattr(self, name, out["fns_" + name][b].item())
 
 
 @dataclass(frozen=True, eq=False)
@@ -295,26 +306,22 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
     dof = 3 * N - npar if counts is None else np.maximum(3 * counts - npar, 0)
     out = _core.fit_batch(src, dst, Vs, Vd, _METHOD_NUMBERS[method], npar, max_iter, float(gtol), nthreads,
                           counts)
-    info = out["info"]  # rows: code, index, defect, ratio, iterations, status, nbad, reflection,
-    #                     collinearity, singular_h (sim3fit._core.fit_batch)
-    R, t, s, cost, cov_ap, cov = out["R"], out["t"], out["s"], out["cost"], out["cov"], out["cov_post"]
-    status = info[:, 5].astype(np.int64)
+    R, t, s, cost = out["R"], out["t"], out["s"], out["cost"]
+    cov_ap, cov, code = out["covariance_apriori"], out["covariance"], out["code"]
+    status = out["status"].copy()
     if method == "ml-rotation":  # the FNS run says how the rotation went
-        runs = out["fns"]  # rows: iterations, reweighting, status, dq, J, best J, floor, mu
-        status = _FNS_STATUS[runs[:, 2].astype(np.int64)]
-    plain = (info[:, 0] == ProblemCode.OK) & (status == LmStatus.CONVERGED) & (info[:, 9] == 0)
+        status = _FNS_STATUS[out["fns_status"]]
+    plain = (code == ProblemCode.OK) & (status == LmStatus.CONVERGED) & ~out["singular_h"]
     converged = plain.copy()
     messages = [_PLAIN_MESSAGES[method]] * B
     if method == "ml-rotation":  # FNS's own message on every fitted row, as for one fit
-        for b in np.flatnonzero(info[:, 0] == ProblemCode.OK):
-            r = runs[b]
-            converged[b], text = fns_outcome((None, int(r[0]), int(r[1]), int(r[2]), r[3], r[4], None, r[5],
-                                              r[6], r[7]), max_iter=max_iter)
+        for b in np.flatnonzero(code == ProblemCode.OK):
+            converged[b], text = fns_outcome(_RowFns(out, b), max_iter=max_iter)
             messages[b] = f"FNS rotation (Method 2): {text}"
     for b in np.flatnonzero(~plain):  # the other messages only where something happened
         vs = Vs[b if Vs.shape[0] > 1 else 0]
         vd = Vd[b if Vd.shape[0] > 1 else 0]
-        row = _RowInfo(info[b])
+        row = _RowInfo(out, b)
         problem = pipeline_problem(row, vs, vd)
         if problem is not None:
             status[b] = (LmStatus.SINGULAR_WEIGHT if row.code == ProblemCode.SINGULAR_START else
@@ -327,11 +334,11 @@ def fit_similarity_batch(src, dst, src_cov=None, dst_cov=None, *, method="ml", f
         converged[b], messages[b] = pipeline_status(row, max_iter)
         if row.singular_h and status[b] == LmStatus.CONVERGED:
             status[b] = LmStatus.SINGULAR_HESSIAN
-    flagged = (info[:, 7] != 0) | (info[:, 8] < NEAR_COLLINEAR_RATIO)
+    flagged = out["reflection"] | (out["collinearity"] < NEAR_COLLINEAR_RATIO)
     warns = [()] * B
-    for b in np.flatnonzero(flagged & (info[:, 0] == ProblemCode.OK)):
-        warns[b] = pipeline_warnings(_RowInfo(info[b]))
+    for b in np.flatnonzero(flagged & (code == ProblemCode.OK)):
+        warns[b] = pipeline_warnings(_RowInfo(out, b))
     return SimilarityFitBatch._trusted(
         R=R, t=t, s=s, cost=cost, dof=dof, covariance=cov, covariance_apriori=cov_ap,
-        iterations=info[:, 4].astype(np.int64), converged=converged, status=status, message=tuple(messages),
+        iterations=out["iterations"], converged=converged, status=status, message=tuple(messages),
         method=method, n_points=N if counts is None else counts, parameters=parameters, warnings=tuple(warns))

@@ -204,7 +204,7 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
         fields, start_warnings = fit_similarity_correlated(src, dst, src_cov, dst_cov, per_point_fit=fit_similarity,
                                                            method=method, parameters=parameters, init=init,
                                                            max_iter=max_iter, gtol=gtol)
-        return _compiled_result(*fields, None, None, "ml", max_iter, rigid, 6 if rigid else 7, np.shape(src)[0],
+        return _compiled_result(fields, None, None, "ml", max_iter, rigid, 6 if rigid else 7, np.shape(src)[0],
                                 warnings=start_warnings)
     if rotation_axis is not None:
         if method != "ml":
@@ -216,18 +216,18 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
     npar = 6 if rigid else 7
     if method == "ml":
         if init is None:
-            fields = _core.fit_ml(src, dst, Vs, Vd, npar, int(max_iter), float(gtol), nthreads)
+            core = _core.fit_ml(src, dst, Vs, Vd, npar, int(max_iter), float(gtol), nthreads)
         else:
-            fields = _core.fit_ml_from(src, dst, Vs, Vd, npar, int(max_iter), float(gtol), nthreads,
+            core = _core.fit_ml_from(src, dst, Vs, Vd, npar, int(max_iter), float(gtol), nthreads,
                                        np.ascontiguousarray(init.R), np.ascontiguousarray(init.t), init.s)
-        return _compiled_result(*fields, Vs, Vd, method, max_iter, rigid, npar, n)
+        return _compiled_result(core, Vs, Vd, method, max_iter, rigid, npar, n)
     if method == "isotropic":
-        fields = _core.fit_isotropic(src, dst, Vs, Vd, npar, nthreads)
-        return _compiled_result(*fields, Vs, Vd, method, 0, rigid, npar, n)
+        core = _core.fit_isotropic(src, dst, Vs, Vd, npar, nthreads)
+        return _compiled_result(core, Vs, Vd, method, 0, rigid, npar, n)
     # Method 2 (§6): the ML rotation of {r̃_α} and {r̃'_α/s} with V0[r_α] and V0[r'_α]/s², by FNS
-    fields, run = _core.fit_ml_rotation(src, dst, Vs, Vd, npar, max(int(max_iter), 1), nthreads)
-    converged, message = fns_outcome(run, max_iter=max_iter)
-    return _compiled_result(*fields, Vs, Vd, method, max_iter, rigid, npar, n,
+    core = _core.fit_ml_rotation(src, dst, Vs, Vd, npar, max(int(max_iter), 1), nthreads)
+    converged, message = fns_outcome(core.fns, max_iter=max_iter)
+    return _compiled_result(core, Vs, Vd, method, max_iter, rigid, npar, n,
                             fns=(converged, f"FNS rotation (Method 2): {message}"))
 
 
@@ -289,12 +289,12 @@ def _fit_about_axis(src, dst, src_cov, dst_cov, axis, rigid, init, max_iter, gto
         src, dst = np.ascontiguousarray((src - c) @ Q.T), np.ascontiguousarray((dst - cp) @ Q.T)
         Vs, Vd = (np.ascontiguousarray(Q @ np.asarray(V) @ Q.T) for V in (Vs, Vd))
     if init is None:
-        fields = _core.fit_ml(src, dst, Vs, Vd, npar, int(max_iter), float(gtol), nthreads, k)
+        core = _core.fit_ml(src, dst, Vs, Vd, npar, int(max_iter), float(gtol), nthreads, k)
     else:
         R0, t0 = (init.R, init.t) if Q is None else (Q @ init.R @ Q.T, Q @ (init.s * init.R @ c + init.t - cp))
-        fields = _core.fit_ml_from(src, dst, Vs, Vd, npar, int(max_iter), float(gtol), nthreads,
-                                   np.ascontiguousarray(R0), np.ascontiguousarray(t0), init.s, k)
-    info, R, t, s, J, cov_ap, cov, grad = fields
+        core = _core.fit_ml_from(src, dst, Vs, Vd, npar, int(max_iter), float(gtol), nthreads,
+                                 np.ascontiguousarray(R0), np.ascontiguousarray(t0), init.s, k)
+    R, t, s, cov_ap, cov, grad = core.R, core.t, core.s, core.covariance_apriori, core.covariance, core.gradient
     if Q is not None:
         # back: R = Qᵀ·R'·Q, t = c' − s·R·c + Qᵀ·t'. With R <- exp([ω]×)R and ω = Qᵀω':
         # δt = Qᵀδt' + s·[R·c]×·ω − R·c·δs, so (ω, t, s) = T·(ω', t', s') with T below.
@@ -309,8 +309,8 @@ def _fit_about_axis(src, dst, src_cov, dst_cov, axis, rigid, init, max_iter, gto
         grad = np.linalg.solve(T.T, grad)  # g' = Tᵀ·g
         cov_ap, cov = (np.where(np.isfinite(C), T @ np.where(np.isfinite(C), C, 0.0) @ T.T, np.inf)
                        for C in (cov_ap, cov))
-    fit = _compiled_result(info, R, t, s, J, cov_ap, cov, grad, Vs, Vd, "ml", max_iter, rigid, npar, n,
-                           nfit=npar - 2)
+    fit = _compiled_result(core, Vs, Vd, "ml", max_iter, rigid, npar, n, nfit=npar - 2,
+                           arrays=(R, t, cov_ap, cov, grad))
     object.__setattr__(fit, "rotation_axis", read_only(axis))
     return fit
 
@@ -499,10 +499,13 @@ def _raise_problem(info, Vs, Vd, names=("src", "dst"), centred=True):
         raise err
 
 
-def _compiled_result(info, R, t, s, J, cov_ap, cov, grad, Vs, Vd, method, max_iter, rigid, npar, n,
-                     fns=None, names=("src", "dst"), nfit=None, warnings=()):
-    """The SimilarityFit of a core result (its arrays are fresh and read-only), or the error;
-    `warnings`: geometry warnings already issued (the dense fit's start)."""
+def _compiled_result(core, Vs, Vd, method, max_iter, rigid, npar, n, fns=None, names=("src", "dst"), nfit=None,
+                     warnings=(), arrays=None):
+    """The SimilarityFit of a core result (a sim3fit._core.Fit, whose arrays are fresh and
+    read-only), or the error; `warnings`: geometry warnings already issued (the dense fit's
+    start); `arrays`: (R, t, covariance_apriori, covariance, gradient) computed here instead (a
+    change of frame), with `nfit` the parameters estimated."""
+    info = core.info
     if info.code != ProblemCode.OK:
         _raise_problem(info, Vs, Vd, names)
     geometry_warnings = tuple(warnings) + _issue_warnings(info)
@@ -514,10 +517,12 @@ def _compiled_result(info, R, t, s, J, cov_ap, cov, grad, Vs, Vd, method, max_it
         converged, message = True, "converged"
     else:
         converged, message = pipeline_status(info, max_iter)
-    if nfit is not None:  # arrays computed here (a change of frame): read-only like the core's
-        R, t, cov, cov_ap, grad = (read_only(a) for a in (R, t, cov, cov_ap, grad))
+    if arrays is None:
+        R, t, cov_ap, cov, grad = core.R, core.t, core.covariance_apriori, core.covariance, core.gradient
+    else:  # read-only like the core's
+        R, t, cov_ap, cov, grad = (read_only(a) for a in arrays)
     return SimilarityFit._trusted(
-        R=R, t=t, s=s, cost=J, dof=3 * n - (npar if nfit is None else nfit), covariance=cov, covariance_apriori=cov_ap,
+        R=R, t=t, s=core.s, cost=core.cost, dof=3 * n - (npar if nfit is None else nfit), covariance=cov, covariance_apriori=cov_ap,
         iterations=info.iterations, converged=converged, message=message, method=method, n_points=n,
         parameters="rigid" if rigid else "similarity", gradient=grad, warnings=geometry_warnings)
 
@@ -556,19 +561,19 @@ def fit_rotation(src, dst, src_cov=None, dst_cov=None, *, solver="lm", max_iter=
     nthreads = thread_count(threads)
     src, dst, Vs, Vd = _compiled_inputs(src, dst, src_cov, dst_cov)
     n = src.shape[0]
-    fields, run = _core.fit_rotation(src, dst, Vs, Vd, 0 if solver == "lm" else 1, int(max_iter), float(gtol),
-                                     nthreads)
-    info, R, _, _, J, cov_ap, cov, _ = fields
+    core = _core.fit_rotation(src, dst, Vs, Vd, 0 if solver == "lm" else 1, int(max_iter), float(gtol), nthreads)
+    info = core.info
     if info.code != ProblemCode.OK:
         _raise_problem(info, Vs, Vd, centred=False)
     geometry_warnings = _issue_warnings(info, centred=False, stacklevel=3)
     if solver == "fns":
-        converged, message = fns_outcome(run, max_iter=max_iter)
+        converged, message = fns_outcome(core.fns, max_iter=max_iter)
     else:
         converged, message = pipeline_status(info, max_iter)
     if info.singular_h:
         converged, message = False, LM_STATUS_MESSAGES[LmStatus.SINGULAR_HESSIAN]
-    return RotationFit(R=R, cost=J, dof=3 * n - 3, covariance=cov, covariance_apriori=cov_ap,
+    return RotationFit(R=core.R, cost=core.cost, dof=3 * n - 3, covariance=core.covariance,
+                       covariance_apriori=core.covariance_apriori,
                        iterations=info.iterations, converged=converged, message=message, solver=solver,
                        n_points=n, warnings=geometry_warnings)
 
@@ -605,8 +610,9 @@ def kcr_bound(src_true, src_cov, dst_cov, transform, *, fix_scale=None, rotation
             src, dst, Vs, Vd = (np.ascontiguousarray(a) for a in (src, dst, Vs, Vd))
             T = np.eye(npar)
             T[:3, :3] = T[3:6, 3:6] = Q.T
-    info, bound = _core.kcr_bound(src, dst, Vs, Vd, npar, np.ascontiguousarray(R), np.ascontiguousarray(t),
-                                  transform.s, k)
+    at_truth = _core.kcr_bound(src, dst, Vs, Vd, npar, np.ascontiguousarray(R), np.ascontiguousarray(t),
+                               transform.s, k)
+    info, bound = at_truth.info, at_truth.covariance_apriori
     if info.code != ProblemCode.OK:
         _raise_problem(info, Vs, Vd, ("src_true", "transform.apply(src_true)"))
     if info.singular_h:

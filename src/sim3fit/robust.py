@@ -262,20 +262,22 @@ def fit_similarity_robust(src, dst, src_cov=None, dst_cov=None, *, noise_level=N
     n = src.shape[0]
     rigid = parameter_set(parameters, fix_scale, ("similarity", "rigid"), "fit_similarity_robust") == "rigid"
     npar = 6 if rigid else 7
-    fields, mask, n_in, trials, lo, stop, eps, refinements, refined = _core.fit_robust(src, dst, Vs, Vd, npar, **opts)
+    run = _core.fit_robust(src, dst, Vs, Vd, npar, **opts)
+    stop, n_in, eps = run["stop"], run["n_inliers"], run["noise_level"]
     if stop in (_core.RobustStop.NO_MODEL, _core.RobustStop.FEW_INLIERS):
         _raise_no_model(stop, n)
-    inliers = read_only(mask.view(bool), None)
+    inliers = read_only(run["inliers"].view(bool), None)
     sub = lambda V: V if V.shape[0] == 1 else V[inliers]
     try:
-        fit = _compiled_result(*fields, sub(Vs), sub(Vd), "ml", opts["max_iter"], rigid, npar, int(n_in),
+        fit = _compiled_result(run["fit"], sub(Vs), sub(Vd), "ml", opts["max_iter"], rigid, npar, int(n_in),
                                names=("src[inliers]", "dst[inliers]"))
     except ValueError as exc:  # degenerate inliers (GeometryError is a ValueError)
         raise type(exc)(f"the {int(n_in)} inliers of the robust fit: {exc}") from None
     return RobustFit(fit=fit, inliers=inliers, n_points=n, noise_level=float(eps),
                      noise_level_given=noise_level is not None, threshold=float(eps) ** 2 * opts["chi2"],
-                     trials=int(trials), local_optimisations=int(lo), stop_reason=_STOP_NAMES[stop],
-                     refinements=int(refinements), refinement_converged=bool(refined), seed=int(seed),
+                     trials=int(run["trials"]), local_optimisations=int(run["local_optimisations"]),
+                     stop_reason=_STOP_NAMES[stop], refinements=int(run["refinements"]),
+                     refinement_converged=bool(run["refinement_converged"]), seed=int(seed),
                      confidence=opts["confidence"], inlier_probability=p)
 
 
@@ -332,13 +334,12 @@ def fit_similarity_robust_batch(src, dst, src_cov=None, dst_cov=None, *, noise_l
     rigid = parameter_set(parameters, fix_scale, ("similarity", "rigid"), "fit_similarity_robust_batch") == "rigid"
     npar = 6 if rigid else 7
     out = _core.fit_robust_batch(src, dst, Vs, Vd, npar, **opts, threads=nthreads)
-    info = out["info"]  # stop, problem code, LM status, refinement converged
-    stop = info[:, 0].astype(int)
-    converged = ((info[:, 1] == 0) & (info[:, 2] == _core.LmStatus.CONVERGED) & (info[:, 3] != 0)
-                 & (stop <= int(_core.RobustStop.MAX_TRIALS)))
+    stop = out["stop"]
+    converged = ((out["code"] == _core.ProblemCode.OK) & (out["status"] == _core.LmStatus.CONVERGED)
+                 & out["refinement_converged"] & (stop <= int(_core.RobustStop.MAX_TRIALS)))
     return RobustFitBatch(R=read_only(out["R"]), t=read_only(out["t"]), s=read_only(out["s"]), cost=read_only(out["cost"]),
                           inliers=read_only(out["inliers"].view(bool), None),
-                          n_inliers=read_only(out["counts"][:, 0], np.int64),
-                          trials=read_only(out["counts"][:, 1], np.int64), noise_level=read_only(out["noise_level"]),
+                          n_inliers=read_only(out["n_inliers"], None), trials=read_only(out["trials"], None),
+                          noise_level=read_only(out["noise_level"]),
                           stop_reason=tuple(_STOP_NAMES[_core.RobustStop(k)] for k in stop),
                           converged=read_only(converged, None))
