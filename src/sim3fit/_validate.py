@@ -290,6 +290,9 @@ def is_dense_covariance(c) -> bool:
     per-point checks."""
     if c is None:
         return False
+    if type(c) is np.ndarray:
+        shape = c.shape
+        return len(shape) == 2 and shape[0] == shape[1] and shape[0] % 3 == 0 and shape[0] >= 9
     shape = getattr(c, "shape", None)
     if shape is None:
         try:
@@ -349,12 +352,16 @@ def thread_count(threads):
 
 
 def check_max_iter(max_iter):
+    if type(max_iter) is int and 1 <= max_iter <= _MAX_COUNT:  # the common case, at once
+        return max_iter
     if not (isinstance(max_iter, (int, np.integer)) and not isinstance(max_iter, bool) and max_iter >= 1):
         raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
     return int(min(max_iter, _MAX_COUNT))
 
 
 def check_gtol(gtol):
+    if type(gtol) is float and 0.0 <= gtol < math.inf:  # the common case, at once
+        return
     if not (isinstance(gtol, (int, float, np.integer, np.floating)) and not isinstance(gtol, bool)
             and math.isfinite(gtol) and gtol >= 0):
         raise ValueError(f"gtol must be a finite number >= 0, got {gtol!r}")

@@ -517,14 +517,11 @@ def _compiled_result(core, Vs, Vd, method, max_iter, rigid, npar, n, fns=None, n
         converged, message = True, "converged"
     else:
         converged, message = pipeline_status(info, max_iter)
-    if arrays is None:
-        R, t, cov_ap, cov, grad = core.R, core.t, core.covariance_apriori, core.covariance, core.gradient
-    else:  # read-only like the core's
-        R, t, cov_ap, cov, grad = (read_only(a) for a in arrays)
-    return SimilarityFit._trusted(
-        R=R, t=t, s=core.s, cost=core.cost, dof=3 * n - (npar if nfit is None else nfit), covariance=cov, covariance_apriori=cov_ap,
-        iterations=info.iterations, converged=converged, message=message, method=method, n_points=n,
-        parameters="rigid" if rigid else "similarity", gradient=grad, warnings=geometry_warnings)
+    if arrays is not None:  # read-only like the core's
+        arrays = tuple(read_only(a) for a in arrays)
+    return SimilarityFit._from_core(core, 3 * n - (npar if nfit is None else nfit), info.iterations, converged,
+                                    message, method, n, "rigid" if rigid else "similarity", geometry_warnings,
+                                    arrays)
 
 
 def _issue_warnings(info, centred=True, stacklevel=4):

@@ -135,17 +135,39 @@ class SimilarityFit(_FitStatistics):
             raise ValueError(f"parameters must be one of {PARAMETER_SETS}, got {self.parameters!r}")
 
     @classmethod
-    def _trusted(cls, R, t, s, cost, dof, covariance, covariance_apriori, iterations, converged, message,
-                 method, n_points, parameters, gradient, warnings):
-        """Build from the core's fresh, read-only float64 arrays without copying them (the fields
-        in their order; what the frozen dataclass's __init__ would store)."""
+    def _from_core(cls, core, dof, iterations, converged, message, method, n_points, parameters, warnings,
+                   arrays=None):
+        """Build from a core result (sim3fit._core.Fit) without the work that can wait: its arrays
+        (R, t, covariance, covariance_apriori, gradient) are made from it when first read, and then
+        kept. `arrays`: (R, t, covariance_apriori, covariance, gradient) given instead (fresh,
+        read-only: computed by the caller)."""
         obj = cls.__new__(cls)
-        obj.__dict__.update(R=R, t=t, s=s, cost=cost, dof=dof, covariance=covariance,
-                            covariance_apriori=covariance_apriori, iterations=iterations, converged=converged,
-                            message=message, method=method, n_points=n_points,
-                            gradient=gradient, warnings=warnings, reevaluations=0, rotation_axis=None,
-                            parameters=parameters)
+        d = obj.__dict__
+        d.update(s=core.s, cost=core.cost, dof=dof, iterations=iterations, converged=converged, message=message,
+                 method=method, n_points=n_points, warnings=warnings, reevaluations=0, rotation_axis=None,
+                 parameters=parameters)
+        if arrays is None:
+            d["_core_fit"] = core
+        else:
+            d.update(zip(("R", "t", "covariance_apriori", "covariance", "gradient"), arrays))
         return obj
+
+    def __getattr__(self, name):
+        # only for attributes not yet in __dict__: the arrays of a result made by _from_core
+        core = self.__dict__.get("_core_fit")
+        if core is None or name not in _CORE_FIELDS:
+            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+        value = getattr(core, name)  # a fresh read-only array (or None: no gradient)
+        self.__dict__[name] = value
+        return value
+
+    def __getstate__(self):
+        # pickles and copies carry the arrays themselves, not the core's object
+        state = dict(self.__dict__)
+        if state.pop("_core_fit", None) is not None:
+            for name in _CORE_FIELDS:
+                state[name] = getattr(self, name)
+        return state
 
     @property
     def transform(self) -> Similarity:
@@ -232,6 +254,13 @@ class SimilarityFit(_FitStatistics):
             f"cost={self.cost:.6g}, dof={self.dof}, converged={self.converged}, "
             f"message={self.message!r})"
         )
+
+
+# The fields a result made from the core reads from it on first use. The dataclass's default for
+# gradient (None) would otherwise stand as a class attribute in front of __getattr__; __init__
+# keeps its default.
+_CORE_FIELDS = ("R", "t", "covariance", "covariance_apriori", "gradient")
+del SimilarityFit.gradient
 
 
 def _skew_rows(v):
