@@ -328,7 +328,28 @@ def test_batch_equals_single_fits_with_seed_plus_b():
         np.testing.assert_array_equal(batch.R[b], one.R)
         np.testing.assert_array_equal(batch.inliers[b], one.inliers)
         assert batch.trials[b] == one.trials and batch.noise_level[b] == one.noise_level
+        # the final fit's statistics and messages, as the single fit has them
+        np.testing.assert_array_equal(batch.covariance[b], one.fit.covariance)
+        np.testing.assert_array_equal(batch.covariance_apriori[b], one.fit.covariance_apriori)
+        np.testing.assert_array_equal(batch.std_errors[b], one.std_errors)
+        assert (batch.dof[b], batch.iterations[b], batch.message[b]) == (one.fit.dof, one.fit.iterations, one.message)
+        assert batch.status[b] == 0 and batch.warnings[b] == one.fit.warnings
     assert batch.converged.all()
+    d = batch.to_dict()
+    assert d["message"] == list(batch.message) and np.array(d["covariance"]).shape == (6, 7, 7)
+
+
+def test_batch_rows_without_a_model_say_why():
+    from sim3fit.robust import fit_similarity_robust_batch
+
+    p, dst, _ = contaminated(61, n=12, fraction=0.3)
+    src = np.stack([p.src, np.zeros((12, 3)) + np.arange(12)[:, None] * [1.0, 2.0, 3.0]])  # row 1 on a line
+    batch = fit_similarity_robust_batch(src, np.stack([dst, 2 * src[1]]), seed=3)
+    assert not batch.converged[1] and batch.status[1] == sim3fit.batch.DEGENERATE
+    assert "every 3-point sample drawn was degenerate" in batch.message[1]
+    with pytest.raises(sim3fit.GeometryError, match="every 3-point sample drawn was degenerate"):
+        sim3fit.fit_similarity_robust(src[1], 2 * src[1], seed=4)
+    assert np.isinf(batch.covariance[1]).all() and batch.converged[0]
 
 
 def test_bad_input_names_the_argument():

@@ -292,43 +292,16 @@ void bind_fit(nb::module_& m) {
           in.counts = counts->data();
         }
         const size_t B = static_cast<size_t>(in.B);
-        const size_t k = static_cast<size_t>(npar);
-        NumpyArray R = new_array({B, 3, 3}), t = new_array({B, 3}), s = new_array({B}), cost = new_array({B}),
-                   cov = new_array({B, k, k}), cov_post = new_array({B, k, k}), grad = new_array({B, 7});
-        // the FitInfo and (Method 2) the FNS run of every problem, one named array per field
-        NumpyArray ratio = new_array({B}), nbad = new_array({B}), collinearity = new_array({B}),
-                   dq = new_array({B}), fns_cost = new_array({B}), best_cost = new_array({B}),
-                   floor = new_array({B}), mu = new_array({B});
-        auto ints = [&] { return owned_array<int64_t>(&B, 1); };
-        auto flags = [&] { return owned_array<bool>(&B, 1); };
-        auto code = ints(), index = ints(), defect = ints(), iterations = ints(), status = ints(),
-             fns_iterations = ints(), reweighting = ints(), fns_status = ints();
-        auto reflection = flags(), singular_h = flags();
+        BatchFitArrays fits(B, npar);
+        // Method 2's FNS run of every problem, one named array per field
+        NumpyArray dq = new_array({B}), fns_cost = new_array({B}), best_cost = new_array({B}), floor = new_array({B}),
+                   mu = new_array({B});
+        auto fns_iterations = owned_array<int64_t>(&B, 1), reweighting = owned_array<int64_t>(&B, 1),
+             fns_status = owned_array<int64_t>(&B, 1);
         {
           nb::gil_scoped_release release;
           fit_batch(in, method, npar, max_iter, gtol, threads, [&](int64_t b, const FitResult& r, const FnsResult& f) {
-            const CoreFit c(r, in.counts ? in.counts[b] : in.N, npar, true);  // inf, never NaN, as for one fit
-            std::copy(&r.R[0][0], &r.R[0][0] + 9, R.data() + 9 * b);
-            std::copy(r.t, r.t + 3, t.data() + 3 * b);
-            s.data()[b] = r.s;
-            cost.data()[b] = c.r.cost;
-            for (int i = 0; i < npar; ++i)
-              for (int j = 0; j < npar; ++j) {
-                cov.data()[(b * npar + i) * npar + j] = c.r.cov[7 * i + j];
-                cov_post.data()[(b * npar + i) * npar + j] = c.post[7 * i + j];
-              }
-            std::copy(r.grad, r.grad + 7, grad.data() + 7 * b);
-            const FitInfo& i = r.info;
-            code.data()[b] = i.code;
-            index.data()[b] = i.index;
-            defect.data()[b] = i.defect;
-            ratio.data()[b] = i.ratio;
-            iterations.data()[b] = i.iterations;
-            status.data()[b] = i.status;
-            nbad.data()[b] = i.nbad;
-            reflection.data()[b] = i.reflection;
-            collinearity.data()[b] = i.collinearity;
-            singular_h.data()[b] = i.singular_h;
+            fits.store(b, CoreFit(r, in.counts ? in.counts[b] : in.N, npar, true));  // inf, never NaN
             fns_iterations.data()[b] = f.iterations;
             reweighting.data()[b] = f.reweighting;
             fns_status.data()[b] = static_cast<int>(f.status);
@@ -340,23 +313,7 @@ void bind_fit(nb::module_& m) {
           });
         }
         nb::dict out;
-        out["R"] = R;
-        out["t"] = t;
-        out["s"] = s;
-        out["cost"] = cost;
-        out["covariance_apriori"] = cov;
-        out["covariance"] = cov_post;
-        out["gradient"] = grad;
-        out["code"] = code;
-        out["index"] = index;
-        out["defect"] = defect;
-        out["ratio"] = ratio;
-        out["iterations"] = iterations;
-        out["status"] = status;
-        out["nbad"] = nbad;
-        out["reflection"] = reflection;
-        out["collinearity"] = collinearity;
-        out["singular_h"] = singular_h;
+        fits.add_to(out);
         out["fns_iterations"] = fns_iterations;
         out["fns_reweighting"] = reweighting;
         out["fns_status"] = fns_status;

@@ -7,6 +7,7 @@
 #include <sim3fit/fit.hpp>
 #include <sim3fit/fns.hpp>
 
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <limits>
@@ -40,6 +41,71 @@ struct CoreFit {
       if (!finite) r.cov[i] = inf;
       post[i] = finite ? eps2 * r.cov[i] : inf;
     }
+  }
+};
+
+// The fields of B fits as named arrays with a leading B (the batches): Fit's R, t, s, cost,
+// covariance_apriori, covariance, gradient and FitInfo's code, index, defect, ratio, iterations,
+// status, nbad, reflection, collinearity, singular_h.
+struct BatchFitArrays {
+  size_t B, k;
+  NumpyArray R, t, s, cost, covariance_apriori, covariance, gradient, ratio, nbad, collinearity;
+  nb::ndarray<nb::numpy, int64_t> code, index, defect, iterations, status;
+  nb::ndarray<nb::numpy, bool> reflection, singular_h;
+
+  BatchFitArrays(size_t B_, int npar)
+      : B(B_), k(static_cast<size_t>(npar)), R(new_array({B, 3, 3})), t(new_array({B, 3})), s(new_array({B})),
+        cost(new_array({B})), covariance_apriori(new_array({B, k, k})), covariance(new_array({B, k, k})),
+        gradient(new_array({B, 7})), ratio(new_array({B})), nbad(new_array({B})), collinearity(new_array({B})),
+        code(owned_array<int64_t>(&B, 1)), index(owned_array<int64_t>(&B, 1)), defect(owned_array<int64_t>(&B, 1)),
+        iterations(owned_array<int64_t>(&B, 1)), status(owned_array<int64_t>(&B, 1)),
+        reflection(owned_array<bool>(&B, 1)), singular_h(owned_array<bool>(&B, 1)) {}
+
+  // problem b's fit (GIL released: only the arrays' memory is written)
+  void store(int64_t b, const CoreFit& c) {
+    const sim3fit::FitResult& r = c.r;
+    std::copy(&r.R[0][0], &r.R[0][0] + 9, R.data() + 9 * b);
+    std::copy(r.t, r.t + 3, t.data() + 3 * b);
+    s.data()[b] = r.s;
+    cost.data()[b] = r.cost;
+    const int64_t kk = static_cast<int64_t>(k);
+    for (int64_t i = 0; i < kk; ++i)
+      for (int64_t j = 0; j < kk; ++j) {
+        covariance_apriori.data()[(b * kk + i) * kk + j] = r.cov[7 * i + j];
+        covariance.data()[(b * kk + i) * kk + j] = c.post[7 * i + j];
+      }
+    std::copy(r.grad, r.grad + 7, gradient.data() + 7 * b);
+    const sim3fit::FitInfo& i = r.info;
+    code.data()[b] = i.code;
+    index.data()[b] = i.index;
+    defect.data()[b] = i.defect;
+    ratio.data()[b] = i.ratio;
+    iterations.data()[b] = i.iterations;
+    status.data()[b] = i.status;
+    nbad.data()[b] = i.nbad;
+    reflection.data()[b] = i.reflection;
+    collinearity.data()[b] = i.collinearity;
+    singular_h.data()[b] = i.singular_h;
+  }
+
+  void add_to(nb::dict& d) const {
+    d["R"] = R;
+    d["t"] = t;
+    d["s"] = s;
+    d["cost"] = cost;
+    d["covariance_apriori"] = covariance_apriori;
+    d["covariance"] = covariance;
+    d["gradient"] = gradient;
+    d["code"] = code;
+    d["index"] = index;
+    d["defect"] = defect;
+    d["ratio"] = ratio;
+    d["iterations"] = iterations;
+    d["status"] = status;
+    d["nbad"] = nbad;
+    d["reflection"] = reflection;
+    d["collinearity"] = collinearity;
+    d["singular_h"] = singular_h;
   }
 };
 

@@ -206,46 +206,35 @@ void bind_robust(nb::module_& m) {
         const RobustOptions o = robust_options(npar, noise_level, chi2, confidence, max_trials,
                                                min_trials, min_inlier_ratio, seed, max_iter);
         const size_t B = static_cast<size_t>(in.B), N = static_cast<size_t>(in.N);
-        NumpyArray R = new_array({B, 3, 3}), t = new_array({B, 3}), s = new_array({B}), cost = new_array({B}),
-                   eps = new_array({B});
+        BatchFitArrays fits(B, npar);
+        NumpyArray eps = new_array({B});
         auto ints = [&] { return owned_array<int64_t>(&B, 1); };
-        auto n_inliers = ints(), trials = ints(), local = ints(), refinements = ints(), stop = ints(), code = ints(),
-             status = ints();
+        auto n_inliers = ints(), trials = ints(), local = ints(), refinements = ints(), stop = ints();
         auto refined = owned_array<bool>(&B, 1);
         MaskOut inliers = new_mask({B, N});
         uint8_t* pm = inliers.data();
         {
           nb::gil_scoped_release release;
           fit_robust_batch(in, o, threads, [&](int64_t b, const RobustResult& r) {
-            std::copy(&r.fit.R[0][0], &r.fit.R[0][0] + 9, R.data() + 9 * b);
-            std::copy(r.fit.t, r.fit.t + 3, t.data() + 3 * b);
-            s.data()[b] = r.fit.s;
-            cost.data()[b] = r.fit.cost;
+            fits.store(b, CoreFit(r.fit, std::max<int64_t>(r.n_inliers, 3), npar, true));
             eps.data()[b] = r.noise_level;
             n_inliers.data()[b] = r.n_inliers;
             trials.data()[b] = r.trials;
             local.data()[b] = r.local_optimisations;
             refinements.data()[b] = r.refinements;
             stop.data()[b] = r.stop;
-            code.data()[b] = r.fit.info.code;
-            status.data()[b] = r.fit.info.status;
             refined.data()[b] = r.refinement_converged;
             for (int64_t i = 0; i < in.N; ++i) pm[b * in.N + i] = r.inlier.empty() ? 0 : r.inlier[static_cast<size_t>(i)];
           });
         }
         nb::dict d;
-        d["R"] = R;
-        d["t"] = t;
-        d["s"] = s;
-        d["cost"] = cost;
+        fits.add_to(d);
         d["noise_level"] = eps;
         d["n_inliers"] = n_inliers;
         d["trials"] = trials;
         d["local_optimisations"] = local;
         d["refinements"] = refinements;
         d["stop"] = stop;
-        d["code"] = code;
-        d["status"] = status;
         d["refinement_converged"] = refined;
         d["inliers"] = inliers;
         return d;
@@ -254,7 +243,7 @@ void bind_robust(nb::module_& m) {
       nb::arg("chi2"), nb::arg("confidence"), nb::arg("max_trials"),
       nb::arg("min_trials"), nb::arg("min_inlier_ratio"), nb::arg("seed"), nb::arg("max_iter"), nb::arg("threads"),
       "fit_robust of B problems in parallel, problem b with seed + b: a dict of named arrays with a leading B: "
-      "R, t, s, cost, noise_level, n_inliers, trials, local_optimisations, refinements, stop (RobustStop), "
-      "code (ProblemCode of the final fit), status (its LmStatus), refinement_converged and inliers (B, N) "
-      "uint8.");
+      "the final ML fits' fields as fit_batch has them (R ... singular_h; covariances over the inliers), "
+      "noise_level (of the inlier test), n_inliers, trials, local_optimisations, refinements, stop "
+      "(RobustStop), refinement_converged and inliers (B, N) uint8.");
 }

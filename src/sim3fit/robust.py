@@ -153,15 +153,8 @@ class RobustFit:
 
     @property
     def message(self) -> str:
-        if self.stop_reason == "confidence":
-            text = (f"{self.trials} trials: an all-inlier sample drawn with confidence {self.confidence:g} "
-                    f"at {self.n_inliers}/{self.n_points} inliers")
-        else:
-            text = (f"max_trials reached ({self.trials}) before an all-inlier sample was drawn with confidence "
-                    f"{self.confidence:g} at {self.n_inliers}/{self.n_points} inliers")
-        if not self.refinement_converged:
-            text += f"; the inlier set still changed after {self.refinements} refits of the final model"
-        return f"{text}; ML fit on the inliers: {self.fit.message}"
+        return _robust_message(self.stop_reason, self.trials, self.confidence, self.n_inliers, self.n_points,
+                               self.refinement_converged, self.refinements, self.fit.message)
 
     def diagnostics(self, src, dst, src_cov=None, dst_cov=None):
         """Per-point diagnostics of all N points against the final fit, the outliers as points
@@ -188,12 +181,31 @@ class RobustFit:
                 f"stop_reason={self.stop_reason!r}, fit={self.fit!r})")
 
 
-def _raise_no_model(stop, n):
+def _robust_message(stop_reason, trials, confidence, n_inliers, n_points, refinement_converged, refinements,
+                    fit_message):
+    """The message of a robust fit: how the sampling stopped, then the final ML fit's message."""
+    if stop_reason == "confidence":
+        text = (f"{trials} trials: an all-inlier sample drawn with confidence {confidence:g} "
+                f"at {n_inliers}/{n_points} inliers")
+    else:
+        text = (f"max_trials reached ({trials}) before an all-inlier sample was drawn with confidence "
+                f"{confidence:g} at {n_inliers}/{n_points} inliers")
+    if not refinement_converged:
+        text += f"; the inlier set still changed after {refinements} refits of the final model"
+    return f"{text}; ML fit on the inliers: {fit_message}"
+
+
+def _no_model_error(stop, n):
+    """The error of a robust fit that found no model (stop NO_MODEL or FEW_INLIERS)."""
     if stop == _core.RobustStop.NO_MODEL:
-        raise GeometryError("src/dst: every 3-point sample drawn was degenerate (nearly collinear points): no "
-                            "hypothesis to test; the points may lie on a line")
-    raise ValueError(f"no model with 3 or more inliers among the {n} points: give noise_level, or check the "
-                     "covariances (a point whose s²·R·V0[r]·Rᵀ + V0[r'] is singular is never an inlier)")
+        return GeometryError("src/dst: every 3-point sample drawn was degenerate (nearly collinear points): no "
+                             "hypothesis to test; the points may lie on a line")
+    return ValueError(f"no model with 3 or more inliers among the {n} points: give noise_level, or check the "
+                      "covariances (a point whose s²·R·V0[r]·Rᵀ + V0[r'] is singular is never an inlier)")
+
+
+def _raise_no_model(stop, n):
+    raise _no_model_error(stop, n)
 
 
 def fit_similarity_robust(src, dst, src_cov=None, dst_cov=None, *, noise_level=None, inlier_probability=0.999,
@@ -285,8 +297,13 @@ def fit_similarity_robust(src, dst, src_cov=None, dst_cov=None, *, noise_level=N
 class RobustFitBatch:
     """The results of :func:`fit_similarity_robust_batch` as arrays over B problems: R (B, 3, 3),
     t (B, 3), s (B,), cost (B,) (J of the final ML fit over the inliers), inliers (B, N) bool,
-    n_inliers (B,), trials (B,), noise_level (B,) (ε of the inlier test), stop_reason (B strings),
-    converged (B,) (the final ML fit converged, on a consistent inlier set)."""
+    n_inliers (B,), trials (B,), noise_level (B,) (ε of the inlier test, as RobustFit's),
+    stop_reason (B strings), converged (B,) (the final ML fit converged, on a consistent inlier
+    set); and, as for SimilarityFitBatch, the final fits' dof (B,) (3·n_inliers − 7, − 6 rigid),
+    covariance and covariance_apriori (B, 7, 7) (6×6 rigid; inf where there is no fit),
+    iterations (B,), status (B,) (the LM's, or 10 bad input, 11 degenerate: no model), message
+    (B strings, as RobustFit.message) and warnings (B tuples: the final fits' GeometryWarning
+    texts, collected, not issued)."""
 
     R: np.ndarray
     t: np.ndarray
@@ -298,6 +315,31 @@ class RobustFitBatch:
     noise_level: np.ndarray
     stop_reason: tuple
     converged: np.ndarray
+    dof: np.ndarray = None
+    covariance: np.ndarray = None
+    covariance_apriori: np.ndarray = None
+    iterations: np.ndarray = None
+    status: np.ndarray = None
+    message: tuple = ()
+    warnings: tuple = ()
+    parameters: str = "similarity"
+
+    @property
+    def std_errors(self) -> np.ndarray:
+        """sqrt(diag(covariance)) of each final fit (B, 7)."""
+        return read_only(np.sqrt(np.clip(np.diagonal(self.covariance, axis1=-2, axis2=-1), 0.0, None)))
+
+    def to_dict(self) -> dict:
+        """JSON-ready: every field as lists (the same keys as SimilarityFitBatch.to_dict where the
+        concepts are shared)."""
+        d = {}
+        for name in ("R", "t", "s", "cost", "dof", "covariance", "covariance_apriori", "std_errors", "iterations",
+                     "converged", "status", "inliers", "n_inliers", "trials", "noise_level"):
+            d[name] = np.asarray(getattr(self, name)).tolist()
+        d["message"], d["stop_reason"] = list(self.message), list(self.stop_reason)
+        d["warnings"] = [list(w) for w in self.warnings]
+        d["parameters"] = self.parameters
+        return d
 
     def __len__(self):
         return self.R.shape[0]
@@ -335,11 +377,52 @@ def fit_similarity_robust_batch(src, dst, src_cov=None, dst_cov=None, *, noise_l
     npar = 6 if rigid else 7
     out = _core.fit_robust_batch(src, dst, Vs, Vd, npar, **opts, threads=nthreads)
     stop = out["stop"]
+    fitted = stop <= int(_core.RobustStop.MAX_TRIALS)
     converged = ((out["code"] == _core.ProblemCode.OK) & (out["status"] == _core.LmStatus.CONVERGED)
-                 & out["refinement_converged"] & (stop <= int(_core.RobustStop.MAX_TRIALS)))
+                 & ~out["singular_h"] & out["refinement_converged"] & fitted)
+    status, messages, warns = _batch_outcomes(out, Vs, Vd, fitted, opts, N)
     return RobustFitBatch(R=read_only(out["R"]), t=read_only(out["t"]), s=read_only(out["s"]), cost=read_only(out["cost"]),
                           inliers=read_only(out["inliers"].view(bool), None),
                           n_inliers=read_only(out["n_inliers"], None), trials=read_only(out["trials"], None),
                           noise_level=read_only(out["noise_level"]),
                           stop_reason=tuple(_STOP_NAMES[_core.RobustStop(k)] for k in stop),
-                          converged=read_only(converged, None))
+                          converged=read_only(converged, None),
+                          dof=read_only(np.where(fitted, 3 * out["n_inliers"] - npar, 0), None),
+                          covariance=read_only(out["covariance"]), covariance_apriori=read_only(out["covariance_apriori"]),
+                          iterations=read_only(out["iterations"], None), status=read_only(status, None),
+                          message=messages, warnings=warns, parameters="rigid" if rigid else "similarity")
+
+
+def _batch_outcomes(out, Vs, Vd, fitted, opts, N):
+    """(status, messages, warnings) of the rows of a robust batch, by the single fit's rules: its
+    no-model errors, the final fit's problem codes (on the inliers), LM status and warnings."""
+    from .batch import BAD_INPUT, DEGENERATE, _RowInfo
+    from .fit import _GEOMETRY_CODES, pipeline_problem, pipeline_status, pipeline_warnings
+
+    B = out["stop"].shape[0]
+    status = out["status"].copy()
+    messages, warns = [""] * B, [()] * B
+    for b in range(B):
+        stop = _core.RobustStop(int(out["stop"][b]))
+        if not fitted[b]:
+            status[b] = DEGENERATE if stop == _core.RobustStop.NO_MODEL else BAD_INPUT
+            messages[b] = str(_no_model_error(stop, N))
+            continue
+        row = _RowInfo(out, b)
+        inliers = np.flatnonzero(out["inliers"][b])
+        if row.index >= 0 and row.index < inliers.size:  # the final fit's point, among all N
+            row.index = int(inliers[row.index])
+        vs, vd = (V[b if V.shape[0] > 1 else 0] for V in (Vs, Vd))
+        problem = pipeline_problem(row, vs, vd)
+        if problem is not None:
+            status[b] = DEGENERATE if row.code in _GEOMETRY_CODES else BAD_INPUT
+            messages[b] = f"the {int(out['n_inliers'][b])} inliers of the robust fit: {problem}"
+            continue
+        fit_message = pipeline_status(row, opts["max_iter"])[1]
+        if row.singular_h and status[b] == _core.LmStatus.CONVERGED:
+            status[b] = _core.LmStatus.SINGULAR_HESSIAN
+        messages[b] = _robust_message(_STOP_NAMES[stop], int(out["trials"][b]), opts["confidence"],
+                                      int(out["n_inliers"][b]), N, bool(out["refinement_converged"][b]),
+                                      int(out["refinements"][b]), fit_message)
+        warns[b] = pipeline_warnings(row)
+    return status, tuple(messages), tuple(warns)
