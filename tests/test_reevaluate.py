@@ -164,3 +164,19 @@ def test_the_model_gets_read_only_copies_and_its_defects_are_its_own():
     nan[2, 0, 0] = np.nan
     with pytest.raises(ValueError, match=r"^covariance_model returned a bad dst_cov: dst_cov contains NaN"):
         sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov, covariance_model=lambda a, b: (p.src_cov, nan))
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-12, 1e-7, 1e-3, 0.3, 1.4, 1.7, 3.0])
+def test_the_rounds_rotation_vector_is_scipys(angle):
+    """parameter_move's log map (atan2 of the skew part and the trace) against scipy's, from
+    turns of rounding size to past 90° (where it hands over to scipy)."""
+    from scipy.spatial.transform import Rotation
+
+    from sim3fit._reevaluate import _rotation_vector
+
+    rng = np.random.default_rng(int(angle * 1e3) + 7)
+    w = rng.normal(size=3)
+    w *= angle / np.linalg.norm(w)
+    D = Rotation.from_rotvec(w).as_matrix()
+    np.testing.assert_allclose(_rotation_vector(D), Rotation.from_matrix(D).as_rotvec(), rtol=1e-12,
+                               atol=1e-15 * max(angle, 1e-300))

@@ -149,9 +149,12 @@ def test_branch_free_covariance_check_agrees_with_defect():
     np.testing.assert_array_equal(got, expected)
     # both outcomes are exercised, and each defect kind is among the rejected
     assert set(kinds) == set(_core.DefectKind)
-    # the same verdicts as the public layer's numpy checks (sim3fit._validate)
+    # the same verdicts from the check the public layer calls (sim3fit._validate, all matrices at
+    # once) and from its slow numpy twin
+    import twins
     from sim3fit._validate import covariance_defects
     np.testing.assert_array_equal(covariance_defects(V), [int(k) for k in kinds])
+    np.testing.assert_array_equal(twins.covariance_defects(V), [int(k) for k in kinds])
 
 
 def test_concurrent_large_fits_from_python_threads():

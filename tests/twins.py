@@ -78,3 +78,33 @@ def unpack(evaluation):
     _core.evaluate returns, and LmRun.evaluation)."""
     e = evaluation
     return float(e.cost), float(e.jscale), int(e.nbad), np.array(e.gradient), np.array(e.hessian)
+
+
+def covariance_defects(a):
+    """The numpy twin of the core's covariance check (checks.hpp, sim3fit._core.covariance_defects):
+    per matrix of a (M, 3, 3) 0, or the DefectKind. Each matrix is divided by its largest entry
+    so that its minors cannot overflow; PSD ⇔ every principal minor ≥ 0 to a tolerance relative
+    to the unit largest entry, the 3×3 one relative to the sum of the 2×2 ones."""
+    from sim3fit import _core
+
+    K = _core.DefectKind
+    codes = np.zeros(a.shape[0], dtype=np.int8)
+    finite = np.isfinite(a).all(axis=(1, 2))
+    a = np.where(finite[:, None, None], a, 0.0)
+    raw_scale = np.abs(a).max(axis=(1, 2))
+    out_of_range = (raw_scale != 0) & ((raw_scale < _core.RANGE_MIN) | (raw_scale > _core.RANGE_MAX))
+    a = a / np.where(raw_scale > 0, raw_scale, 1.0)[:, None, None]
+    d0, d1, d2 = a[:, 0, 0], a[:, 1, 1], a[:, 2, 2]
+    asym = np.maximum.reduce([np.abs(a[:, 0, 1] - a[:, 1, 0]), np.abs(a[:, 0, 2] - a[:, 2, 0]),
+                              np.abs(a[:, 1, 2] - a[:, 2, 1])])
+    o01, o02, o12 = a[:, 0, 1], a[:, 0, 2], a[:, 1, 2]
+    m01, m02, m12 = d0 * d1 - o01**2, d0 * d2 - o02**2, d1 * d2 - o12**2
+    det = d0 * m12 - o01 * (o01 * d2 - o12 * o02) + o02 * (o01 * o12 - d1 * o02)
+    neg = det < -_core.PSD_TOL * np.maximum(m01 + m02 + m12, 1e-5)
+    for m in (d0, d1, d2, m01, m02, m12):
+        neg |= m < -_core.PSD_TOL
+    codes[neg] = int(K.NOT_PSD)
+    codes[asym > _core.SYM_TOL] = int(K.ASYMMETRIC)
+    codes[out_of_range] = int(K.RANGE)
+    codes[~finite] = int(K.NONFINITE)
+    return codes

@@ -117,6 +117,22 @@ void bind_fit(nb::module_& m) {
   m.attr("GTOL_LIMIT") = lm_detail::kGtolLimit;
 
   m.def(
+      "covariance_defects",
+      [](const CArray& V) {
+        if (V.ndim() != 3 || V.shape(1) != 3 || V.shape(2) != 3) throw nb::value_error("V must have shape (M, 3, 3)");
+        const size_t M = V.shape(0);
+        auto codes = owned_array<int8_t>(&M, 1);
+        {
+          nb::gil_scoped_release release;
+          for (size_t i = 0; i < M; ++i) codes.data()[i] = static_cast<int8_t>(covariance_defect(V.data() + 9 * i));
+        }
+        return codes;
+      },
+      nb::arg("V"),
+      "The DefectKind of each matrix of V (M, 3, 3) as int8 (0: usable), by the check of checks.hpp that every "
+      "fit runs: finite, of a usable size, symmetric and positive semi-definite to the tolerances.");
+
+  m.def(
       "fit_ml",
       [](const CArray& src, const CArray& dst, const CArray& Vs, const CArray& Vd, int npar, int max_iter,
          double gtol, int threads, int rotation_axis) {

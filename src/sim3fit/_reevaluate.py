@@ -34,13 +34,25 @@ def estimated_true_points(R, t, s, src, dst, src_cov, dst_cov):
     return src_true, dst_true
 
 
+def _rotation_vector(D):
+    """ω with exp([ω]×) = D, for the small turns between rounds: from the skew part
+    w = vee(D − Dᵀ)/2 = sin θ·axis and cos θ = (tr D − 1)/2 (atan2 keeps small angles exact);
+    past 90° (never between rounds) scipy's, which is exact there too."""
+    w = 0.5 * np.array([D[2, 1] - D[1, 2], D[0, 2] - D[2, 0], D[1, 0] - D[0, 1]])
+    c = 0.5 * (D[0, 0] + D[1, 1] + D[2, 2] - 1.0)
+    sin = float(np.sqrt(w @ w))
+    if c < 0.0:
+        from scipy.spatial.transform import Rotation
+
+        return Rotation.from_matrix(D).as_rotvec()
+    return w if sin == 0.0 else w * (np.arctan2(sin, c) / sin)
+
+
 def parameter_move(new, old):
     """The largest change of the free parameters from `old` to `new` in units of new's standard
     errors: ω of R_new·R_oldᵀ (the left perturbation of docs/conventions.md) — or θ = aᵀω about a
     fixed rotation_axis a, whose ω has no other direction — then t, then s unless fixed."""
-    from scipy.spatial.transform import Rotation
-
-    omega = Rotation.from_matrix(new.R @ old.R.T).as_rotvec()
+    omega = _rotation_vector(new.R @ old.R.T)
     d = np.concatenate([omega, new.t - old.t, [new.s - old.s]])[: new.std_errors.size]
     C = new.covariance
     if new.rotation_axis is not None:  # (θ, t, s): the rotation has one parameter

@@ -12,11 +12,6 @@ from . import _core
 
 __all__ = ["as_points", "as_covariances", "GeometryError", "OptionError", "PointError", "LM_STATUS_MESSAGES"]
 
-# Relative tolerances for symmetric / PSD tests of covariance matrices (as given, before scaling).
-_SYM_TOL = _core.SYM_TOL
-_PSD_TOL = _core.PSD_TOL
-
-
 class GeometryError(ValueError):
     """The point configuration does not determine the transformation (coincident, collinear)."""
 
@@ -175,32 +170,10 @@ def range_message(name, magnitude):
 
 def covariance_defects(a):
     """Per matrix of a (M, 3, 3): 0 if symmetric PSD (to a relative tolerance) and of a usable
-    size, else NONFINITE, OUT_OF_RANGE, ASYMMETRIC or NOT_PSD.
-
-    The tests run on each matrix divided by its largest entry, so that its minors cannot overflow."""
-    codes = np.zeros(a.shape[0], dtype=np.int8)
-    finite = np.isfinite(a).all(axis=(1, 2))
-    a = np.where(finite[:, None, None], a, 0.0)
-    raw_scale = np.abs(a).max(axis=(1, 2))
-    out_of_range = (raw_scale != 0) & ((raw_scale < RANGE_MIN) | (raw_scale > RANGE_MAX))
-    a = a / np.where(raw_scale > 0, raw_scale, 1.0)[:, None, None]
-    d0, d1, d2 = a[:, 0, 0], a[:, 1, 1], a[:, 2, 2]
-    asym = np.maximum.reduce([np.abs(a[:, 0, 1] - a[:, 1, 0]), np.abs(a[:, 0, 2] - a[:, 2, 0]),
-                              np.abs(a[:, 1, 2] - a[:, 2, 1])])
-    # PSD <=> every principal minor >= 0, to a tolerance relative to the unit largest entry; the
-    # 3x3 one relative to the sum of the 2x2 ones, so that it bounds the smallest eigenvalue
-    # (cpp/include/sim3fit/checks.hpp, det_scale, says why)
-    o01, o02, o12 = a[:, 0, 1], a[:, 0, 2], a[:, 1, 2]
-    m01, m02, m12 = d0 * d1 - o01**2, d0 * d2 - o02**2, d1 * d2 - o12**2
-    det = d0 * m12 - o01 * (o01 * d2 - o12 * o02) + o02 * (o01 * o12 - d1 * o02)
-    neg = det < -_PSD_TOL * np.maximum(m01 + m02 + m12, 1e-5)
-    for m in (d0, d1, d2, m01, m02, m12):
-        neg |= m < -_PSD_TOL
-    codes[neg] = NOT_PSD
-    codes[asym > _SYM_TOL] = ASYMMETRIC
-    codes[out_of_range] = OUT_OF_RANGE
-    codes[~finite] = NONFINITE
-    return codes
+    size, else NONFINITE, OUT_OF_RANGE, ASYMMETRIC or NOT_PSD — the core's check (checks.hpp),
+    the one every fit runs, so that a matrix refused here is refused there and only there."""
+    a = np.ascontiguousarray(a, dtype=np.float64)
+    return _core.covariance_defects(a.reshape(-1, 3, 3))
 
 
 COVARIANCE_FORMS = ("a scalar variance", "(N,) variances", "(N, 3) per-axis variances", "(3, 3)",
