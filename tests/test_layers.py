@@ -17,7 +17,7 @@ MOVED = {"helmert": "geodesy.helmert", "sinex": "geodesy.sinex"}
 
 # From the bottom. A module may import from its own layer and the ones before it.
 LAYERS = [
-    ("base", ["_core", "_cpu", "_core_testing", "_arrays", "_numbers", "_validate", "_provided"]),
+    ("base", ["_core", "_cpu", "_core_testing", "_arrays", "_numbers", "_validate", "_covariances", "_provided"]),
     ("model", ["transform", "results"]),
     ("estimators", ["_fns", "_reevaluate", "_correlated", "_translation", "fit", "batch", "diagnostics", "robust",
                     "dask", "problems"]),

@@ -44,8 +44,8 @@ import scipy.linalg as sla
 
 from . import _core
 from ._core import ProblemCode
-from ._validate import (BLAS_LAPACK, GeometryError, GeometryWarning, as_covariances, as_points, dense_covariance,
-                        is_dense_covariance)
+from ._covariances import classify_pair, per_point
+from ._validate import BLAS_LAPACK, GeometryError, GeometryWarning, as_points
 
 __all__ = ["fit_similarity_correlated", "correlated_cost"]
 
@@ -62,30 +62,28 @@ _NO_COVARIANCE = np.zeros(0)
 
 
 class _Side:
-    """One set's covariance, classified once: "zero" (exact points), "blocks" (N, 3, 3) or
-    "dense" (3N, 3N), in the user's units; ``core`` is the array the core takes (empty for zero)
-    and ``blocks`` the diagonal blocks (the per-point start)."""
+    """One set's covariance as the dense core takes it, from its checked Covariance: "zero"
+    (exact points), "blocks" (N, 3, 3) or "dense" (3N, 3N), in the user's units; ``core`` is the
+    array the core takes (empty for zero) and ``blocks`` the diagonal blocks (the per-point start)."""
 
-    def __init__(self, c, name, n, other, other_given):
-        if is_dense_covariance(c):
-            a = dense_covariance(c, name, n)  # exactly symmetric: the core reads either triangle
-            self.kind = "zero" if not a.any() else "dense"
-            self.blocks = np.ascontiguousarray(a.reshape(n, 3, n, 3)[np.arange(n), :, np.arange(n), :])
-        else:
-            a = np.ascontiguousarray(np.broadcast_to(as_covariances(c, name, n, other, other_given), (n, 3, 3)))
-            self.kind = "zero" if not a.any() else "blocks"
-            self.blocks = a
+    def __init__(self, cov):
+        self.kind = "zero" if cov.is_zero else "dense" if cov.is_dense else "blocks"
+        self.blocks = cov.blocks()
+        # a checked dense matrix is exactly symmetric: the core reads either triangle
+        a = cov.array if cov.is_dense else self.blocks
         self.core = _NO_COVARIANCE if self.kind == "zero" else np.ascontiguousarray(a)
 
 
 def _sides(src, dst, src_cov, dst_cov):
+    """The points, fully checked, and the _Side of each covariance (raw or classified)."""
     src = as_points(src, "src")
     dst = as_points(dst, "dst")
     if src.shape != dst.shape:
         raise ValueError(f"src and dst must have the same shape, got {src.shape} and {dst.shape}")
     n = src.shape[0]
-    return (src, dst, _Side(src_cov, "src_cov", n, "dst_cov", dst_cov is not None),
-            _Side(dst_cov, "dst_cov", n, "src_cov", src_cov is not None))
+    src_cov, dst_cov = classify_pair(src_cov, dst_cov, n)
+    # checked in turn, src first (the per-point ones too: this module computes with them)
+    return src, dst, _Side(src_cov.check()), _Side(dst_cov.check())
 
 
 def _per_point_start(fit_similarity, src, dst, src_side, dst_side, parameters, init, max_iter):
@@ -93,15 +91,15 @@ def _per_point_start(fit_similarity, src, dst, src_side, dst_side, parameters, i
     eigenvalues of rounding clipped), which also checks the geometry; Method 1 where those blocks
     give no usable weight. Returns (R, t, s, geometry warnings)."""
 
-    def blocks(side):
+    def blocks(side, name):  # made here, so no argument to classify: the per-point value at once
         w, U = np.linalg.eigh(0.5 * (side.blocks + side.blocks.transpose(0, 2, 1)))
-        return np.einsum("aij,aj,akj->aik", U, np.clip(w, 0.0, None), U)
+        return per_point(name, np.einsum("aij,aj,akj->aik", U, np.clip(w, 0.0, None), U))
 
     with _warnings.catch_warnings(record=True) as caught:
         _warnings.simplefilter("always")
         try:
-            f = fit_similarity(src, dst, blocks(src_side), blocks(dst_side), parameters=parameters, init=init,
-                               max_iter=max_iter)
+            f = fit_similarity(src, dst, blocks(src_side, "src_cov"), blocks(dst_side, "dst_cov"),
+                               parameters=parameters, init=init, max_iter=max_iter)
         except GeometryError:
             raise
         except ValueError:  # e.g. blocks singular together although the full Σ is not
@@ -113,14 +111,19 @@ def _per_point_start(fit_similarity, src, dst, src_side, dst_side, parameters, i
 def fit_similarity_correlated(src, dst, src_cov, dst_cov, *, per_point_fit, method="ml", parameters="similarity",
                               init=None, max_iter=100, gtol=0.0):
     """Method 3 (ML) with src_cov and/or dst_cov given as one (3N, 3N) matrix (point-major), the
-    other in any form of fit_similarity. Options as validated by fit_similarity; per_point_fit is
-    fit_similarity itself, which gives the start (passed in: this module sits below it).
+    other in any form of fit_similarity, either raw or classified (sim3fit._covariances). Options
+    as validated by fit_similarity; per_point_fit is fit_similarity itself, which gives the start
+    (passed in: this module sits below it).
 
     Returns (the core's Fit, as fit_ml returns it, and the start's geometry warnings): J of the
     cost above, H⁻¹ over (ω, t, s) [rad, user units, 1], for fit_similarity to make the
     SimilarityFit of every other fit (dof = 3N − 7, 3N − 6 rigid)."""
+    src, dst = as_points(src, "src"), as_points(dst, "dst")
+    if src.shape != dst.shape:
+        raise ValueError(f"src and dst must have the same shape, got {src.shape} and {dst.shape}")
+    src_cov, dst_cov = classify_pair(src_cov, dst_cov, src.shape[0])
     if method != "ml":
-        name = "src_cov" if is_dense_covariance(src_cov) else "dst_cov"
+        name = "src_cov" if src_cov.is_dense else "dst_cov"
         raise ValueError(f"method {method!r} takes per-point covariances; {name} of shape (3N, 3N), correlating "
                          "all points, is fitted by method 'ml' only")
     src, dst, src_side, dst_side = _sides(src, dst, src_cov, dst_cov)

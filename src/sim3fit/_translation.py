@@ -31,8 +31,8 @@ import math
 import numpy as np
 
 from ._correlated import _PIVOT_TOL, _inverse_jacobi, _potrf, _potrs
-from ._validate import dense_covariance, is_dense_covariance
-from ._validate import as_covariances, as_points
+from ._covariances import classify_pair
+from ._validate import as_points
 from .results import SimilarityFit
 
 __all__ = ["fit_translation", "MIN_POINTS"]
@@ -69,21 +69,21 @@ def _per_point(d, Vs, Vd):
     return t, 0.5 * float(np.einsum("ai,ai->", e, We)), 0.5 * (H + H.T), -We.sum(axis=0)
 
 
-def _dense_side(c, name, n, other, other_given):
-    if is_dense_covariance(c):
-        return dense_covariance(c, name, n)
-    blocks = np.broadcast_to(as_covariances(c, name, n, other, other_given), (n, 3, 3))
+def _dense_side(cov, n):
+    """A checked Covariance as a (3n, 3n) array of its own (the sum is made in it)."""
+    if cov.is_dense:
+        return np.array(cov.array)
     out = np.zeros((3 * n, 3 * n))
     idx = np.arange(n)
-    out.reshape(n, 3, n, 3)[idx, :, idx, :] = blocks
+    out.reshape(n, 3, n, 3)[idx, :, idx, :] = np.broadcast_to(cov.array, (n, 3, 3))
     return out
 
 
-def _correlated(d, src_cov, dst_cov):
-    """(t̂, J, H, ∇_t J) with Σ = V + V' dense (3N, 3N)."""
+def _correlated(d, Vs, Vd):
+    """(t̂, J, H, ∇_t J) with Σ = V + V' dense (3N, 3N); Vs, Vd checked Covariances."""
     n = d.shape[0]
-    S = _dense_side(src_cov, "src_cov", n, "dst_cov", dst_cov is not None)
-    S += _dense_side(dst_cov, "dst_cov", n, "src_cov", src_cov is not None)
+    S = _dense_side(Vs, n)
+    S += _dense_side(Vd, n)
     diag = np.diag(S).copy()
     if not (diag.min() > 0.0):
         raise ValueError(_SINGULAR_DENSE)
@@ -107,7 +107,7 @@ def _correlated(d, src_cov, dst_cov):
 
 def fit_translation(src, dst, src_cov, dst_cov) -> SimilarityFit:
     """The ML translation dst ≈ src + t (module docstring); covariances in any form of
-    fit_similarity, including (3N, 3N). Returns a SimilarityFit (R = I, s = 1, dof = 3N − 3,
+    fit_similarity, including (3N, 3N), raw or classified (sim3fit._covariances). Returns a SimilarityFit (R = I, s = 1, dof = 3N − 3,
     covariances (6, 6) over (ω, t) [rad, user units] with zero ω rows and columns)."""
     src = as_points(src, "src", MIN_POINTS)
     dst = as_points(dst, "dst", MIN_POINTS)
@@ -115,12 +115,12 @@ def fit_translation(src, dst, src_cov, dst_cov) -> SimilarityFit:
         raise ValueError(f"src and dst must have the same shape, got {src.shape} and {dst.shape}")
     n = src.shape[0]
     d = dst - src
-    if is_dense_covariance(src_cov) or is_dense_covariance(dst_cov):
-        t, J, H, g = _correlated(d, src_cov, dst_cov)
+    # checked in turn, src first: the sums below are made here, not by the core
+    Vs, Vd = classify_pair(src_cov, dst_cov, n, check=True)
+    if Vs.is_dense or Vd.is_dense:
+        t, J, H, g = _correlated(d, Vs, Vd)
     else:
-        Vs = as_covariances(src_cov, "src_cov", n, "dst_cov", dst_cov is not None)
-        Vd = as_covariances(dst_cov, "dst_cov", n, "src_cov", src_cov is not None)
-        t, J, H, g = _per_point(d, Vs, Vd)
+        t, J, H, g = _per_point(d, Vs.array, Vd.array)
     Hinv = _inverse_jacobi(H)
     dof = 3 * n - 3
     cov_ap = np.zeros((6, 6))

@@ -224,31 +224,38 @@ def covariance_array(c, name, n, other=None, other_given=False):
     * (3, 3): one matrix for every point — also when n = 3 (a (3, 3) array is never read as
       three per-axis rows); (n, 3, 3): one per point.
     A (3, n) array gets a hint to transpose it."""
+    return per_point_form(c, name, n, other, other_given)[1]
+
+
+def per_point_form(c, name, n, other=None, other_given=False):
+    """(form, array) of :func:`covariance_array`: the form is "identity" (None), "scalar",
+    "variances" (n,), "axes" (n, 3), "shared" (3, 3) or (1, 3, 3), or "per_point" (n, 3, 3)."""
     if c is None:
         if other_given:
             raise ValueError(_missing_message(name, other))
-        return np.eye(3).reshape(1, 3, 3)
+        return "identity", np.eye(3).reshape(1, 3, 3)
     a = c if type(c) is np.ndarray and c.dtype == np.float64 else _as_float_array(c, name)
     if a.ndim == 3:
         if a.shape[1:] == (3, 3) and a.shape[0] in (1, n):
-            return a  # any layout: C order is made where it is read (the binding, np.ascontiguousarray)
+            # any layout: C order is made where it is read (the binding, np.ascontiguousarray)
+            return ("per_point" if a.shape[0] == n else "shared"), a
     elif a.shape == (3, 3):
-        return np.ascontiguousarray(a).reshape(1, 3, 3)
+        return "shared", np.ascontiguousarray(a).reshape(1, 3, 3)
     elif a.ndim == 0 or a.shape == (1,):
         v = float(a.reshape(()))
         if not (v >= 0.0) or not np.isfinite(v):
             raise ValueError(f"{name} as a scalar is a variance and must be finite and >= 0, got {v!r}")
-        return (v * np.eye(3)).reshape(1, 3, 3)
+        return "scalar", (v * np.eye(3)).reshape(1, 3, 3)
     elif a.shape == (n,):
         out = np.zeros((n, 3, 3))
         for k in range(3):
             out[:, k, k] = a
-        return out
+        return "variances", out
     elif a.shape == (n, 3):
         out = np.zeros((n, 3, 3))
         for k in range(3):
             out[:, k, k] = a[:, k]
-        return out
+        return "axes", out
     hint = ""
     if a.shape == (3, n) or a.shape == (3, 3, n):
         hint = f"; did you mean {name}.T?" if a.ndim == 2 else f"; did you mean {name}.transpose(2, 0, 1)?"
@@ -259,7 +266,12 @@ def covariance_array(c, name, n, other=None, other_given=False):
 def as_covariances(c, name, n, other=None, other_given=False) -> np.ndarray:
     """(n, 3, 3) or shared (1, 3, 3) C-contiguous float64 symmetric PSD matrices from any form of
     :func:`covariance_array`, checked (NaN, range, symmetry, PSD) with the offending index."""
-    a = covariance_array(c, name, n, other, other_given)
+    return checked_covariances(covariance_array(c, name, n, other, other_given), name)
+
+
+def checked_covariances(a, name) -> np.ndarray:
+    """a (M, 3, 3) as a C-contiguous array, checked (NaN, range, symmetry, PSD); the error names
+    `name` and the offending index."""
     a = np.ascontiguousarray(a)
     codes = covariance_defects(a)
     if codes.any():
@@ -287,7 +299,8 @@ def is_dense_covariance(c) -> bool:
     """True when c looks like one full (3N, 3N) matrix over all points (square, 2-D, side a
     multiple of 3 and at least 9): the form fit_similarity hands to this module. Anything else
     (None, scalars, (N,), (N, 3), (3, 3), (N, 3, 3), unconvertible input) is left to the
-    per-point checks."""
+    per-point checks. Called by sim3fit._covariances.classify only: every other module asks the
+    classified value (Covariance.is_dense)."""
     if c is None:
         return False
     if type(c) is np.ndarray:

@@ -17,11 +17,11 @@ from ._core import LmStatus, ProblemCode
 
 from ._arrays import read_only
 from ._correlated import fit_similarity_correlated
+from ._covariances import classify, classify_pair
 from ._fns import fns_outcome
 from ._validate import (DEFECT_MESSAGES, LM_STATUS_MESSAGES, NEAR_COLLINEAR_RATIO, RANGE_MAX, GeometryError,
-                        GeometryWarning, _as_float_array, as_covariances, as_points, check_gtol, check_max_iter,
-                        coincident_message, collinear_message, covariance_array, is_dense_covariance,
-                        nonfinite_error, not_psd_problem, parameter_set, point_error, points_shape_message,
+                        GeometryWarning, _as_float_array, as_points, check_gtol, check_max_iter,
+                        coincident_message, collinear_message, nonfinite_error, not_psd_problem, parameter_set, point_error, points_shape_message,
                         range_error, thread_count)
 from .results import RotationFit, SimilarityFit
 from .transform import Similarity
@@ -198,21 +198,26 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
     if init is not None:
         _check_init(init)
     nthreads = thread_count(threads)
-    if is_dense_covariance(src_cov) or is_dense_covariance(dst_cov):  # correlated points: _correlated.py
-        if rotation_axis is not None:
-            raise ValueError("rotation_axis is not available with a (3N, 3N) covariance; give per-point covariances")
-        fields, start_warnings = fit_similarity_correlated(src, dst, src_cov, dst_cov, per_point_fit=fit_similarity,
-                                                           method=method, parameters=parameters, init=init,
-                                                           max_iter=max_iter, gtol=gtol)
-        return _compiled_result(fields, None, None, "ml", max_iter, rigid, 6 if rigid else 7, np.shape(src)[0],
-                                warnings=start_warnings)
+    axis = None
     if rotation_axis is not None:
         if method != "ml":
             raise ValueError(f"rotation_axis is an option of method 'ml', got method {method!r}")
-        return _fit_about_axis(src, dst, src_cov, dst_cov, _unit_axis(rotation_axis), rigid, init,
-                               max_iter, gtol, nthreads)
-    src, dst, Vs, Vd = _compiled_inputs(src, dst, src_cov, dst_cov)
+        axis = _unit_axis(rotation_axis)
+    # the one classification of the covariances (sim3fit._covariances): every path below takes it
+    src, dst = _compiled_points(src, dst)
     n = src.shape[0]
+    Vs, Vd = classify_pair(src_cov, dst_cov, n)
+    if Vs.is_dense or Vd.is_dense:  # correlated points: _correlated.py
+        if axis is not None:
+            raise ValueError("rotation_axis is not available with a (3N, 3N) covariance; give per-point covariances")
+        fields, start_warnings = fit_similarity_correlated(src, dst, Vs, Vd, per_point_fit=fit_similarity,
+                                                           method=method, parameters=parameters, init=init,
+                                                           max_iter=max_iter, gtol=gtol)
+        return _compiled_result(fields, None, None, "ml", max_iter, rigid, 6 if rigid else 7, n,
+                                warnings=start_warnings)
+    if axis is not None:
+        return _fit_about_axis(src, dst, Vs.array, Vd.array, axis, rigid, init, max_iter, gtol, nthreads)
+    Vs, Vd = Vs.array, Vd.array
     npar = 6 if rigid else 7
     if method == "ml":
         if init is None:
@@ -232,8 +237,9 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
 
 
 def _fit_translation_only(src, dst, src_cov, dst_cov, method, init, rotation_axis, threads):
-    """fit_similarity(parameters="translation"): the closed form of sim3fit._translation."""
-    from ._translation import fit_translation
+    """fit_similarity(parameters="translation"): the closed form of sim3fit._translation, given the
+    points and the covariances classified (and checked: it computes in Python)."""
+    from ._translation import MIN_POINTS, fit_translation
 
     if method != "ml":
         raise ValueError(f"parameters='translation' is fitted by method 'ml' (the weighted mean, a closed form); "
@@ -244,7 +250,10 @@ def _fit_translation_only(src, dst, src_cov, dst_cov, method, init, rotation_axi
     if rotation_axis is not None:
         raise ValueError("rotation_axis restricts the rotation, which parameters='translation' fixes at R = I")
     thread_count(threads)
-    return fit_translation(src, dst, src_cov, dst_cov)
+    src, dst = as_points(src, "src", MIN_POINTS), as_points(dst, "dst", MIN_POINTS)
+    if src.shape != dst.shape:
+        raise ValueError(f"src and dst must have the same shape, got {src.shape} and {dst.shape}")
+    return fit_translation(src, dst, *classify_pair(src_cov, dst_cov, src.shape[0], check=True))
 
 
 def _unit_axis(axis):
@@ -272,9 +281,9 @@ def _axis_frame(axis):
     return 2, Rotation.from_rotvec(w / sin * np.arctan2(sin, axis[2])).as_matrix()
 
 
-def _fit_about_axis(src, dst, src_cov, dst_cov, axis, rigid, init, max_iter, gtol, nthreads):
-    """fit_similarity's "ml" with R turning about `axis` only (see rotation_axis there)."""
-    src, dst, Vs, Vd = _compiled_inputs(src, dst, src_cov, dst_cov)
+def _fit_about_axis(src, dst, Vs, Vd, axis, rigid, init, max_iter, gtol, nthreads):
+    """fit_similarity's "ml" with R turning about `axis` only (see rotation_axis there); the points
+    and the per-point covariances (1 or N, 3, 3) as the core reads them."""
     n = src.shape[0]
     npar = 6 if rigid else 7
     if init is not None and not np.allclose(init.R @ axis, axis, rtol=0.0, atol=1e-9):
@@ -331,8 +340,8 @@ def _model_covariances(model, src_points, dst_points):
     checked = []
     for value, name, other, other_name in ((out[0], "src_cov", out[1], "dst_cov"),
                                            (out[1], "dst_cov", out[0], "src_cov")):
-        try:
-            checked.append(as_covariances(value, name, n, other_name, other is not None))
+        try:  # classified when made: the refits take these values as they are
+            checked.append(classify(value, name, n, other_name, other is not None, dense=False, check=True))
         except ValueError as e:
             raise ValueError(f"covariance_model returned a bad {name}: {e}") from None
     return tuple(checked)
@@ -351,17 +360,17 @@ def _fit_reevaluated(src, dst, src_cov, dst_cov, model, rounds, **options):
                          "takes the covariances as given")
     if isinstance(rounds, bool) or not isinstance(rounds, (int, np.integer)) or rounds < 1:
         raise ValueError(f"max_reevaluations must be an integer >= 1, got {rounds!r}")
-    if is_dense_covariance(src_cov) or is_dense_covariance(dst_cov):
-        raise ValueError("covariance_model re-evaluates per-point covariances; a (3N, 3N) covariance is not one")
     src_pts, dst_pts = as_points(src, "src"), as_points(dst, "dst")
-    if src_cov is None and dst_cov is None:
-        src_cov, dst_cov = _model_covariances(model, src_pts, dst_pts)
+    if src_pts.shape == dst_pts.shape:  # else the fit below says so
+        src_cov, dst_cov = classify_pair(src_cov, dst_cov, src_pts.shape[0])
+        if src_cov.is_dense or dst_cov.is_dense:
+            raise ValueError("covariance_model re-evaluates per-point covariances; a (3N, 3N) covariance is not one")
+        if not (src_cov.given or dst_cov.given):
+            src_cov, dst_cov = _model_covariances(model, src_pts, dst_pts)
     fit = fit_similarity(src_pts, dst_pts, src_cov, dst_cov, **options)
-    n = src_pts.shape[0]
-    Vs = covariance_array(src_cov, "src_cov", n, "dst_cov", dst_cov is not None)
-    Vd = covariance_array(dst_cov, "dst_cov", n, "src_cov", src_cov is not None)
     if not fit.converged:
         return fit
+    Vs, Vd = src_cov.array, dst_cov.array
     first = fit
     moves = []  # of the rounds so far, in standard errors
     for k in range(1, int(rounds) + 1):
@@ -371,6 +380,7 @@ def _fit_reevaluated(src, dst, src_cov, dst_cov, model, rounds, **options):
         with _warnings.catch_warnings():  # the first fit has issued the geometry warnings
             _warnings.simplefilter("ignore", GeometryWarning)
             new = fit_similarity(src_pts, dst_pts, Vs, Vd, **options)
+        Vs, Vd = Vs.array, Vd.array
         move = parameter_move(new, fit)
         fit = new
         # Every failure keeps the fit with the covariances as given (never worse than not asking).
@@ -482,14 +492,13 @@ _GEOMETRY_CODES = (ProblemCode.SRC_COINCIDENT, ProblemCode.DST_COINCIDENT, Probl
                    ProblemCode.DST_COLLINEAR)
 
 
-def _compiled_inputs(src, dst, src_cov, dst_cov):
+def _compiled_points(src, dst):
+    """The points as the core reads them (the covariances are classified for their count)."""
     src = _light_points(src, "src")
     dst = _light_points(dst, "dst")
     if src.shape != dst.shape:
         raise ValueError(f"src and dst must have the same shape, got {src.shape} and {dst.shape}")
-    n = src.shape[0]
-    return (src, dst, covariance_array(src_cov, "src_cov", n, "dst_cov", dst_cov is not None),
-            covariance_array(dst_cov, "dst_cov", n, "src_cov", src_cov is not None))
+    return src, dst
 
 
 def _raise_problem(info, Vs, Vd, names=("src", "dst"), centred=True):
@@ -556,8 +565,9 @@ def fit_rotation(src, dst, src_cov=None, dst_cov=None, *, solver="lm", max_iter=
     max_iter = check_max_iter(max_iter)
     check_gtol(gtol)
     nthreads = thread_count(threads)
-    src, dst, Vs, Vd = _compiled_inputs(src, dst, src_cov, dst_cov)
+    src, dst = _compiled_points(src, dst)
     n = src.shape[0]
+    Vs, Vd = (c.array for c in classify_pair(src_cov, dst_cov, n, dense=False))
     core = _core.fit_rotation(src, dst, Vs, Vd, 0 if solver == "lm" else 1, int(max_iter), float(gtol), nthreads)
     info = core.info
     if info.code != ProblemCode.OK:
@@ -592,8 +602,7 @@ def kcr_bound(src_true, src_cov, dst_cov, transform, *, fix_scale=None, rotation
     src = as_points(src_true, "src_true")
     dst = np.ascontiguousarray(transform.apply(src))
     n = src.shape[0]
-    Vs = covariance_array(src_cov, "src_cov", n, "dst_cov", dst_cov is not None)
-    Vd = covariance_array(dst_cov, "dst_cov", n, "src_cov", src_cov is not None)
+    Vs, Vd = (c.array for c in classify_pair(src_cov, dst_cov, n, dense=False))
     npar = 6 if parameter_set(parameters, fix_scale, ("similarity", "rigid"), "kcr_bound") == "rigid" else 7
     R, t, k, T = transform.R, transform.t, -1, None
     if rotation_axis is not None:

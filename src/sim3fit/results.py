@@ -8,7 +8,8 @@ import numpy as np
 
 from ._arrays import read_only
 from ._provided import provided
-from ._validate import PARAMETER_SETS, as_covariances, as_points, dense_covariance, is_dense_covariance
+from ._covariances import classify, is_given
+from ._validate import PARAMETER_SETS, as_points
 from .transform import Similarity
 
 __all__ = ["SimilarityFit", "RotationFit", "PARAMETER_NAMES", "PARAMETER_SETS"]
@@ -291,12 +292,13 @@ def _transformed_with_covariance(fit, points, cov, apriori, full):
     A = A[:, :, : C.shape[0]]
     y = s * Rx + fit.t
     sR = s * R
-    if cov is not None and is_dense_covariance(cov):
-        V = dense_covariance(cov, "cov", n)
-        left = np.matmul(sR, V.reshape(n, 3, 3 * n)).reshape(3 * n, 3 * n)  # (I⊗sR)·V
+    # None (or its classified value): exact points, no covariance of their own
+    V = classify(cov, "cov", n, check=True) if is_given(cov) else None
+    if V is not None and V.is_dense:
+        left = np.matmul(sR, V.array.reshape(n, 3, 3 * n)).reshape(3 * n, 3 * n)  # (I⊗sR)·V
         own = np.matmul(left.reshape(3 * n, n, 3), sR.T).reshape(3 * n, 3 * n)  # ·(I⊗sR)ᵀ
-    elif cov is not None:
-        own = sR @ np.broadcast_to(as_covariances(cov, "cov", n), (n, 3, 3)) @ sR.T
+    elif V is not None:
+        own = sR @ np.broadcast_to(V.array, (n, 3, 3)) @ sR.T
     else:
         own = np.zeros((n, 3, 3))
     if full:

@@ -20,8 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .._arrays import read_only
-from .._validate import (RANGE_MAX, _as_float_array, as_covariances, as_points, dense_covariance, is_dense_covariance,
-                        range_message)
+from .._covariances import classify_pair, is_given
+from .._validate import RANGE_MAX, _as_float_array, as_points, range_message
 from ..results import SimilarityFit
 from ..transform import Similarity
 
@@ -309,15 +309,6 @@ def _mahalanobis(e, C):
     return out
 
 
-def _marginal_blocks(c, name, n):
-    """The (N, 3, 3) diagonal blocks of a (3N, 3N) covariance (checked), or c as it is."""
-
-    if not is_dense_covariance(c):
-        return c
-    idx = np.arange(n)
-    return np.ascontiguousarray(dense_covariance(c, name, n).reshape(n, 3, n, 3)[idx, :, idx, :])
-
-
 def enu_residuals(fit_or_transform, src, dst, src_cov=None, dst_cov=None, *, ids=None,
                   ellipsoid="GRS80") -> StationResiduals:
     """Per-station residuals e_α = r'_α − (s·R·r_α + t) in ECEF and in the local east/north/up
@@ -360,10 +351,11 @@ def enu_residuals(fit_or_transform, src, dst, src_cov=None, dst_cov=None, *, ids
     Q = enu_rotation(lat, lon)
     enu = np.einsum("nij,nj->ni", Q, e)
     cov = cov_enu = None
-    if src_cov is not None or dst_cov is not None:
-        src_cov, dst_cov = (_marginal_blocks(c, name, n) for c, name in ((src_cov, "src_cov"), (dst_cov, "dst_cov")))
-        Vs = np.broadcast_to(as_covariances(src_cov, "src_cov", n, "dst_cov", dst_cov is not None), (n, 3, 3))
-        Vd = np.broadcast_to(as_covariances(dst_cov, "dst_cov", n, "src_cov", src_cov is not None), (n, 3, 3))
+    if is_given(src_cov) or is_given(dst_cov):
+        # raw or classified; of a (3N, 3N) one its diagonal blocks, each station's marginal
+        # covariance, checked as per-point ones too (each relative to its own size)
+        Vs, Vd = (np.broadcast_to(c.marginal().check().array, (n, 3, 3))
+                  for c in classify_pair(src_cov, dst_cov, n, check=True))
         sR = transform.s * transform.R
         cov = sR @ Vs @ sR.T + Vd  # W_α⁻¹, eq. (8)
         cov_enu = Q @ cov @ np.swapaxes(Q, 1, 2)
