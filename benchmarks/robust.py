@@ -43,7 +43,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 import sim3fit  # noqa: E402
-from sim3fit import _core  # noqa: E402
+from sim3fit import _core_testing  # noqa: E402  (the per-point sizes of GNC-TLS: a building block)
 from sim3fit.problems import add_blunders, random_problem, random_problems  # noqa: E402
 from sim3fit.robust import fit_similarity_robust_batch  # noqa: E402
 
@@ -103,7 +103,7 @@ def _gnc_tls(case, max_rounds):
     src, dst, Vs, Vd, eps = case["src"], case["dst"], case["Vs"], case["Vd"], case["eps"]
     c = CHI2
     fit = sim3fit.fit_similarity(src, dst, Vs, Vd)
-    sizes = lambda f: _core.robust_sizes(src, dst, Vs, Vd, np.ascontiguousarray(f.R), f.t, f.s) / eps**2
+    sizes = lambda f: _core_testing.robust_sizes(src, dst, Vs, Vd, np.ascontiguousarray(f.R), f.t, f.s) / eps**2
     m = sizes(fit)
     mu = c / max(2.0 * m.max() - c, 1e-12)
     w = np.ones(len(src))

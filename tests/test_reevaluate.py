@@ -180,3 +180,16 @@ def test_the_rounds_rotation_vector_is_scipys(angle):
     D = Rotation.from_rotvec(w).as_matrix()
     np.testing.assert_allclose(_rotation_vector(D), Rotation.from_matrix(D).as_rotvec(), rtol=1e-12,
                                atol=1e-15 * max(angle, 1e-300))
+
+
+@pytest.mark.parametrize("shared", [False, True])
+def test_the_cores_true_points_are_the_numpy_twins(shared):
+    import twins
+
+    p = random_problem(8, n=25, noise=0.05, condition=100.0)
+    Vs, Vd = (p.src_cov[:1], p.dst_cov[:1]) if shared else (p.src_cov, p.dst_cov)
+    f = sim3fit.fit_similarity(p.src, p.dst, Vs, Vd)
+    a, b = estimated_true_points(f.R, f.t, f.s, p.src, p.dst, Vs, Vd)
+    a0, b0 = twins.estimated_true_points(f.R, f.t, f.s, p.src, p.dst, Vs, Vd)
+    np.testing.assert_allclose(a, a0, rtol=0, atol=1e-13 * np.abs(a0).max())
+    np.testing.assert_allclose(b, b0, rtol=0, atol=1e-13 * np.abs(b0).max())

@@ -108,3 +108,13 @@ def covariance_defects(a):
     codes[out_of_range] = int(K.RANGE)
     codes[~finite] = int(K.NONFINITE)
     return codes
+
+
+def estimated_true_points(R, t, s, src, dst, src_cov, dst_cov):
+    """The numpy twin of the core's true_points (cost.hpp): r̂ = r + s·V·Rᵀ·W·e,
+    r̂' = r' − V'·W·e with e = r' − sRr − t and W = (s²RVRᵀ + V')⁻¹."""
+    e = dst - (s * src @ R.T + t)
+    V = np.broadcast_to(src_cov, (src.shape[0], 3, 3))
+    Vp = np.broadcast_to(dst_cov, (src.shape[0], 3, 3))
+    W_e = np.linalg.solve(s * s * (R @ V @ R.T) + Vp, e[..., None])[..., 0]  # W_α e_α, eq. (8)
+    return src + s * (V @ (W_e @ R)[..., None])[..., 0], dst - (Vp @ W_e[..., None])[..., 0]

@@ -133,6 +133,30 @@ void bind_fit(nb::module_& m) {
       "fit runs: finite, of a usable size, symmetric and positive semi-definite to the tolerances.");
 
   m.def(
+      "true_points",
+      [](const CArray& src, const CArray& dst, const CArray& Vs, const CArray& Vd, const CArray& R, const CArray& t,
+         double s) {
+        const Problem p = as_problem(src, dst, Vs, Vd);
+        double Rm[3][3];
+        as_mat3(R, Rm);
+        const size_t n = static_cast<size_t>(p.n);
+        NumpyArray a = new_array({n, 3}), b = new_array({n, 3});
+        int64_t nbad;
+        {
+          nb::gil_scoped_release release;
+          nbad = true_points(p, Rm, t.data(), s, a.data(), b.data());
+        }
+        nb::dict out;
+        out["src"] = a;
+        out["dst"] = b;
+        out["nbad"] = nbad;
+        return out;
+      },
+      nb::arg("src"), nb::arg("dst"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("R"), nb::arg("t"), nb::arg("s"),
+      "The ML estimates of the true points at (R, t, s) (cost.hpp: true_points): a dict of src, dst (N, 3) and "
+      "nbad, the points whose weight is singular (left as measured).");
+
+  m.def(
       "fit_ml",
       [](const CArray& src, const CArray& dst, const CArray& Vs, const CArray& Vd, int npar, int max_iter,
          double gtol, int threads, int rotation_axis) {

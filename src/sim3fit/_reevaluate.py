@@ -10,7 +10,12 @@ estimate moves by less than `_SETTLED` of its standard errors (docs/fig2.md: whe
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+from . import _core
+from ._arrays import core_array
 
 # The estimate has stopped moving when no parameter changes by more than this many of its
 # standard errors between two rounds (a fixed point to ~1e-6 of the statistical uncertainty;
@@ -23,15 +28,12 @@ _FIRST_ORDER_LIMIT = 3.0
 
 
 def estimated_true_points(R, t, s, src, dst, src_cov, dst_cov):
-    """(r̂, r̂'), each (N, 3): the ML estimates of the true points given (R, t, s) (module docs);
-    src_cov, dst_cov (N, 3, 3) or (1, 3, 3) as the core reads them."""
-    e = dst - (s * src @ R.T + t)
-    V = np.broadcast_to(src_cov, (src.shape[0], 3, 3))
-    Vp = np.broadcast_to(dst_cov, (src.shape[0], 3, 3))
-    W_e = np.linalg.solve(s * s * (R @ V @ R.T) + Vp, e[..., None])[..., 0]  # W_α e_α, eq. (8)
-    src_true = src + s * (V @ (W_e @ R)[..., None])[..., 0]
-    dst_true = dst - (Vp @ W_e[..., None])[..., 0]
-    return src_true, dst_true
+    """(r̂, r̂'), each (N, 3): the ML estimates of the true points given (R, t, s) (module docs;
+    the core's true_points, cost.hpp); src_cov, dst_cov (N, 3, 3) or (1, 3, 3) as the core reads
+    them."""
+    out = _core.true_points(core_array(src), core_array(dst), core_array(src_cov), core_array(dst_cov),
+                            core_array(R), core_array(t), float(s))
+    return out["src"], out["dst"]
 
 
 def _rotation_vector(D):
@@ -52,16 +54,20 @@ def parameter_move(new, old):
     """The largest change of the free parameters from `old` to `new` in units of new's standard
     errors: ω of R_new·R_oldᵀ (the left perturbation of docs/conventions.md) — or θ = aᵀω about a
     fixed rotation_axis a, whose ω has no other direction — then t, then s unless fixed."""
-    omega = _rotation_vector(new.R @ old.R.T)
-    d = np.concatenate([omega, new.t - old.t, [new.s - old.s]])[: new.std_errors.size]
     C = new.covariance
+    d = np.empty(7)
+    d[:3] = _rotation_vector(new.R @ old.R.T)
+    d[3:6] = new.t - old.t
+    d[6] = new.s - old.s
+    d = d[:C.shape[0]]
     if new.rotation_axis is not None:  # (θ, t, s): the rotation has one parameter
         a = new.rotation_axis
         P = np.zeros((d.size - 2, d.size))
         P[0, :3] = a
         P[1:, 3:] = np.eye(d.size - 3)
         d, C = P @ d, P @ C @ P.T
-    se = np.sqrt(np.clip(np.diag(C), 0.0, None))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = np.where(se > 0, np.abs(d) / se, np.where(d == 0, 0.0, np.inf))
-    return float(ratio.max())
+    worst = 0.0
+    for change, var in zip(np.abs(d).tolist(), np.diagonal(C).tolist()):
+        se = var ** 0.5 if var > 0.0 else 0.0
+        worst = max(worst, change / se if se > 0.0 else (0.0 if change == 0.0 else math.inf))
+    return worst

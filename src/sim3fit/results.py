@@ -146,7 +146,7 @@ class SimilarityFit(_FitStatistics):
         d = obj.__dict__
         d.update(s=core.s, cost=core.cost, dof=dof, iterations=iterations, converged=converged, message=message,
                  method=method, n_points=n_points, warnings=warnings, reevaluations=0, rotation_axis=None,
-                 parameters=parameters)
+                 parameters=parameters, _made_by_core=True)
         if arrays is None:
             d["_core_fit"] = core
         else:
@@ -172,6 +172,8 @@ class SimilarityFit(_FitStatistics):
 
     @property
     def transform(self) -> Similarity:
+        if self.__dict__.get("_made_by_core"):  # the core's estimate: a rotation, checked there
+            return Similarity._trusted(self.R, self.t, self.s)
         return Similarity(self.R, self.t, self.s)
 
     @property

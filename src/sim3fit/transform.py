@@ -162,6 +162,17 @@ class Similarity:
         object.__setattr__(self, "_t", t)
         object.__setattr__(self, "_s", s)
 
+    @classmethod
+    def _trusted(cls, R, t, s):
+        """From a fit's own estimate — R a read-only rotation to rounding, t read-only (3,), s a
+        positive float — without the checks (a fit's `transform`, asked once per round by the
+        re-evaluated fit and by every trajectory alignment)."""
+        obj = cls.__new__(cls)
+        object.__setattr__(obj, "_R", R)
+        object.__setattr__(obj, "_t", t)
+        object.__setattr__(obj, "_s", float(s))
+        return obj
+
     def __setattr__(self, name, value):
         raise AttributeError("Similarity is immutable")
 

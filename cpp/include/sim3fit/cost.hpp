@@ -215,4 +215,42 @@ inline void accumulate_range(const Problem& p, const Frame& f, const double R[3]
     for (int c = 0; c < r; ++c) H[r * 7 + c] = H[c * 7 + r];
 }
 
+// The ML estimates of the true points given (R, t, s), in the user's frame: with e = r' − sRr − t
+// and W = (s²RVRᵀ + V')⁻¹ (8), r̂ = r + s·V·Rᵀ·W·e and r̂' = r' − V'·W·e, the points (9) eliminates
+// (then r̂' = s·R·r̂ + t exactly). Where W is singular the point is left where it is; returns the
+// number of such points.
+inline int64_t true_points(const Problem& p, const double R[3][3], const double t[3], double s, double* src_true,
+                           double* dst_true) {
+  int64_t nbad = 0;
+  for (int64_t i = 0; i < p.n; ++i) {
+    const double* x = p.src + 3 * i;
+    const double* y = p.dst + 3 * i;
+    const double* V = p.Vs + i * p.vs_stride;
+    const double* Vp = p.Vd + i * p.vd_stride;
+    double e[3], RV[3][3], M[3][3];
+    for (int r = 0; r < 3; ++r) e[r] = y[r] - s * (R[r][0] * x[0] + R[r][1] * x[1] + R[r][2] * x[2]) - t[r];
+    for (int r = 0; r < 3; ++r)
+      for (int c = 0; c < 3; ++c) RV[r][c] = R[r][0] * V[c] + R[r][1] * V[3 + c] + R[r][2] * V[6 + c];
+    for (int r = 0; r < 3; ++r)
+      for (int c = 0; c < 3; ++c)
+        M[r][c] = s * s * (RV[r][0] * R[c][0] + RV[r][1] * R[c][1] + RV[r][2] * R[c][2]) + Vp[3 * r + c];
+    const SymCofactors K = sym3_cofactors(M[0][0], M[0][1], M[0][2], M[1][1], M[1][2], M[2][2]);
+    double We[3] = {0, 0, 0};
+    if (K.ok) {
+      const double h = K.fs / K.det;
+      We[0] = h * (K.k00 * e[0] + K.k01 * e[1] + K.k02 * e[2]);
+      We[1] = h * (K.k01 * e[0] + K.k11 * e[1] + K.k12 * e[2]);
+      We[2] = h * (K.k02 * e[0] + K.k12 * e[1] + K.k22 * e[2]);
+    } else {
+      ++nbad;
+    }
+    // RᵀWe, then V·RᵀWe (RV is R·V, so (R·V)ᵀ·We = V·Rᵀ·We for symmetric V)
+    for (int r = 0; r < 3; ++r) {
+      src_true[3 * i + r] = x[r] + s * (RV[0][r] * We[0] + RV[1][r] * We[1] + RV[2][r] * We[2]);
+      dst_true[3 * i + r] = y[r] - (Vp[3 * r] * We[0] + Vp[3 * r + 1] * We[1] + Vp[3 * r + 2] * We[2]);
+    }
+  }
+  return nbad;
+}
+
 }  // namespace sim3fit
