@@ -58,9 +58,9 @@ def main(argv=None):
     with tempfile.TemporaryDirectory() as tmp:
         ref_path, est_path, est_cov_path = make_files(Path(tmp), args.poses)
 
-        def ours(estimator="isotropic"):
-            est_file = est_path if estimator == "isotropic" else est_cov_path
-            return tj.evaluate(tj.read_tum(ref_path), tj.read_tum(est_file), kind="sim3", estimator=estimator)
+        def ours(method="isotropic"):
+            est_file = est_path if method == "isotropic" else est_cov_path
+            return tj.evaluate(tj.read_tum(ref_path), tj.read_tum(est_file), parameters="similarity", method=method)
 
         def theirs():
             r = file_interface.read_tum_trajectory_file(str(ref_path))
@@ -83,7 +83,7 @@ def main(argv=None):
             "sim3fit: read the two files": lambda: (tj.read_tum(ref_path), tj.read_tum(est_path)),
             "sim3fit: associate": lambda: tj.associate(ref, est),
             "sim3fit: align (isotropic)": lambda: tj.align(r, e),
-            "sim3fit: align (ML)": lambda: tj.align(r, e, estimator="ml"),
+            "sim3fit: align (ML)": lambda: tj.align(r, e, method="ml"),
             "sim3fit: ATE": lambda: tj.ate(r, e.transformed(fit.transform)),
         }
         stats = interleaved(contenders, rounds=args.rounds, min_seconds=0.0)
