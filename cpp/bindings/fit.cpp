@@ -115,6 +115,10 @@ void bind_fit(nb::module_& m) {
   m.attr("COLLINEAR_TOL") = kCollinearTol;
   m.attr("ACC_SIZE") = acc::SIZE;
   m.attr("GTOL_LIMIT") = lm_detail::kGtolLimit;
+  // a Cholesky pivot² of a unit-diagonal (equilibrated) matrix at or below PIVOT_TOL: singular
+  // (cost.hpp, dense.hpp); of the Jacobi-scaled H, JACOBI_SINGULAR (linalg.hpp, inverse_jacobi)
+  m.attr("PIVOT_TOL") = kPivotTol;
+  m.attr("JACOBI_SINGULAR") = kJacobiSingular;
 
   m.def(
       "covariance_defects",

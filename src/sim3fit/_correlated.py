@@ -50,9 +50,9 @@ from ._validate import BLAS_LAPACK, GeometryError, GeometryWarning, as_points
 __all__ = ["fit_similarity_correlated", "correlated_cost"]
 
 # A Cholesky pivot² of an equilibrated (unit-diagonal) matrix at or below this: singular (the
-# core's kPivotTol; sim3fit._translation's dense path factors with it too).
-_PIVOT_TOL = 1e-14
-_JACOBI_SINGULAR = 1e-13  # of the Jacobi-scaled H (the core's inverse_jacobi)
+# core's; sim3fit._translation's dense path factors with it too), and of the Jacobi-scaled H.
+_PIVOT_TOL = _core.PIVOT_TOL
+_JACOBI_SINGULAR = _core.JACOBI_SINGULAR
 _potrf, _potrs = sla.lapack.dpotrf, sla.lapack.dpotrs
 
 _SINGULAR_START = ("src_cov/dst_cov: s²·(I⊗R)·V0[src]·(I⊗R)ᵀ + V0[dst] is singular at the initial estimate "

@@ -67,7 +67,7 @@ MATRIX_KINDS = ("COVA", "CORR", "INFO")
 _PSD_TOL = _core.PSD_TOL
 _STD_AGREEMENT = 1e-3
 _CORR_TOL = 1e-9
-_PIVOT_TOL = 1e-14
+_PIVOT_TOL = _core.PIVOT_TOL  # a unit-diagonal matrix's Cholesky pivot² at or below it: singular
 
 
 class SinexWarning(UserWarning):
