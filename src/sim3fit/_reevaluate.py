@@ -54,20 +54,30 @@ def parameter_move(new, old):
     """The largest change of the free parameters from `old` to `new` in units of new's standard
     errors: ω of R_new·R_oldᵀ (the left perturbation of docs/conventions.md) — or θ = aᵀω about a
     fixed rotation_axis a, whose ω has no other direction — then t, then s unless fixed."""
+    return parameter_moves(new, old)[0]
+
+
+def parameter_moves(new, *olds):
+    """parameter_move(new, old) for each of `olds`, new's standard errors computed once."""
     C = new.covariance
-    d = np.empty(7)
-    d[:3] = _rotation_vector(new.R @ old.R.T)
-    d[3:6] = new.t - old.t
-    d[6] = new.s - old.s
-    d = d[:C.shape[0]]
+    k = C.shape[0]
+    P = None
     if new.rotation_axis is not None:  # (θ, t, s): the rotation has one parameter
         a = new.rotation_axis
-        P = np.zeros((d.size - 2, d.size))
+        P = np.zeros((k - 2, k))
         P[0, :3] = a
-        P[1:, 3:] = np.eye(d.size - 3)
-        d, C = P @ d, P @ C @ P.T
-    worst = 0.0
-    for change, var in zip(np.abs(d).tolist(), np.diagonal(C).tolist()):
-        se = var ** 0.5 if var > 0.0 else 0.0
-        worst = max(worst, change / se if se > 0.0 else (0.0 if change == 0.0 else math.inf))
-    return worst
+        P[1:, 3:] = np.eye(k - 3)
+        C = P @ C @ P.T
+    se = [v ** 0.5 if v > 0.0 else 0.0 for v in np.diagonal(C).tolist()]
+    out = []
+    for old in olds:
+        d = np.empty(7)
+        d[:3] = _rotation_vector(new.R @ old.R.T)
+        d[3:6] = new.t - old.t
+        d[6] = new.s - old.s
+        d = d[:k] if P is None else P @ d[:k]
+        worst = 0.0
+        for change, e in zip(np.abs(d).tolist(), se):
+            worst = max(worst, change / e if e > 0.0 else (0.0 if change == 0.0 else math.inf))
+        out.append(worst)
+    return out

@@ -351,7 +351,7 @@ def _fit_reevaluated(src, dst, src_cov, dst_cov, model, rounds, **options):
     """fit_similarity with the covariances re-evaluated at the estimated true points (_reevaluate)."""
     import dataclasses
 
-    from ._reevaluate import _FIRST_ORDER_LIMIT, _SETTLED, estimated_true_points, parameter_move
+    from ._reevaluate import _FIRST_ORDER_LIMIT, _SETTLED, estimated_true_points, parameter_moves
 
     if not callable(model):
         raise ValueError(f"covariance_model must be callable, got {type(model).__name__}")
@@ -381,15 +381,15 @@ def _fit_reevaluated(src, dst, src_cov, dst_cov, model, rounds, **options):
             _warnings.simplefilter("ignore", GeometryWarning)
             new = fit_similarity(src_pts, dst_pts, Vs, Vd, **options)
         Vs, Vd = Vs.array, Vd.array
-        move = parameter_move(new, fit)
+        move, from_first = parameter_moves(new, fit, first)
         fit = new
         # Every failure keeps the fit with the covariances as given (never worse than not asking).
         problem = None
         if not fit.converged:
             problem = f"the refit of round {k} failed ({fit.message})"
-        elif parameter_move(fit, first) > _FIRST_ORDER_LIMIT:
+        elif from_first > _FIRST_ORDER_LIMIT:
             # a fixed point this far away is beyond the first-order regime the covariances describe
-            problem = (f"round {k} moved the estimate by {parameter_move(fit, first):.3g} standard errors from the "
+            problem = (f"round {k} moved the estimate by {from_first:.3g} standard errors from the "
                        f"fit with the covariances as given (more than {_FIRST_ORDER_LIMIT:g}: beyond first order)")
         elif move <= _SETTLED:
             return dataclasses.replace(fit, reevaluations=k)

@@ -251,7 +251,7 @@ def true_covariances(scene: StereoScene):
     (what the KCR bound needs; :func:`simulate_trial` returns those at the estimates)."""
     c1, c2 = scene.cameras
     x = true_image_points(scene)
-    return tuple(triangulate(c1.P, c2.P, x[e, 0], x[e, 1], corrected=True)[1] for e in (0, 1))
+    return tuple(triangulate(c1, c2, x[e, 0], x[e, 1], corrected=True)[1] for e in (0, 1))
 
 
 def simulate_trial(scene: StereoScene, sigma: float, rng: np.random.Generator):
@@ -291,8 +291,9 @@ def simulate_trial(scene: StereoScene, sigma: float, rng: np.random.Generator):
     x = x + rng.normal(0.0, sigma, size=x.shape)
     c1, c2 = scene.cameras
     F = scene.fundamental
-    src, src_cov0 = triangulate(c1.P, c2.P, x[0, 0], x[0, 1], f0=scene.f0, F=F)
-    dst, dst_cov0 = triangulate(c1.P, c2.P, x[1, 0], x[1, 1], f0=scene.f0, F=F)
+    # the Camera objects, checked when the scene was made, not their matrices (checked every call)
+    src, src_cov0 = triangulate(c1, c2, x[0, 0], x[0, 1], f0=scene.f0, F=F)
+    dst, dst_cov0 = triangulate(c1, c2, x[1, 0], x[1, 1], f0=scene.f0, F=F)
     return src, dst, src_cov0, dst_cov0
 
 
