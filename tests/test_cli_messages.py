@@ -27,7 +27,7 @@ def test_every_option_error_of_the_library_has_a_command_line_flag():
             option = re.search(r"""(?:"|')\s*,\s*"([a-z_]+)"(?:\s*,[^)]*)?\)""", call)
             if option is not None:
                 raised.add(option.group(1))
-    assert raised == {"allow_no_matrix", "allow_unmatched", "orthonormalize"}
+    assert raised == {"allow_no_matrix", "allow_unmatched", "orthonormalize", "all_pairs"}
     assert raised == {option for _, option in OPTION_FLAGS}
     assert all(flag.startswith("--") for flag in OPTION_FLAGS.values())
 

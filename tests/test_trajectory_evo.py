@@ -47,14 +47,18 @@ def estimate(rng, t, pos, rot, jitter=0.004, gap=(100, 130), noise=0.05):
     return te[keep], pe[keep], re[keep]
 
 
+def write_pair(d, seed, n, gap=(100, 130)):
+    """A loop of n poses and its estimate (estimate()) as TUM files in d: (ref path, est path)."""
+    rng = np.random.default_rng(seed)
+    t, pos, rot = loop(n, rng)
+    write_tum(d / "ref.txt", t, pos, rot)
+    write_tum(d / "est.txt", *estimate(rng, t, pos, rot, gap=gap))
+    return d / "ref.txt", d / "est.txt"
+
+
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
-    d = tmp_path_factory.mktemp("evo")
-    rng = np.random.default_rng(14)
-    t, pos, rot = loop(600, rng)
-    write_tum(d / "ref.txt", t, pos, rot)
-    write_tum(d / "est.txt", *estimate(rng, t, pos, rot))
-    return d / "ref.txt", d / "est.txt"
+    return write_pair(tmp_path_factory.mktemp("evo"), 14, 600)
 
 
 def _evo_pair(ref_path, est_path, max_diff=0.01, offset=0.0):

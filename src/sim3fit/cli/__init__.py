@@ -47,6 +47,7 @@ OPTION_FLAGS = {
     ("helmert", "allow_no_matrix"): "--allow-no-matrix",
     ("helmert", "allow_unmatched"): "--allow-unmatched",
     ("apply", "orthonormalize"): "--orthonormalize",
+    ("traj", "all_pairs"): "--all-pairs",
 }
 
 

@@ -1,4 +1,5 @@
-"""``sim3fit traj REF EST``: associate, align and measure the absolute trajectory error."""
+"""``sim3fit traj REF EST``: associate, align and measure the absolute trajectory error, and with
+``--metric rpe`` the relative pose error."""
 
 from __future__ import annotations
 
@@ -19,7 +20,10 @@ Each may end with cxx cxy cxz cyy cyz czz, the position covariance (m²), used b
 A timestamp repeated on consecutive lines is read once, from its first line (a warning names them).
 
 The estimate is aligned to the reference, REF ≈ s·R·EST + t, on the first --n-align pose pairs
-(default all); the ATE is over all pairs. Pairs: one-to-one and in time order, nearest in time
+(default all); the ATE is over all pairs. --metric rpe adds the relative pose error of the aligned
+pairs, evo_rpe's: pairs --delta apart in --delta-unit (f frames, m metres of path, d degrees, r
+radians of rotation; consecutive, or from every pose with --all-pairs), chosen on EST's poses; the
+alignment changes it only through the scale (--align sim3 is evo_rpe -as, se3 or none evo_rpe). Pairs: one-to-one and in time order, nearest in time
 first, within --max-diff seconds after adding --offset to EST's timestamps (docs/trajectory.md).
 
 exit status: 0 success, 1 degenerate geometry or no convergence, 2 bad input
@@ -56,6 +60,14 @@ def add_traj_parser(sub):
                    help="format of both files (default auto; --ref-format / --est-format for each)")
     t.add_argument("--ref-format", choices=formats, default=None, help="format of REF (default: --format)")
     t.add_argument("--est-format", choices=formats, default=None, help="format of EST (default: --format)")
+    t.add_argument("--metric", choices=["ate", "rpe"], default="ate",
+                   help="ate: the absolute trajectory error (default); rpe: also the relative pose error")
+    t.add_argument("--delta", type=float, default=1.0, metavar="D",
+                   help="--metric rpe: the distance of a pair's poses, in --delta-unit (default 1)")
+    t.add_argument("--delta-unit", choices=["f", "m", "d", "r"], default="f",
+                   help="--metric rpe: frames (default), metres of travelled path, degrees or radians of rotation")
+    t.add_argument("--all-pairs", action="store_true",
+                   help="--metric rpe: pairs from every pose, not only consecutive ones")
     t.add_argument("--plot", metavar="FILE", default=None,
                    help="write a figure (top view and x, y, z, coloured by the error; .png/.svg/.pdf)")
     t.add_argument("--json", action="store_true", help="print the result as JSON")
@@ -85,21 +97,42 @@ def run_traj(args, out):
                   method=args.estimator, n_align=args.n_align, seed=args.seed, max_diff=args.max_diff,
                   offset=args.offset)
     converged = ev.alignment is None or ev.alignment.converged
+    relative = None
+    if args.metric == "rpe":
+        _check_delta(args.delta, args.delta_unit)
+        from ..trajectory import rpe
+
+        relative = rpe(ev.ref, ev.est_aligned, delta=args.delta, delta_unit=args.delta_unit, all_pairs=args.all_pairs)
+    elif args.all_pairs or args.delta != 1.0 or args.delta_unit != "f":
+        raise ValueError("--delta, --delta-unit and --all-pairs are options of --metric rpe")
     if args.plot:
         plot(ev, args.plot)
     if args.json:
         d = ev.to_dict()
         d["ref"], d["est"] = args.ref, args.est
         d["warnings"] = list(ref.warnings + est.warnings)
+        if relative is not None:
+            d["rpe"] = relative.to_dict()
         if args.plot:
             d["plot"] = args.plot
         out.write(json.dumps(d, indent=2) + "\n")
     else:
-        out.write(_report(ev, args))
+        out.write(_report(ev, args, relative))
     if not converged:  # as `sim3fit fit`: the report is printed, and one line says why it failed
         print(f"sim3fit: the alignment did not converge: {ev.alignment.message}", file=sys.stderr)
         return 1
     return 0
+
+
+def _check_delta(delta, unit):
+    """--delta for its --delta-unit, in the command line's words."""
+    if not (np.isfinite(delta) and delta >= 0):
+        raise ValueError(f"--delta must be a finite number >= 0, got {delta:g}")
+    if unit == "f" and (delta != int(delta) or delta < 1):
+        raise ValueError(f"--delta in frames (--delta-unit f) must be a whole number >= 1, got {delta:g}")
+    if unit in ("d", "r") and delta > (180.0 if unit == "d" else np.pi):
+        raise ValueError(f"--delta must be an angle within [0, {'180' if unit == 'd' else 'pi'}] "
+                         f"(--delta-unit {unit}), got {delta:g}")
 
 
 def _file_format(args, which):
@@ -109,7 +142,7 @@ def _file_format(args, which):
     return own or args.format or "auto"
 
 
-def _report(ev, args):
+def _report(ev, args, relative=None):
     a = ev.association
     lines = [f"pairs: {len(a)} of {a.n_ref} reference and {a.n_est} estimated poses"
              + ("" if a.max_diff is None else f" (max diff {a.max_diff:g} s, offset {a.offset:g} s)")]
@@ -136,6 +169,14 @@ def _report(ev, args):
         if stats is None:
             continue
         lines.append(f"ATE {name} [{unit}]: " + "  ".join(f"{k} {v:.6g}" for k, v in stats.to_dict().items()
+                                                          if k != "sse"))
+    if relative is not None:
+        unit = {"f": "frames", "m": "m", "d": "deg", "r": "rad"}[relative.delta_unit]
+        lines.append(f"RPE: {relative.pairs.shape[0]} pairs, delta {relative.delta:g} {unit}"
+                     + (" (all pairs)" if relative.all_pairs else ""))
+        for name, stats, u in (("translation", relative.translation_stats, "m"),
+                               ("rotation", relative.rotation_stats, "deg")):
+            lines.append(f"RPE {name} [{u}]: " + "  ".join(f"{k} {v:.6g}" for k, v in stats.to_dict().items()
                                                           if k != "sse"))
     if args.plot:
         lines.append(f"wrote {args.plot}")

@@ -1,6 +1,6 @@
 """Trajectories: TUM, KITTI and EuRoC files, timestamp association, alignment (similarity or rigid,
 optionally about a rotation axis: rpg/evo's sim3, se3, posyaw; least squares or maximum likelihood
-with per-pose covariances) and the absolute trajectory error.
+with per-pose covariances), the absolute trajectory error and the relative pose error.
 
 Model: ref ≈ s·R·est + t (the estimate is moved onto the reference, as evo does); positions in the
 files' unit (metres), timestamps in seconds, rotation errors in degrees. See docs/trajectory.md.
@@ -15,9 +15,10 @@ from ._associate import Association, associate
 from ._ate import ATE, ErrorStatistics, TrajectoryEvaluation, ate, evaluate
 from ._plot import plot
 from ._readers import COV_COLUMNS, FORMATS, read_euroc, read_kitti, read_trajectory, read_tum
+from ._rpe import DELTA_UNITS, RPE, rpe
 from ._trajectory import Trajectory, TrajectoryWarning
 
 __all__ = ["align_robust", "Trajectory", "TrajectoryWarning", "read_tum", "read_kitti", "read_euroc", "read_trajectory", "FORMATS", "COV_COLUMNS",
            "Association", "associate", "align", "umeyama", "posyaw_closed_form", "KINDS", "kind_parameters",
            "kind_name", "ESTIMATORS", "ATE",
-           "ErrorStatistics", "ate", "TrajectoryEvaluation", "evaluate", "plot"]
+           "ErrorStatistics", "ate", "TrajectoryEvaluation", "evaluate", "plot", "RPE", "rpe", "DELTA_UNITS"]
