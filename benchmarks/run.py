@@ -112,7 +112,7 @@ def plot(res, out):
 
 def markdown(res):
     m = res["machine"]
-    L = [f"# sim3fit benchmarks", "",
+    L = ["# sim3fit benchmarks", "",
          f"{m['date_utc']}, `python benchmarks/run.py`, {res['seconds']:.0f} s in all. Machine: {m['cpu']}, "
          f"{m['logical_cpus']} logical CPUs, {m['platform']}; load average {m['load_average']:.2f} at the start, "
          f"{res['load_end']:.2f} at the end (a shared machine). Commit {m['commit']}; "

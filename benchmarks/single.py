@@ -8,7 +8,6 @@ ML cost (N ≤ 10⁴; its J is compared with ours). Threads: sim3fit's default (
 
 from __future__ import annotations
 
-import numpy as np
 from tqdm import tqdm
 
 import sim3fit

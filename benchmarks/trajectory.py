@@ -7,7 +7,6 @@ sim3fit beside evo, in one run (interleaved rounds), and the results checked to 
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import sys
 import tempfile

@@ -36,3 +36,17 @@ def test_the_package_is_typed_and_the_core_has_stubs():
     # the functions the tests alone call are in sim3fit._core_testing, not in the cores
     for name in ("svd3", "eigh3", "covariance_ok", "robust_minimal", "xoshiro_below"):
         assert f"def {name}(" not in text, name
+
+
+def test_no_undefined_or_unused_names():
+    """pyflakes over the package, the tests and the benchmarks: no undefined name, unused import
+    or variable (the checks every commit runs; pyflakes is a dev extra)."""
+    api = pytest.importorskip("pyflakes.api")
+    from pyflakes import reporter
+
+    import io
+
+    out = io.StringIO()
+    found = api.checkRecursive([str(ROOT / d) for d in ("src", "tests", "benchmarks")],
+                               reporter.Reporter(out, out))
+    assert found == 0, out.getvalue()

@@ -113,6 +113,7 @@ void bind_fit(nb::module_& m) {
   m.attr("SYM_TOL") = kSymTol;
   m.attr("PSD_TOL") = kPsdTol;
   m.attr("COLLINEAR_TOL") = kCollinearTol;
+  m.attr("NEAR_COLLINEAR_RATIO") = kNearCollinearRatio;
   m.attr("ACC_SIZE") = acc::SIZE;
   m.attr("GTOL_LIMIT") = lm_detail::kGtolLimit;
   // a Cholesky pivot² of a unit-diagonal (equilibrated) matrix at or below PIVOT_TOL: singular

@@ -26,6 +26,12 @@ void bind_results(nb::module_& m) {
                       "One fit as the core returns it (sim3fit.SimilarityFit is made from it): matrices npar x npar "
                       "over (omega, t, s), read-only, made when read.")
       .def_prop_ro("info", [](CoreFit& f) -> FitInfo& { return f.r.info; }, nb::rv_policy::reference_internal)
+      .def_prop_ro("quiet", [](const CoreFit& f) { return quiet(f.r.info); },
+                   "fitted, with no geometry warning (frame.hpp, quiet): nothing for the caller to report")
+      .def_prop_ro("converged",
+                   [](const CoreFit& f) { return f.r.info.status == kConverged && !f.r.info.singular_h; },
+                   "the LM converged and H is regular (an LM fit's only message-free outcome)")
+      .def_prop_ro("iterations", [](const CoreFit& f) { return f.r.info.iterations; })
       .def_prop_ro("R", [](const CoreFit& f) { return new_readonly({3, 3}, &f.r.R[0][0]); }, kFresh)
       .def_prop_ro("t", [](const CoreFit& f) { return new_readonly({3}, f.r.t); }, kFresh)
       .def_prop_ro("s", [](const CoreFit& f) { return f.r.s; })

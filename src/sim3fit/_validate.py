@@ -48,8 +48,8 @@ LM_STATUS_MESSAGES = {
     _core.LmStatus.SINGULAR_HESSIAN: "the Gauss-Newton Hessian is singular: the parameters are not determined by the data",
 }
 
-# Whitened perpendicular/along-line spread below this: warn of near-collinearity.
-NEAR_COLLINEAR_RATIO = 1e-3
+# Whitened perpendicular/along-line spread below this: warn of near-collinearity (frame.hpp).
+NEAR_COLLINEAR_RATIO = _core.NEAR_COLLINEAR_RATIO
 
 
 class PointError(ValueError):
@@ -324,7 +324,7 @@ def dense_covariance(c, name, n):
 
 # --- the options every fit shares ----------------------------------------------------------------
 
-_MAX_COUNT = 2**31 - 1  # what the core's int counts hold
+MAX_COUNT = 2**31 - 1  # what the core's int counts hold
 _MAX_THREADS = 4096
 
 
@@ -338,11 +338,11 @@ def thread_count(threads):
 
 
 def check_max_iter(max_iter):
-    if type(max_iter) is int and 1 <= max_iter <= _MAX_COUNT:  # the common case, at once
+    if type(max_iter) is int and 1 <= max_iter <= MAX_COUNT:  # the common case, at once
         return max_iter
     if not (isinstance(max_iter, (int, np.integer)) and not isinstance(max_iter, bool) and max_iter >= 1):
         raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
-    return int(min(max_iter, _MAX_COUNT))
+    return int(min(max_iter, MAX_COUNT))
 
 
 def check_gtol(gtol):

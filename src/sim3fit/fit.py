@@ -19,7 +19,7 @@ from ._arrays import read_only
 from ._correlated import fit_similarity_correlated
 from ._covariances import classify, classify_pair
 from ._fns import fns_outcome
-from ._validate import (DEFECT_MESSAGES, LM_STATUS_MESSAGES, NEAR_COLLINEAR_RATIO, RANGE_MAX, GeometryError,
+from ._validate import (DEFECT_MESSAGES, LM_STATUS_MESSAGES, MAX_COUNT, NEAR_COLLINEAR_RATIO, RANGE_MAX, GeometryError,
                         GeometryWarning, _as_float_array, as_points, check_gtol, check_max_iter,
                         coincident_message, collinear_message, nonfinite_error, not_psd_problem, parameter_set, point_error, points_shape_message,
                         range_error, thread_count)
@@ -183,6 +183,17 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
     so the result is bit for bit the same on any number of threads. The GIL is released while
     the core computes.
     """
+    if (type(src_cov) is _ND and type(dst_cov) is _ND and parameters is None and fix_scale is None and init is None
+            and threads is None and rotation_axis is None and covariance_model is None):
+        # the common call, float64 arrays in the core's shapes and no option that changes the
+        # path: the same core call and result as below, without their general checks' Python work
+        core = _common_call(src, dst, src_cov, dst_cov, method, max_iter, gtol)
+        if core is not None:
+            n = src.shape[0]
+            if core.quiet and (method == "isotropic" or core.converged):
+                return SimilarityFit._from_core(core, 3 * n - 7, True,
+                                                _CLOSED_FORM if method == "isotropic" else _CONVERGED, method, n)
+            return _compiled_result(core, src_cov, dst_cov, method, max_iter, False, 7, n)
     parameters = parameter_set(parameters, fix_scale)
     rigid = parameters != "similarity"
     if covariance_model is not None:
@@ -234,6 +245,31 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
     converged, message = fns_outcome(core.fns, max_iter=max_iter)
     return _compiled_result(core, Vs, Vd, method, max_iter, rigid, npar, n,
                             fns=(converged, f"FNS rotation (Method 2): {message}"))
+
+
+def _common_call(src, dst, Vs, Vd, method, max_iter, gtol):
+    """The core's Fit of fit_similarity(src, dst, Vs, Vd, method=..., max_iter=..., gtol=...) with
+    method "ml" or "isotropic", float64 ndarrays src and dst (N, 3), N >= 3, Vs and Vd (N, 3, 3),
+    and max_iter and gtol an int and a float in range; None for any other call (the general path
+    then checks it and says what is wrong). Everything else is checked in the core."""
+    if not (type(src) is _ND and type(dst) is _ND and src.dtype == _F64 and dst.dtype == _F64
+            and Vs.dtype == _F64 and Vd.dtype == _F64):
+        return None
+    shape = src.shape
+    if not (len(shape) == 2 and shape[1] == 3 and shape[0] >= 3 and dst.shape == shape
+            and Vs.shape == Vd.shape == (shape[0], 3, 3)):
+        return None
+    if not (type(max_iter) is int and 1 <= max_iter <= MAX_COUNT and type(gtol) is float and 0.0 <= gtol < _INF):
+        return None
+    if method == "ml":
+        return _core.fit_ml(src, dst, Vs, Vd, 7, max_iter, gtol, _core.get_num_threads())
+    if method == "isotropic":
+        return _core.fit_isotropic(src, dst, Vs, Vd, 7, _core.get_num_threads())
+    return None
+
+
+_ND = np.ndarray
+_INF = float("inf")
 
 
 def _fit_translation_only(src, dst, src_cov, dst_cov, method, init, rotation_axis, threads):
@@ -514,23 +550,30 @@ def _compiled_result(core, Vs, Vd, method, max_iter, rigid, npar, n, fns=None, n
     read-only), or the error; `warnings`: geometry warnings already issued (the dense fit's
     start); `arrays`: (R, t, covariance_apriori, covariance, gradient) computed here instead (a
     change of frame), with `nfit` the parameters estimated."""
+    dof = 3 * n - (npar if nfit is None else nfit)
+    parameters = "rigid" if rigid else "similarity"
+    if arrays is not None:  # read-only like the core's
+        arrays = tuple(read_only(a) for a in arrays)
+    if core.quiet and fns is None and not warnings:  # nothing to report (the common case, at once)
+        if method == "isotropic":
+            return SimilarityFit._from_core(core, dof, True, _CLOSED_FORM, method, n, parameters, (), arrays)
+        if core.converged:
+            return SimilarityFit._from_core(core, dof, True, _CONVERGED, method, n, parameters, (), arrays)
     info = core.info
     if info.code != ProblemCode.OK:
         _raise_problem(info, Vs, Vd, names)
     geometry_warnings = tuple(warnings) + _issue_warnings(info)
     if method == "isotropic":
-        converged, message = True, "closed form (Method 1)"
+        converged, message = True, _CLOSED_FORM
     elif fns is not None:
         converged, message = fns
-    elif info.status == LmStatus.CONVERGED and not info.singular_h:
-        converged, message = True, "converged"
     else:
         converged, message = pipeline_status(info, max_iter)
-    if arrays is not None:  # read-only like the core's
-        arrays = tuple(read_only(a) for a in arrays)
-    return SimilarityFit._from_core(core, 3 * n - (npar if nfit is None else nfit), info.iterations, converged,
-                                    message, method, n, "rigid" if rigid else "similarity", geometry_warnings,
-                                    arrays)
+    return SimilarityFit._from_core(core, dof, converged, message, method, n, parameters, geometry_warnings, arrays)
+
+
+_CLOSED_FORM = "closed form (Method 1)"
+_CONVERGED = LM_STATUS_MESSAGES[LmStatus.CONVERGED]
 
 
 def _issue_warnings(info, centred=True, stacklevel=4):

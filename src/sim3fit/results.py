@@ -136,25 +136,27 @@ class SimilarityFit(_FitStatistics):
             raise ValueError(f"parameters must be one of {PARAMETER_SETS}, got {self.parameters!r}")
 
     @classmethod
-    def _from_core(cls, core, dof, iterations, converged, message, method, n_points, parameters, warnings,
+    def _from_core(cls, core, dof, converged, message, method, n_points, parameters="similarity", warnings=(),
                    arrays=None):
-        """Build from a core result (sim3fit._core.Fit) without the work that can wait: its arrays
-        (R, t, covariance, covariance_apriori, gradient) are made from it when first read, and then
-        kept. `arrays`: (R, t, covariance_apriori, covariance, gradient) given instead (fresh,
+        """Build from a core result (sim3fit._core.Fit) without the work that can wait: its
+        numbers (R, t, s, cost, iterations, the covariances, the gradient) are read from it when
+        first asked for, and then kept; the fields at their class defaults are not stored.
+        `arrays`: (R, t, covariance_apriori, covariance, gradient) given instead (fresh,
         read-only: computed by the caller)."""
         obj = cls.__new__(cls)
-        d = obj.__dict__
-        d.update(s=core.s, cost=core.cost, dof=dof, iterations=iterations, converged=converged, message=message,
-                 method=method, n_points=n_points, warnings=warnings, reevaluations=0, rotation_axis=None,
-                 parameters=parameters, _made_by_core=True)
-        if arrays is None:
-            d["_core_fit"] = core
-        else:
+        d = {"dof": dof, "converged": converged, "message": message, "method": method, "n_points": n_points,
+             "_made_by_core": True, "_core_fit": core}
+        if warnings:
+            d["warnings"] = warnings
+        if parameters != "similarity":
+            d["parameters"] = parameters
+        if arrays is not None:
             d.update(zip(("R", "t", "covariance_apriori", "covariance", "gradient"), arrays))
+        object.__setattr__(obj, "__dict__", d)  # (frozen: the dataclass's __setattr__ refuses)
         return obj
 
     def __getattr__(self, name):
-        # only for attributes not yet in __dict__: the arrays of a result made by _from_core
+        # only for attributes not yet in __dict__: the numbers of a result made by _from_core
         core = self.__dict__.get("_core_fit")
         if core is None or name not in _CORE_FIELDS:
             raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
@@ -172,7 +174,7 @@ class SimilarityFit(_FitStatistics):
 
     @property
     def transform(self) -> Similarity:
-        if self.__dict__.get("_made_by_core"):  # the core's estimate: a rotation, checked there
+        if self._made_by_core:  # the core's estimate: a rotation, checked there
             return Similarity._trusted(self.R, self.t, self.s)
         return Similarity(self.R, self.t, self.s)
 
@@ -262,8 +264,9 @@ class SimilarityFit(_FitStatistics):
 # The fields a result made from the core reads from it on first use. The dataclass's default for
 # gradient (None) would otherwise stand as a class attribute in front of __getattr__; __init__
 # keeps its default.
-_CORE_FIELDS = ("R", "t", "covariance", "covariance_apriori", "gradient")
+_CORE_FIELDS = ("R", "t", "s", "cost", "iterations", "covariance", "covariance_apriori", "gradient")
 del SimilarityFit.gradient
+SimilarityFit._made_by_core = False  # True where R is the core's (a rotation already)
 
 
 def _skew_rows(v):

@@ -33,6 +33,17 @@ struct FitInfo {
   bool singular_h = false;
 };
 
+// Whitened spread across / along the best line below this: a fit warns of near-collinearity
+// (the rotation about that line is poorly determined); below kCollinearTol it refuses.
+constexpr double kNearCollinearRatio = 1e-3;
+
+// Nothing to report on the problem: fitted (no problem code) and no geometry warning (no
+// reflection, collinearity at or above kNearCollinearRatio). `centred`: false for a rotation-only
+// fit, whose collinearity is not about the centred configuration.
+inline bool quiet(const FitInfo& i, bool centred = true) {
+  return i.code == kOk && !i.reflection && (!centred || i.collinearity >= kNearCollinearRatio);
+}
+
 // The frame and Method 1's start, in the user's units: c, c' (centroids), a, b (RMS distances
 // from them), R1, and the scatters Ssrc = Σ(r − c)(r − c)ᵀ, Sdst, K = Σ(r' − c')(r − c)ᵀ.
 struct Prepared {
@@ -315,6 +326,34 @@ inline void frame_jacobian(const double R[3][3], double s, const double* c, doub
   }
 }
 
+// cov = Jm·Hinv·Jmᵀ, symmetrised, for the leading N×N blocks (stride 7).
+template <int N>
+inline void congruence_n(const double* Jm, const double* Hinv, double* cov) {
+  double T[49];
+#pragma GCC unroll 8
+  for (int i = 0; i < N; ++i)
+#pragma GCC unroll 8
+    for (int l = 0; l < N; ++l) {
+      double a = 0.0;
+#pragma GCC unroll 8
+      for (int k = 0; k < N; ++k) a += Jm[7 * i + k] * Hinv[7 * k + l];
+      T[7 * i + l] = a;
+    }
+#pragma GCC unroll 8
+  for (int i = 0; i < N; ++i)
+#pragma GCC unroll 8
+    for (int j = 0; j < N; ++j) {
+      double a = 0.0;
+#pragma GCC unroll 8
+      for (int l = 0; l < N; ++l) a += T[7 * i + l] * Jm[7 * j + l];
+      cov[7 * i + j] = a;
+    }
+#pragma GCC unroll 8
+  for (int i = 0; i < N; ++i)
+#pragma GCC unroll 8
+    for (int j = 0; j < i; ++j) cov[7 * i + j] = cov[7 * j + i] = 0.5 * (cov[7 * i + j] + cov[7 * j + i]);
+}
+
 // cov = Jm·H⁻¹·Jmᵀ (leading npar blocks, stride 7); false if H is numerically singular. With a
 // rotation axis k (0, 1, 2) only ω_k of ω is free: H⁻¹ is that of (ω_k, τ, σ)[:npar − 2], with
 // zero rows and columns for the fixed ω components.
@@ -333,21 +372,10 @@ inline bool transformed_inverse(const double* H, const double* Jm, int npar, dou
     for (int i = 0; i < nf; ++i)
       for (int j = 0; j < nf; ++j) Hinv[7 * idx[i] + idx[j]] = Hfi[7 * i + j];
   }
-  double T[49] = {};
-  for (int i = 0; i < npar; ++i)
-    for (int l = 0; l < npar; ++l) {
-      double a = 0.0;
-      for (int k = 0; k < npar; ++k) a += Jm[7 * i + k] * Hinv[7 * k + l];
-      T[7 * i + l] = a;
-    }
-  for (int i = 0; i < npar; ++i)
-    for (int j = 0; j < npar; ++j) {
-      double a = 0.0;
-      for (int l = 0; l < npar; ++l) a += T[7 * i + l] * Jm[7 * j + l];
-      cov[7 * i + j] = a;
-    }
-  for (int i = 0; i < npar; ++i)
-    for (int j = 0; j < i; ++j) cov[7 * i + j] = cov[7 * j + i] = 0.5 * (cov[7 * i + j] + cov[7 * j + i]);
+  if (npar == 7)
+    congruence_n<7>(Jm, Hinv, cov);
+  else
+    congruence_n<6>(Jm, Hinv, cov);
   return true;
 }
 

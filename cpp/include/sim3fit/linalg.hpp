@@ -276,16 +276,23 @@ inline bool cholesky_solve(const double* A, const double* b, int n, int ld, doub
 constexpr double kJacobiSingular = 1e-13;
 
 // out = H⁻¹ for the leading n×n block (n ≤ 7, stride 7) of a symmetric H, through the Cholesky
-// factor of the Jacobi-scaled (unit-diagonal) H; false when it is numerically singular.
-inline bool inverse_jacobi(const double* H, int n, double* out) {
+// factor of the Jacobi-scaled (unit-diagonal) H; false when it is numerically singular. N > 0
+// fixes n at compile time (the loops unroll: at N = 10 points this inverse was a fifth of a fit).
+template <int N>
+inline bool inverse_jacobi_n(const double* H, int n_rt, double* out) {
+  const int n = N > 0 ? N : n_rt;
   double d[7], L[7][7] = {}, Li[7][7] = {};
+#pragma GCC unroll 8
   for (int i = 0; i < n; ++i) {
     if (!(H[i * 7 + i] > 0.0)) return false;
     d[i] = std::sqrt(H[i * 7 + i]);
   }
+#pragma GCC unroll 8
   for (int i = 0; i < n; ++i)
+#pragma GCC unroll 8
     for (int j = 0; j <= i; ++j) {
       double acc = 0.5 * (H[i * 7 + j] + H[j * 7 + i]) / (d[i] * d[j]);
+#pragma GCC unroll 8
       for (int k = 0; k < j; ++k) acc -= L[i][k] * L[j][k];
       if (i == j) {
         if (!(acc > kJacobiSingular)) return false;
@@ -294,21 +301,39 @@ inline bool inverse_jacobi(const double* H, int n, double* out) {
         L[i][j] = acc / L[j][j];
       }
     }
+#pragma GCC unroll 8
   for (int i = 0; i < n; ++i) {
     Li[i][i] = 1.0 / L[i][i];
+#pragma GCC unroll 8
     for (int j = 0; j < i; ++j) {
       double acc = 0.0;
+#pragma GCC unroll 8
       for (int k = j; k < i; ++k) acc -= L[i][k] * Li[k][j];
       Li[i][j] = acc / L[i][i];
     }
   }
+#pragma GCC unroll 8
   for (int i = 0; i < n; ++i)
+#pragma GCC unroll 8
     for (int j = 0; j < n; ++j) {
       double acc = 0.0;
+#pragma GCC unroll 8
       for (int k = std::max(i, j); k < n; ++k) acc += Li[k][i] * Li[k][j];
       out[i * 7 + j] = acc / (d[i] * d[j]);
     }
   return true;
+}
+
+// inverse_jacobi_n for any n ≤ 7; the fits' sizes (7, 6, 5, 4, 3) get the unrolled code.
+inline bool inverse_jacobi(const double* H, int n, double* out) {
+  switch (n) {
+    case 7: return inverse_jacobi_n<7>(H, 7, out);
+    case 6: return inverse_jacobi_n<6>(H, 6, out);
+    case 5: return inverse_jacobi_n<5>(H, 5, out);
+    case 4: return inverse_jacobi_n<4>(H, 4, out);
+    case 3: return inverse_jacobi_n<3>(H, 3, out);
+    default: return inverse_jacobi_n<0>(H, n, out);
+  }
 }
 
 }  // namespace sim3fit
