@@ -139,7 +139,7 @@ def test_one_fit_classifies_each_argument_once(counted, dense, options):
     fit = sim3fit.fit_similarity(p.src, dst, Vs, Vd, **options)
     assert fit.converged, fit.message
     # once each; none on the common call's short path (float64 (N, 3, 3) arrays, the core's own
-    # form, and no option: sim3fit.fit._common_call; tests/test_fit_paths.py)
+    # form, and no option: sim3fit._core.fit_common; tests/test_fit_paths.py)
     times = 0 if (not dense and set(options) <= {"method"}) else 1
     assert counted.pop(id(Vs), 0) == times and counted.pop(id(Vd), 0) == times
     # the rest: what a covariance_model returned, each classified when made

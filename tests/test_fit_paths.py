@@ -1,5 +1,5 @@
 """fit_similarity's common call (float64 ndarrays (N, 3) and (N, 3, 3), default options) takes a
-short path to the core (sim3fit.fit._common_call); every other call takes the general one. Both
+short path to the core (sim3fit._core.fit_common); every other call takes the general one. Both
 must give the same fit, the same warnings (at the caller's line) and the same errors."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import sim3fit
-from sim3fit import fit as fit_module
+from sim3fit import _core
 from sim3fit.problems import random_problem
 
 FIELDS = ("R", "t", "s", "cost", "dof", "covariance", "covariance_apriori", "gradient", "iterations", "converged",
@@ -37,7 +37,7 @@ def assert_same_fit(a, b):
 def test_the_common_call_takes_the_short_path(monkeypatch):
     p = random_problem(0, n=10)
     calls = []
-    real = fit_module._common_call
+    real = _core.fit_common
 
     def counting(*args):
         core = real(*args)
@@ -45,7 +45,7 @@ def test_the_common_call_takes_the_short_path(monkeypatch):
             calls.append(core)
         return core
 
-    monkeypatch.setattr(fit_module, "_common_call", counting)
+    monkeypatch.setattr(_core, "fit_common", counting)
     sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov)
     sim3fit.fit_similarity(p.src, p.dst, p.src_cov, p.dst_cov, method="isotropic", max_iter=7, gtol=1e-9)
     assert len(calls) == 2

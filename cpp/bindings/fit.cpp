@@ -178,6 +178,38 @@ void bind_fit(nb::module_& m) {
       "Method 3 for one problem: a Fit. rotation_axis 0, 1, 2: R turns about that axis only "
       "(zero rows and columns of the covariances for the other components of omega).");
 
+  // fit_similarity's common call (sim3fit.fit._common_call): float64 C-contiguous src, dst (N, 3),
+  // Vs, Vd (N, 3, 3), N >= 3, method 0 (Method 3) or 1 (Method 1) with seven parameters, on the
+  // default threads: its Fit; None for anything else, without converting or raising (the second
+  // overload takes what the first refuses: the general path checks it and says what is wrong).
+  using Points = nb::ndarray<const double, nb::shape<-1, 3>, nb::c_contig, nb::device::cpu>;
+  using PerPoint = nb::ndarray<const double, nb::shape<-1, 3, 3>, nb::c_contig, nb::device::cpu>;
+  m.def(
+      "fit_common",
+      [](const Points& src, const Points& dst, const PerPoint& Vs, const PerPoint& Vd, int method, int max_iter,
+         double gtol) -> nb::object {
+        const size_t n = src.shape(0);
+        if (n < 3 || dst.shape(0) != n || Vs.shape(0) != n || Vd.shape(0) != n || (method != 0 && method != 1))
+          return nb::none();
+        const Problem p{src.data(), dst.data(), Vs.data(), Vd.data(), static_cast<int64_t>(n), 9, 9};
+        FitResult r;
+        {
+          nb::gil_scoped_release release;
+          if (method == 0)
+            fit_ml(p, 7, max_iter, gtol, default_threads(), r);
+          else
+            fit_isotropic(p, 7, default_threads(), r);
+        }
+        return nb::cast(CoreFit(r, p.n, 7, method == 0));
+      },
+      nb::arg("src").noconvert(), nb::arg("dst").noconvert(), nb::arg("Vs").noconvert(), nb::arg("Vd").noconvert(),
+      nb::arg("method").noconvert(), nb::arg("max_iter").noconvert(), nb::arg("gtol").noconvert(),
+      "fit_similarity's common call, Method 3 (method 0) or 1 (method 1) on float64 C-contiguous (N, 3) points and "
+      "(N, 3, 3) covariances: a Fit, or None for any other input (the general path's).");
+  m.def(
+      "fit_common", [](nb::args, nb::kwargs) { return nb::none(); },
+      "fit_common's answer to any other input: None.");
+
   m.def(
       "fit_ml_from",
       [](const CArray& src, const CArray& dst, const CArray& Vs, const CArray& Vd, int npar, int max_iter,

@@ -32,6 +32,8 @@ void bind_results(nb::module_& m) {
                    [](const CoreFit& f) { return f.r.info.status == kConverged && !f.r.info.singular_h; },
                    "the LM converged and H is regular (an LM fit's only message-free outcome)")
       .def_prop_ro("iterations", [](const CoreFit& f) { return f.r.info.iterations; })
+      .def_prop_ro("n_points", [](const CoreFit& f) { return f.n; })
+      .def_prop_ro("dof", [](const CoreFit& f) { return 3 * f.n - f.nest; }, "3N minus the parameters estimated")
       .def_prop_ro("R", [](const CoreFit& f) { return new_readonly({3, 3}, &f.r.R[0][0]); }, kFresh)
       .def_prop_ro("t", [](const CoreFit& f) { return new_readonly({3}, f.r.t); }, kFresh)
       .def_prop_ro("s", [](const CoreFit& f) { return f.r.s; })

@@ -22,6 +22,7 @@ struct CoreFit {
   sim3fit::FitResult r;
   int64_t n = 0;
   int npar = 7;
+  int nest = 7;  // the parameters estimated: npar, or npar − 2 with a rotation axis (dof = 3n − nest)
   bool with_gradient = true;
   double post[49];
   bool has_fns = false;
@@ -29,13 +30,12 @@ struct CoreFit {
   sim3fit::DenseWork dense{};
 
   CoreFit(const sim3fit::FitResult& result, int64_t n_points, int npar_, bool gradient, int rotation_axis = -1)
-      : r(result), n(n_points), npar(npar_), with_gradient(gradient) {
+      : r(result), n(n_points), npar(npar_), nest(rotation_axis < 0 ? npar_ : npar_ - 2), with_gradient(gradient) {
     const double inf = std::numeric_limits<double>::infinity();
     bool finite = std::isfinite(r.cost);
     if (!finite) r.cost = inf;
     for (int i = 0; i < npar; ++i)
       for (int j = 0; j < npar; ++j) finite = finite && std::isfinite(r.cov[7 * i + j]);
-    const int nest = rotation_axis < 0 ? npar : npar - 2;
     const double eps2 = 2.0 * r.cost / static_cast<double>(3 * n - nest);
     for (int i = 0; i < 49; ++i) {
       if (!finite) r.cov[i] = inf;

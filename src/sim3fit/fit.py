@@ -184,16 +184,20 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
     the core computes.
     """
     if (type(src_cov) is _ND and type(dst_cov) is _ND and parameters is None and fix_scale is None and init is None
-            and threads is None and rotation_axis is None and covariance_model is None):
-        # the common call, float64 arrays in the core's shapes and no option that changes the
-        # path: the same core call and result as below, without their general checks' Python work
-        core = _common_call(src, dst, src_cov, dst_cov, method, max_iter, gtol)
+            and threads is None and rotation_axis is None and covariance_model is None and type(max_iter) is int
+            and 1 <= max_iter <= MAX_COUNT and type(gtol) is float and 0.0 <= gtol < _INF
+            and (method == "ml" or method == "isotropic")):
+        # The common call: Method 3 or 1 on float64 C-contiguous src, dst (N, 3) and covariances
+        # (N, 3, 3), the form the core reads as it is, with no option that changes the path. The
+        # core checks the arrays' forms too (_core.fit_common: None for any other input, which
+        # then takes the general path below, whose checks say what is wrong) and everything else;
+        # the result, warnings and errors are the general path's (tests/test_fit_paths.py).
+        core = _core.fit_common(src, dst, src_cov, dst_cov, 0 if method == "ml" else 1, max_iter, gtol)
         if core is not None:
-            n = src.shape[0]
             if core.quiet and (method == "isotropic" or core.converged):
-                return SimilarityFit._from_core(core, 3 * n - 7, True,
-                                                _CLOSED_FORM if method == "isotropic" else _CONVERGED, method, n)
-            return _compiled_result(core, src_cov, dst_cov, method, max_iter, False, 7, n)
+                return SimilarityFit._from_core(core, True, _CLOSED_FORM if method == "isotropic" else _CONVERGED,
+                                                method)
+            return _compiled_result(core, src_cov, dst_cov, method, max_iter, False, 7, core.n_points)
     parameters = parameter_set(parameters, fix_scale)
     rigid = parameters != "similarity"
     if covariance_model is not None:
@@ -245,27 +249,6 @@ def fit_similarity(src, dst, src_cov=None, dst_cov=None, *, method="ml", fix_sca
     converged, message = fns_outcome(core.fns, max_iter=max_iter)
     return _compiled_result(core, Vs, Vd, method, max_iter, rigid, npar, n,
                             fns=(converged, f"FNS rotation (Method 2): {message}"))
-
-
-def _common_call(src, dst, Vs, Vd, method, max_iter, gtol):
-    """The core's Fit of fit_similarity(src, dst, Vs, Vd, method=..., max_iter=..., gtol=...) with
-    method "ml" or "isotropic", float64 ndarrays src and dst (N, 3), N >= 3, Vs and Vd (N, 3, 3),
-    and max_iter and gtol an int and a float in range; None for any other call (the general path
-    then checks it and says what is wrong). Everything else is checked in the core."""
-    if not (type(src) is _ND and type(dst) is _ND and src.dtype == _F64 and dst.dtype == _F64
-            and Vs.dtype == _F64 and Vd.dtype == _F64):
-        return None
-    shape = src.shape
-    if not (len(shape) == 2 and shape[1] == 3 and shape[0] >= 3 and dst.shape == shape
-            and Vs.shape == Vd.shape == (shape[0], 3, 3)):
-        return None
-    if not (type(max_iter) is int and 1 <= max_iter <= MAX_COUNT and type(gtol) is float and 0.0 <= gtol < _INF):
-        return None
-    if method == "ml":
-        return _core.fit_ml(src, dst, Vs, Vd, 7, max_iter, gtol, _core.get_num_threads())
-    if method == "isotropic":
-        return _core.fit_isotropic(src, dst, Vs, Vd, 7, _core.get_num_threads())
-    return None
 
 
 _ND = np.ndarray
@@ -556,9 +539,9 @@ def _compiled_result(core, Vs, Vd, method, max_iter, rigid, npar, n, fns=None, n
         arrays = tuple(read_only(a) for a in arrays)
     if core.quiet and fns is None and not warnings:  # nothing to report (the common case, at once)
         if method == "isotropic":
-            return SimilarityFit._from_core(core, dof, True, _CLOSED_FORM, method, n, parameters, (), arrays)
+            return SimilarityFit._from_core(core, True, _CLOSED_FORM, method, parameters, (), arrays, dof, n)
         if core.converged:
-            return SimilarityFit._from_core(core, dof, True, _CONVERGED, method, n, parameters, (), arrays)
+            return SimilarityFit._from_core(core, True, _CONVERGED, method, parameters, (), arrays, dof, n)
     info = core.info
     if info.code != ProblemCode.OK:
         _raise_problem(info, Vs, Vd, names)
@@ -569,7 +552,7 @@ def _compiled_result(core, Vs, Vd, method, max_iter, rigid, npar, n, fns=None, n
         converged, message = fns
     else:
         converged, message = pipeline_status(info, max_iter)
-    return SimilarityFit._from_core(core, dof, converged, message, method, n, parameters, geometry_warnings, arrays)
+    return SimilarityFit._from_core(core, converged, message, method, parameters, geometry_warnings, arrays, dof, n)
 
 
 _CLOSED_FORM = "closed form (Method 1)"

@@ -136,23 +136,26 @@ class SimilarityFit(_FitStatistics):
             raise ValueError(f"parameters must be one of {PARAMETER_SETS}, got {self.parameters!r}")
 
     @classmethod
-    def _from_core(cls, core, dof, converged, message, method, n_points, parameters="similarity", warnings=(),
-                   arrays=None):
+    def _from_core(cls, core, converged, message, method, parameters="similarity", warnings=(), arrays=None,
+                   dof=None, n_points=None):
         """Build from a core result (sim3fit._core.Fit) without the work that can wait: its
-        numbers (R, t, s, cost, iterations, the covariances, the gradient) are read from it when
-        first asked for, and then kept; the fields at their class defaults are not stored.
-        `arrays`: (R, t, covariance_apriori, covariance, gradient) given instead (fresh,
-        read-only: computed by the caller)."""
-        obj = cls.__new__(cls)
-        d = {"dof": dof, "converged": converged, "message": message, "method": method, "n_points": n_points,
-             "_made_by_core": True, "_core_fit": core}
+        numbers (R, t, s, cost, iterations, the covariances, the gradient, and dof and n_points
+        unless given) are read from it when first asked for, and then kept; the fields at their
+        class defaults are not stored. `arrays`: (R, t, covariance_apriori, covariance, gradient)
+        given instead (fresh, read-only: computed by the caller)."""
+        obj = _new(cls)
+        d = {"converged": converged, "message": message, "method": method, "_core_fit": core}
         if warnings:
             d["warnings"] = warnings
         if parameters != "similarity":
             d["parameters"] = parameters
+        if dof is not None:
+            d["dof"] = dof
+        if n_points is not None:
+            d["n_points"] = n_points
         if arrays is not None:
             d.update(zip(("R", "t", "covariance_apriori", "covariance", "gradient"), arrays))
-        object.__setattr__(obj, "__dict__", d)  # (frozen: the dataclass's __setattr__ refuses)
+        _set(obj, "__dict__", d)  # (frozen: the dataclass's __setattr__ refuses)
         return obj
 
     def __getattr__(self, name):
@@ -174,7 +177,7 @@ class SimilarityFit(_FitStatistics):
 
     @property
     def transform(self) -> Similarity:
-        if self._made_by_core:  # the core's estimate: a rotation, checked there
+        if "_core_fit" in self.__dict__:  # the core's estimate: a rotation, checked there
             return Similarity._trusted(self.R, self.t, self.s)
         return Similarity(self.R, self.t, self.s)
 
@@ -264,9 +267,11 @@ class SimilarityFit(_FitStatistics):
 # The fields a result made from the core reads from it on first use. The dataclass's default for
 # gradient (None) would otherwise stand as a class attribute in front of __getattr__; __init__
 # keeps its default.
-_CORE_FIELDS = ("R", "t", "s", "cost", "iterations", "covariance", "covariance_apriori", "gradient")
+_CORE_FIELDS = ("R", "t", "s", "cost", "iterations", "dof", "n_points", "covariance", "covariance_apriori",
+                "gradient")
 del SimilarityFit.gradient
-SimilarityFit._made_by_core = False  # True where R is the core's (a rotation already)
+_new = object.__new__
+_set = object.__setattr__
 
 
 def _skew_rows(v):

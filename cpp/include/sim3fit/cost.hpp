@@ -74,6 +74,81 @@ inline SymCofactors sym3_cofactors(double m00, double m01, double m02, double m1
   return c;
 }
 
+// What the passes over the points share: the state (R, τ, σ) and the frame as plain numbers, and
+// the per-point start of each pass (eq. (8), (9)): with u, u' in the frame, q = R u,
+// e = u' − σq − τ, P = R V Rᵀ (V/a²), W = (σ²P + V'/b²)⁻¹ as a unit-trace cofactor inverse (W = 0
+// and bad = 1 where it is singular). One definition, so that every pass computes J alike.
+struct PassState {
+  double r00, r01, r02, r10, r11, r12, r20, r21, r22;
+  double sigma, s2, t0, t1, t2;
+  double cs0, cs1, cs2, cd0, cd1, cd2, inv_a, inv_b, ia2, ib2;
+  PassState(const Frame& f, const double R[3][3], const double tau[3], double sigma_)
+      : r00(R[0][0]), r01(R[0][1]), r02(R[0][2]), r10(R[1][0]), r11(R[1][1]), r12(R[1][2]), r20(R[2][0]),
+        r21(R[2][1]), r22(R[2][2]), sigma(sigma_), s2(sigma_ * sigma_), t0(tau[0]), t1(tau[1]), t2(tau[2]),
+        cs0(f.c[0]), cs1(f.c[1]), cs2(f.c[2]), cd0(f.cp[0]), cd1(f.cp[1]), cd2(f.cp[2]), inv_a(f.inv_a),
+        inv_b(f.inv_b), ia2(f.inv_a * f.inv_a), ib2(f.inv_b * f.inv_b) {}
+};
+
+struct PointTerms {
+  double vx, vy, vz, qx, qy, qz, ex, ey, ez;
+  double p00, p01, p02, p11, p12, p22;
+  double w00, w01, w02, w11, w12, w22;
+  double bad;
+};
+
+// Point i's terms (x = src + 3i, y = dst + 3i, V, Vp its covariances), branch-free; always
+// inlined, so that the point loops that call it stay one vectorisable body.
+#if defined(__GNUC__) || defined(__clang__)
+#define SIM3FIT_ALWAYS_INLINE inline __attribute__((always_inline))
+#else
+#define SIM3FIT_ALWAYS_INLINE inline
+#endif
+SIM3FIT_ALWAYS_INLINE PointTerms point_terms(const PassState& k, const double* x, const double* y, const double* V,
+                              const double* Vp) {
+  PointTerms t;
+  const double ux = (x[0] - k.cs0) * k.inv_a;
+  const double uy = (x[1] - k.cs1) * k.inv_a;
+  const double uz = (x[2] - k.cs2) * k.inv_a;
+  t.vx = (y[0] - k.cd0) * k.inv_b;
+  t.vy = (y[1] - k.cd1) * k.inv_b;
+  t.vz = (y[2] - k.cd2) * k.inv_b;
+  t.qx = k.r00 * ux + k.r01 * uy + k.r02 * uz;
+  t.qy = k.r10 * ux + k.r11 * uy + k.r12 * uz;
+  t.qz = k.r20 * ux + k.r21 * uy + k.r22 * uz;
+  t.ex = t.vx - k.sigma * t.qx - k.t0;
+  t.ey = t.vy - k.sigma * t.qy - k.t1;
+  t.ez = t.vz - k.sigma * t.qz - k.t2;
+  const double c00 = V[0] * k.ia2, c01 = V[1] * k.ia2, c02 = V[2] * k.ia2;
+  const double c11 = V[4] * k.ia2, c12 = V[5] * k.ia2, c22 = V[8] * k.ia2;
+  const double a00 = k.r00 * c00 + k.r01 * c01 + k.r02 * c02;
+  const double a01 = k.r00 * c01 + k.r01 * c11 + k.r02 * c12;
+  const double a02 = k.r00 * c02 + k.r01 * c12 + k.r02 * c22;
+  const double a10 = k.r10 * c00 + k.r11 * c01 + k.r12 * c02;
+  const double a11 = k.r10 * c01 + k.r11 * c11 + k.r12 * c12;
+  const double a12 = k.r10 * c02 + k.r11 * c12 + k.r12 * c22;
+  const double a20 = k.r20 * c00 + k.r21 * c01 + k.r22 * c02;
+  const double a21 = k.r20 * c01 + k.r21 * c11 + k.r22 * c12;
+  const double a22 = k.r20 * c02 + k.r21 * c12 + k.r22 * c22;
+  t.p00 = a00 * k.r00 + a01 * k.r01 + a02 * k.r02;
+  t.p01 = a00 * k.r10 + a01 * k.r11 + a02 * k.r12;
+  t.p02 = a00 * k.r20 + a01 * k.r21 + a02 * k.r22;
+  t.p11 = a10 * k.r10 + a11 * k.r11 + a12 * k.r12;
+  t.p12 = a10 * k.r20 + a11 * k.r21 + a12 * k.r22;
+  t.p22 = a20 * k.r20 + a21 * k.r21 + a22 * k.r22;
+  const double m00 = k.s2 * t.p00 + Vp[0] * k.ib2;
+  const double m01 = k.s2 * t.p01 + Vp[1] * k.ib2;
+  const double m02 = k.s2 * t.p02 + Vp[2] * k.ib2;
+  const double m11 = k.s2 * t.p11 + Vp[4] * k.ib2;
+  const double m12 = k.s2 * t.p12 + Vp[5] * k.ib2;
+  const double m22 = k.s2 * t.p22 + Vp[8] * k.ib2;
+  const SymCofactors K = sym3_cofactors(m00, m01, m02, m11, m12, m22);
+  const double h = K.ok ? K.fs / K.det : 0.0;
+  t.bad = K.ok ? 0.0 : 1.0;
+  t.w00 = K.k00 * h; t.w01 = K.k01 * h; t.w02 = K.k02 * h;
+  t.w11 = K.k11 * h; t.w12 = K.k12 * h; t.w22 = K.k22 * h;
+  return t;
+}
+
 // One fused pass over points [start, stop): J (9), its exact gradient and the Gauss–Newton H,
 // into out[acc::SIZE].
 //
@@ -93,14 +168,8 @@ inline SymCofactors sym3_cofactors(double m00, double m01, double m02, double m1
 // W = 0 and is counted in nbad.
 inline void accumulate_range(const Problem& p, const Frame& f, const double R[3][3], const double tau[3],
                              double sigma, int64_t start, int64_t stop, double* out) {
-  const double r00 = R[0][0], r01 = R[0][1], r02 = R[0][2];
-  const double r10 = R[1][0], r11 = R[1][1], r12 = R[1][2];
-  const double r20 = R[2][0], r21 = R[2][1], r22 = R[2][2];
-  const double ia2 = f.inv_a * f.inv_a, ib2 = f.inv_b * f.inv_b, inv_a = f.inv_a, inv_b = f.inv_b;
-  const double s2 = sigma * sigma;
-  const double cs0 = f.c[0], cs1 = f.c[1], cs2 = f.c[2];
-  const double cd0 = f.cp[0], cd1 = f.cp[1], cd2 = f.cp[2];
-  const double t0 = tau[0], t1 = tau[1], t2 = tau[2];
+  const PassState k(f, R, tau, sigma);
+  const double s2 = k.s2;
   const double* src = p.src;
   const double* dst = p.dst;
   const double* Vs = p.Vs;
@@ -117,48 +186,11 @@ inline void accumulate_range(const Problem& p, const Frame& f, const double R[3]
                            P0, P1, P2, Q, X00, X01, X02, X10, X11, X12, X20, X21, X22, C0, C1, C2, Y00, \
                            Y01, Y02, Y11, Y12, Y22)
   for (int64_t i = start; i < stop; ++i) {
-    const double ux = (src[3 * i] - cs0) * inv_a;
-    const double uy = (src[3 * i + 1] - cs1) * inv_a;
-    const double uz = (src[3 * i + 2] - cs2) * inv_a;
-    const double vx = (dst[3 * i] - cd0) * inv_b;
-    const double vy = (dst[3 * i + 1] - cd1) * inv_b;
-    const double vz = (dst[3 * i + 2] - cd2) * inv_b;
-    const double qx = r00 * ux + r01 * uy + r02 * uz;
-    const double qy = r10 * ux + r11 * uy + r12 * uz;
-    const double qz = r20 * ux + r21 * uy + r22 * uz;
-    const double ex = vx - sigma * qx - t0;
-    const double ey = vy - sigma * qy - t1;
-    const double ez = vz - sigma * qz - t2;
-    const double* V = Vs + i * ss;
-    const double c00 = V[0] * ia2, c01 = V[1] * ia2, c02 = V[2] * ia2;
-    const double c11 = V[4] * ia2, c12 = V[5] * ia2, c22 = V[8] * ia2;
-    const double a00 = r00 * c00 + r01 * c01 + r02 * c02;
-    const double a01 = r00 * c01 + r01 * c11 + r02 * c12;
-    const double a02 = r00 * c02 + r01 * c12 + r02 * c22;
-    const double a10 = r10 * c00 + r11 * c01 + r12 * c02;
-    const double a11 = r10 * c01 + r11 * c11 + r12 * c12;
-    const double a12 = r10 * c02 + r11 * c12 + r12 * c22;
-    const double a20 = r20 * c00 + r21 * c01 + r22 * c02;
-    const double a21 = r20 * c01 + r21 * c11 + r22 * c12;
-    const double a22 = r20 * c02 + r21 * c12 + r22 * c22;
-    const double p00 = a00 * r00 + a01 * r01 + a02 * r02;
-    const double p01 = a00 * r10 + a01 * r11 + a02 * r12;
-    const double p02 = a00 * r20 + a01 * r21 + a02 * r22;
-    const double p11 = a10 * r10 + a11 * r11 + a12 * r12;
-    const double p12 = a10 * r20 + a11 * r21 + a12 * r22;
-    const double p22 = a20 * r20 + a21 * r21 + a22 * r22;
-    const double* Vp = Vd + i * sd;
-    const double m00 = s2 * p00 + Vp[0] * ib2;
-    const double m01 = s2 * p01 + Vp[1] * ib2;
-    const double m02 = s2 * p02 + Vp[2] * ib2;
-    const double m11 = s2 * p11 + Vp[4] * ib2;
-    const double m12 = s2 * p12 + Vp[5] * ib2;
-    const double m22 = s2 * p22 + Vp[8] * ib2;
-    const SymCofactors K = sym3_cofactors(m00, m01, m02, m11, m12, m22);
-    const double h = K.ok ? K.fs / K.det : 0.0;
-    nbad += K.ok ? 0.0 : 1.0;
-    const double w00 = K.k00 * h, w01 = K.k01 * h, w02 = K.k02 * h, w11 = K.k11 * h, w12 = K.k12 * h,
-                 w22 = K.k22 * h;
+    const PointTerms t = point_terms(k, src + 3 * i, dst + 3 * i, Vs + i * ss, Vd + i * sd);
+    const double vx = t.vx, vy = t.vy, vz = t.vz, qx = t.qx, qy = t.qy, qz = t.qz, ex = t.ex, ey = t.ey, ez = t.ez;
+    const double p00 = t.p00, p01 = t.p01, p02 = t.p02, p11 = t.p11, p12 = t.p12, p22 = t.p22;
+    const double w00 = t.w00, w01 = t.w01, w02 = t.w02, w11 = t.w11, w12 = t.w12, w22 = t.w22;
+    nbad += t.bad;
     const double yx = w00 * ex + w01 * ey + w02 * ez;
     const double yy = w01 * ex + w11 * ey + w12 * ez;
     const double yz = w02 * ex + w12 * ey + w22 * ez;
@@ -213,6 +245,31 @@ inline void accumulate_range(const Problem& p, const Frame& f, const double R[3]
   H[3 * 7 + 6] = P0; H[4 * 7 + 6] = P1; H[5 * 7 + 6] = P2; H[6 * 7 + 6] = Q;
   for (int r = 0; r < 7; ++r)
     for (int c = 0; c < r; ++c) H[r * 7 + c] = H[c * 7 + r];
+}
+
+// J (9), its rounding scale and the singular weights alone over points [start, stop), into
+// out[0..3) as acc::J, acc::JSCALE, acc::NBAD: accumulate_range's numbers for those three (the same
+// point_terms and sums), for the fits that need only J at their estimate (Methods 1 and 2).
+inline void cost_range(const Problem& p, const Frame& f, const double R[3][3], const double tau[3], double sigma,
+                       int64_t start, int64_t stop, double* out) {
+  const PassState k(f, R, tau, sigma);
+  const double s2 = k.s2;
+  const int64_t ss = p.vs_stride, sd = p.vd_stride;
+  double J = 0, jscale = 0, nbad = 0;
+#pragma omp simd reduction(+ : J, jscale, nbad)
+  for (int64_t i = start; i < stop; ++i) {
+    const PointTerms t = point_terms(k, p.src + 3 * i, p.dst + 3 * i, p.Vs + i * ss, p.Vd + i * sd);
+    nbad += t.bad;
+    const double yx = t.w00 * t.ex + t.w01 * t.ey + t.w02 * t.ez;
+    const double yy = t.w01 * t.ex + t.w11 * t.ey + t.w12 * t.ez;
+    const double yz = t.w02 * t.ex + t.w12 * t.ey + t.w22 * t.ez;
+    J += t.ex * yx + t.ey * yy + t.ez * yz;
+    jscale += (t.vx * t.vx + t.vy * t.vy + t.vz * t.vz + s2 * (t.qx * t.qx + t.qy * t.qy + t.qz * t.qz)) *
+              (t.w00 + t.w11 + t.w22);
+  }
+  out[acc::J] = 0.5 * J;
+  out[acc::JSCALE] = jscale / 6.0;
+  out[acc::NBAD] = nbad;
 }
 
 // The ML estimates of the true points given (R, t, s), in the user's frame: with e = r' − sRr − t

@@ -150,9 +150,10 @@ inline bool centroid_estimate(const Problem& p, const Prepared& pr, const double
   matvec3(res.R, pr.c, Rc);
   for (int j = 0; j < 3; ++j) res.t[j] = pr.cp[j] - s * Rc[j];
   const Frame frame{{pr.c[0], pr.c[1], pr.c[2]}, {pr.cp[0], pr.cp[1], pr.cp[2]}, 1.0 / pr.a, 1.0 / pr.b};
-  const double tau0[3] = {0, 0, 0};
-  double row[acc::SIZE];
-  evaluate(p, frame, res.R, tau0, s * pr.a / pr.b, passes, row);
+  const double tau0[3] = {0, 0, 0}, sigma = s * pr.a / pr.b;
+  double row[3];  // acc::J, acc::JSCALE, acc::NBAD: J alone (no gradient or H)
+  passes.sum(3, [&](int64_t st, int64_t e, double* out) { cost_range(p, frame, res.R, tau0, sigma, st, e, out); },
+             row);
   if (row[acc::NBAD] > 0) {
     res.info.code = kSingularStart;
     res.info.nbad = row[acc::NBAD];
