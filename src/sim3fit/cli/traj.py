@@ -1,5 +1,5 @@
 """``sim3fit traj REF EST``: associate, align and measure the absolute trajectory error, and with
-``--metric rpe`` the relative pose error."""
+``--metric rpe`` the relative pose error, with ``--metric kitti`` the KITTI odometry metric."""
 
 from __future__ import annotations
 
@@ -23,7 +23,10 @@ The estimate is aligned to the reference, REF ≈ s·R·EST + t, on the first --
 (default all); the ATE is over all pairs. --metric rpe adds the relative pose error of the aligned
 pairs, evo_rpe's: pairs --delta apart in --delta-unit (f frames, m metres of path, d degrees, r
 radians of rotation; consecutive, or from every pose with --all-pairs), chosen on EST's poses; the
-alignment changes it only through the scale (--align sim3 is evo_rpe -as, se3 or none evo_rpe). Pairs: one-to-one and in time order, nearest in time
+alignment changes it only through the scale (--align sim3 is evo_rpe -as, se3 or none evo_rpe).
+--metric kitti adds the KITTI odometry metric of the aligned pairs, the devkit's: segments of
+100, 200, ..., 800 m of REF's path from every 10th pose, their translation error in % of the
+length and rotation error in deg/m, in all and per length. Pairs: one-to-one and in time order, nearest in time
 first, within --max-diff seconds after adding --offset to EST's timestamps (docs/trajectory.md).
 
 exit status: 0 success, 1 degenerate geometry or no convergence, 2 bad input
@@ -60,8 +63,9 @@ def add_traj_parser(sub):
                    help="format of both files (default auto; --ref-format / --est-format for each)")
     t.add_argument("--ref-format", choices=formats, default=None, help="format of REF (default: --format)")
     t.add_argument("--est-format", choices=formats, default=None, help="format of EST (default: --format)")
-    t.add_argument("--metric", choices=["ate", "rpe"], default="ate",
-                   help="ate: the absolute trajectory error (default); rpe: also the relative pose error")
+    t.add_argument("--metric", choices=["ate", "rpe", "kitti"], default="ate",
+                   help="ate: the absolute trajectory error (default); rpe: also the relative pose error; kitti: "
+                   "also the KITTI odometry metric (segments of 100..800 m on REF's path)")
     t.add_argument("--delta", type=float, default=1.0, metavar="D",
                    help="--metric rpe: the distance of a pair's poses, in --delta-unit (default 1)")
     t.add_argument("--delta-unit", choices=["f", "m", "d", "r"], default="f",
@@ -105,19 +109,26 @@ def run_traj(args, out):
         relative = rpe(ev.ref, ev.est_aligned, delta=args.delta, delta_unit=args.delta_unit, all_pairs=args.all_pairs)
     elif args.all_pairs or args.delta != 1.0 or args.delta_unit != "f":
         raise ValueError("--delta, --delta-unit and --all-pairs are options of --metric rpe")
+    kitti = None
+    if args.metric == "kitti":
+        from ..trajectory import kitti_error
+
+        kitti = kitti_error(ev.ref, ev.est_aligned)
     if args.plot:
-        plot(ev, args.plot)
+        plot(ev, args.plot, rpe=relative, kitti=kitti)
     if args.json:
         d = ev.to_dict()
         d["ref"], d["est"] = args.ref, args.est
         d["warnings"] = list(ref.warnings + est.warnings)
         if relative is not None:
             d["rpe"] = relative.to_dict()
+        if kitti is not None:
+            d["kitti"] = kitti.to_dict()
         if args.plot:
             d["plot"] = args.plot
         out.write(json.dumps(d, indent=2) + "\n")
     else:
-        out.write(_report(ev, args, relative))
+        out.write(_report(ev, args, relative, kitti))
     if not converged:  # as `sim3fit fit`: the report is printed, and one line says why it failed
         print(f"sim3fit: the alignment did not converge: {ev.alignment.message}", file=sys.stderr)
         return 1
@@ -142,7 +153,7 @@ def _file_format(args, which):
     return own or args.format or "auto"
 
 
-def _report(ev, args, relative=None):
+def _report(ev, args, relative=None, kitti=None):
     a = ev.association
     lines = [f"pairs: {len(a)} of {a.n_ref} reference and {a.n_est} estimated poses"
              + ("" if a.max_diff is None else f" (max diff {a.max_diff:g} s, offset {a.offset:g} s)")]
@@ -178,6 +189,12 @@ def _report(ev, args, relative=None):
                                ("rotation", relative.rotation_stats, "deg")):
             lines.append(f"RPE {name} [{u}]: " + "  ".join(f"{k} {v:.6g}" for k, v in stats.to_dict().items()
                                                           if k != "sse"))
+    if kitti is not None:
+        lines.append(f"KITTI: translation {kitti.translation_percent:.6g} %  rotation {kitti.rotation_deg_per_m:.6g} "
+                     f"deg/m over {kitti.first.size} segments of {min(kitti.lengths):g}-{max(kitti.lengths):g} m")
+        for length, v in kitti.per_length.items():
+            lines.append(f"  {length:g} m: translation {v['translation_percent']:.6g} %  rotation "
+                         f"{v['rotation_deg_per_m']:.6g} deg/m  ({v['segments']} segments)")
     if args.plot:
         lines.append(f"wrote {args.plot}")
     return "\n".join(lines) + "\n"

@@ -25,7 +25,7 @@ import numpy as np
 from .._arrays import read_only
 from .._validate import OptionError
 from ._ate import ErrorStatistics
-from ._trajectory import Trajectory, _check_trajectory
+from ._trajectory import Trajectory, _check_pose_pairs
 
 __all__ = ["RPE", "rpe", "DELTA_UNITS"]
 
@@ -117,14 +117,7 @@ def rpe(ref: Trajectory, est: Trajectory, *, delta=1, delta_unit="f", all_pairs=
     ``evo_rpe`` computes for ``--pose_relation trans_part`` and ``angle_deg`` with ``--delta``,
     ``--delta_unit``, ``--all_pairs`` and its relative delta tolerance (0.1). Both trajectories
     need orientations. Raises ValueError when the delta gives no pair."""
-    _check_trajectory(ref, "ref")
-    _check_trajectory(est, "est")
-    if len(ref) != len(est):
-        raise ValueError(f"ref and est must be associated pose by pose (same length), got {len(ref)} and {len(est)}")
-    if ref.orientations is None or est.orientations is None:
-        which = "ref" if ref.orientations is None else "est"
-        raise ValueError(f"{which} has no orientations: the relative pose error compares relative poses (a file "
-                         "format with orientations, or Trajectory(orientations=...))")
+    _check_pose_pairs(ref, est, "the relative pose error")
     if delta_unit not in DELTA_UNITS:
         raise ValueError(f"delta_unit must be one of {DELTA_UNITS} (frames, metres, degrees, radians), got "
                          f"{delta_unit!r}")

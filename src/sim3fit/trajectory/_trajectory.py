@@ -127,3 +127,16 @@ def _check_trajectory(value, name):
     if not isinstance(value, Trajectory):
         raise ValueError(f"{name} must be a sim3fit.trajectory.Trajectory (e.g. from read_trajectory), got "
                          f"{type(value).__name__}")
+
+
+def _check_pose_pairs(ref, est, metric):
+    """ref and est for a metric of relative poses (`metric`: its name in the message): both
+    Trajectories, associated pose by pose, with orientations."""
+    _check_trajectory(ref, "ref")
+    _check_trajectory(est, "est")
+    if len(ref) != len(est):
+        raise ValueError(f"ref and est must be associated pose by pose (same length), got {len(ref)} and {len(est)}")
+    if ref.orientations is None or est.orientations is None:
+        which = "ref" if ref.orientations is None else "est"
+        raise ValueError(f"{which} has no orientations: {metric} compares relative poses (a file format with "
+                         "orientations, or Trajectory(orientations=...))")
