@@ -355,8 +355,14 @@ def test_cli_traj_json_and_plot(tum_pair):
 @pytest.mark.parametrize("extra,message", [
     (["--n-align", "2"], r"^sim3fit: error: --n-align must be an integer >= 3, got 2$"),
     (["--scale"], r"^sim3fit: error: --scale is for --align posyaw"),
-    (["--max-diff", "-1"], r"^sim3fit: error: max_diff must be finite and >= 0, got -1.0$"),
-    (["--offset", "100"], r"^sim3fit: error: no poses of .* are within max_diff = 0.01 s of each other"),
+    (["--max-diff", "-1"], r"^sim3fit: error: --max-diff must be a finite number of seconds >= 0, got -1$"),
+    (["--offset", "nan"], r"^sim3fit: error: --offset must be a finite number of seconds, got nan$"),
+    (["--offset", "100"], r"^sim3fit: error: no poses of .* are within 0.01 s of each other"),
+    (["--max-gap", "1"], r"^sim3fit: error: --max-gap is an option of --associate interpolate$"),
+    (["--associate", "interpolate", "--max-diff", "0.02"], r"^sim3fit: error: --max-diff is the nearest association's"),
+    (["--associate", "interpolate", "--max-gap", "-2"], r"^sim3fit: error: --max-gap must be a finite number of "
+                                                         r"seconds >= 0, got -2$"),
+    (["--associate", "interpolate", "--offset", "1e4"], r"^sim3fit: error: no pose of .* is within the time span of "),
     (["--format", "euroc"], r"^sim3fit: error: .*ref.txt: line 1: 1 value\(s\) separated by commas"),
     (["--align", "bogus"], r"^sim3fit traj: error: argument --align: invalid choice"),
 ])

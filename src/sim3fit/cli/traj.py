@@ -27,7 +27,8 @@ alignment changes it only through the scale (--align sim3 is evo_rpe -as, se3 or
 --metric kitti adds the KITTI odometry metric of the aligned pairs, the devkit's: segments of
 100, 200, ..., 800 m of REF's path from every 10th pose, their translation error in % of the
 length and rotation error in deg/m, in all and per length. Pairs: one-to-one and in time order, nearest in time
-first, within --max-diff seconds after adding --offset to EST's timestamps (docs/trajectory.md).
+first, within --max-diff seconds after adding --offset to EST's timestamps; or, with --associate
+interpolate, every EST pose within REF's time span with REF interpolated there (docs/trajectory.md).
 
 exit status: 0 success, 1 degenerate geometry or no convergence, 2 bad input
 """
@@ -58,6 +59,13 @@ def add_traj_parser(sub):
                    help="largest time difference of a pair, seconds (default 0.01)")
     t.add_argument("--offset", type=float, default=0.0, metavar="S",
                    help="seconds added to EST's timestamps before pairing (default 0)")
+    t.add_argument("--associate", choices=["nearest", "interpolate"], default="nearest",
+                   help="nearest: pair each pose with the nearest in time within --max-diff (default); "
+                   "interpolate: REF interpolated at EST's timestamps (positions linearly, orientations by slerp), "
+                   "never extrapolated: EST poses outside REF's time span are left out and counted")
+    t.add_argument("--max-gap", type=float, default=None, metavar="S",
+                   help="--associate interpolate: leave out EST poses between REF poses more than S seconds apart "
+                   "(default: no limit)")
     formats = ["auto", "tum", "kitti", "euroc"]
     t.add_argument("--format", choices=formats, default=None,
                    help="format of both files (default auto; --ref-format / --est-format for each)")
@@ -97,9 +105,20 @@ def run_traj(args, out):
     if args.estimator == "ml" and args.align != "none" and ref.covariances is None and est.covariances is None:
         raise ValueError("--method ml needs position covariances (cxx..czz columns) in REF or EST")
     parameters, axis = alignment if alignment is not None else (None, None)
+    for flag, value, least in (("--max-diff", args.max_diff, 0.0), ("--offset", args.offset, None)):
+        if not (np.isfinite(value) and (least is None or value >= least)):
+            raise ValueError(f"{flag} must be a finite number of seconds{' >= 0' if least is not None else ''}, "
+                             f"got {value:g}")
+    if args.associate == "interpolate" and args.max_diff != 0.01:
+        raise ValueError("--max-diff is the nearest association's: --associate interpolate pairs every EST pose "
+                         "within REF's time span (--max-gap limits the gaps it interpolates across)")
+    if args.max_gap is not None and args.associate != "interpolate":
+        raise ValueError("--max-gap is an option of --associate interpolate")
+    if args.max_gap is not None and not (np.isfinite(args.max_gap) and args.max_gap >= 0):
+        raise ValueError(f"--max-gap must be a finite number of seconds >= 0, got {args.max_gap:g}")
     ev = evaluate(ref, est, parameters=parameters, rotation_axis=axis, align=alignment is not None,
                   method=args.estimator, n_align=args.n_align, seed=args.seed, max_diff=args.max_diff,
-                  offset=args.offset)
+                  offset=args.offset, association=args.associate, max_gap=args.max_gap)
     converged = ev.alignment is None or ev.alignment.converged
     relative = None
     if args.metric == "rpe":
@@ -155,8 +174,13 @@ def _file_format(args, which):
 
 def _report(ev, args, relative=None, kitti=None):
     a = ev.association
-    lines = [f"pairs: {len(a)} of {a.n_ref} reference and {a.n_est} estimated poses"
-             + ("" if a.max_diff is None else f" (max diff {a.max_diff:g} s, offset {a.offset:g} s)")]
+    if a.method == "interpolate":
+        how = (f" (reference interpolated at the estimate's times, offset {a.offset:g} s; left out: {a.n_outside} "
+               f"outside its time span" + (f", {a.n_in_gaps} in gaps over {a.max_gap:g} s" if a.max_gap is not None
+                                           else "") + ")")
+    else:
+        how = "" if a.max_diff is None else f" (max diff {a.max_diff:g} s, offset {a.offset:g} s)"
+    lines = [f"pairs: {len(a)} of {a.n_ref} reference and {a.n_est} estimated poses" + how]
     fit = ev.alignment
     if fit is None:
         lines.append("alignment: none")

@@ -12,7 +12,7 @@ files' unit (metres), timestamps in seconds, rotation errors in degrees. See doc
 """
 
 from ._align import ESTIMATORS, KINDS, align, align_robust, kind_name, kind_parameters, posyaw_closed_form, umeyama
-from ._associate import Association, associate
+from ._associate import ASSOCIATIONS, Association, associate
 from ._kitti import KITTI_LENGTHS, KITTI_STEP, KittiError, kitti_error
 from ._ate import ATE, ErrorStatistics, TrajectoryEvaluation, ate, evaluate
 from ._plot import plot
@@ -21,7 +21,7 @@ from ._rpe import DELTA_UNITS, RPE, rpe
 from ._trajectory import Trajectory, TrajectoryWarning
 
 __all__ = ["align_robust", "Trajectory", "TrajectoryWarning", "read_tum", "read_kitti", "read_euroc", "read_trajectory", "FORMATS", "COV_COLUMNS",
-           "Association", "associate", "align", "umeyama", "posyaw_closed_form", "KINDS", "kind_parameters",
+           "Association", "associate", "ASSOCIATIONS", "align", "umeyama", "posyaw_closed_form", "KINDS", "kind_parameters",
            "kind_name", "ESTIMATORS", "ATE",
            "ErrorStatistics", "ate", "TrajectoryEvaluation", "evaluate", "plot", "RPE", "rpe", "DELTA_UNITS",
            "KittiError", "kitti_error", "KITTI_LENGTHS", "KITTI_STEP"]

@@ -1,4 +1,6 @@
-"""Timestamp association: one-to-one and in time order, nearest first, within max_diff, after an offset."""
+"""Timestamp association: one-to-one and in time order, nearest first, within max_diff, after an
+offset; or the reference interpolated at the estimate's timestamps (positions linearly,
+orientations by slerp), never extrapolated."""
 
 from __future__ import annotations
 
@@ -11,17 +13,29 @@ import numpy as np
 from .._arrays import read_only
 from ._trajectory import Trajectory, _check_trajectory
 
-__all__ = ["Association", "associate"]
+__all__ = ["Association", "associate", "ASSOCIATIONS"]
+
+#: associate(method=...): the nearest reference pose within max_diff, or the reference interpolated.
+ASSOCIATIONS = ("nearest", "interpolate")
 
 
 @dataclass(frozen=True, eq=False)
 class Association:
     """Which reference pose goes with which estimated pose.
 
-    ref_indices, est_indices : (M,) int arrays (read-only), the pairs in increasing ref index.
-    time_differences : (M,) t_ref − (t_est + offset) of each pair [s] (zeros when matched by index).
+    ref_indices, est_indices : (M,) int arrays (read-only), the pairs in increasing ref index
+        (method "interpolate": the reference pose before the estimate's time, and the estimate).
+    time_differences : (M,) t_ref − (t_est + offset) of each pair [s] (zeros when matched by
+        index or interpolated).
     max_diff, offset : the association's parameters [s] (None when matched by index).
     n_ref, n_est : the poses of each trajectory.
+    method : "nearest" or "interpolate" (:data:`ASSOCIATIONS`).
+    ref_fractions : method "interpolate": (M,) f in [0, 1], the estimate's time between
+        reference poses i = ref_indices and i + 1, (1 − f)·t_i + f·t_{i+1}; else None.
+    n_outside : estimated poses left out because their time (plus offset) is outside the
+        reference's time span (interpolate only: it never extrapolates).
+    n_in_gaps, max_gap : estimated poses left out because the reference poses around them are
+        more than max_gap seconds apart (interpolate with a max_gap; else 0 and None).
     """
 
     ref_indices: np.ndarray
@@ -31,6 +45,11 @@ class Association:
     offset: float | None
     n_ref: int
     n_est: int
+    method: str = "nearest"
+    ref_fractions: np.ndarray | None = None
+    n_outside: int = 0
+    n_in_gaps: int = 0
+    max_gap: float | None = None
 
     def __len__(self):
         return self.ref_indices.shape[0]
@@ -42,7 +61,10 @@ class Association:
         if len(ref) != self.n_ref or len(est) != self.n_est:
             raise ValueError(f"the association is of trajectories of {self.n_ref} and {self.n_est} poses, got "
                              f"{len(ref)} and {len(est)}")
-        return ref.subset(self.ref_indices), est.subset(self.est_indices)
+        if self.ref_fractions is None:
+            return ref.subset(self.ref_indices), est.subset(self.est_indices)
+        e = est.subset(self.est_indices)
+        return _interpolated(ref, self.ref_indices, self.ref_fractions, e.timestamps + self.offset), e
 
 
 def _check_seconds(value, name, minimum=None):
@@ -54,8 +76,11 @@ def _check_seconds(value, name, minimum=None):
     return v
 
 
-def associate(ref: Trajectory, est: Trajectory, *, max_diff=0.01, offset=0.0) -> Association:
-    """Pair the poses of `ref` and `est` by time: one-to-one, in time order, nearest first.
+def associate(ref: Trajectory, est: Trajectory, *, max_diff=0.01, offset=0.0, method="nearest",
+              max_gap=None) -> Association:
+    """Pair the poses of `ref` and `est` by time: one-to-one, in time order, nearest first; or,
+    with ``method="interpolate"``, every estimated pose with the reference interpolated at its
+    time (:func:`_interpolated_association`: max_diff does not apply, max_gap does).
 
     Every pair (i, j) with |t_ref[i] − (t_est[j] + offset)| ≤ max_diff is a candidate; candidates
     are taken in increasing time difference (ties: lower ref index, then lower est index) when
@@ -70,6 +95,12 @@ def associate(ref: Trajectory, est: Trajectory, *, max_diff=0.01, offset=0.0) ->
     _check_trajectory(est, "est")
     max_diff = _check_seconds(max_diff, "max_diff", 0.0)
     offset = _check_seconds(offset, "offset")
+    if method not in ASSOCIATIONS:
+        raise ValueError(f"method must be one of {ASSOCIATIONS}, got {method!r}")
+    if max_gap is not None and method != "interpolate":
+        raise ValueError("max_gap limits the interpolation: give it with method='interpolate'")
+    if method == "interpolate":
+        return _interpolated_association(ref, est, offset, max_gap)
     if ref.timestamps is None or est.timestamps is None:
         if len(ref) != len(est):
             which = ref.name if ref.timestamps is None else est.name
@@ -163,3 +194,57 @@ def _ordered_sequential(i, j):
         taken_j.insert(p, b)
         keep[k] = True
     return keep
+
+
+def _interpolated_association(ref, est, offset, max_gap):
+    """associate(method="interpolate"): each estimated pose j whose time τ = t_est[j] + offset
+    lies within the reference's span [t_ref[0], t_ref[-1]] is paired with the reference at τ,
+    between its poses i and i + 1 around τ (f = (τ − t_i)/(t_{i+1} − t_i); a pose exactly at a
+    reference time takes that pose). Poses outside the span are left out and counted (never
+    extrapolated), as are, with max_gap, those between reference poses more than max_gap apart."""
+    if ref.timestamps is None or est.timestamps is None:
+        which = ref.name if ref.timestamps is None else est.name
+        raise ValueError(f"{which} has no timestamps: interpolation pairs poses by time (method 'nearest' "
+                         "matches poses by index)")
+    if max_gap is not None:
+        max_gap = _check_seconds(max_gap, "max_gap", 0.0)
+    t_ref, tau = ref.timestamps, est.timestamps + offset
+    n = t_ref.shape[0]
+    inside = (tau >= t_ref[0]) & (tau <= t_ref[-1])
+    i = np.clip(np.searchsorted(t_ref, tau, side="right") - 1, 0, max(n - 2, 0))
+    if n == 1:  # one reference pose: only its own time is inside
+        f = np.zeros(tau.shape)
+    else:
+        f = np.clip((tau - t_ref[i]) / (t_ref[i + 1] - t_ref[i]), 0.0, 1.0)
+    keep = inside.copy()
+    n_in_gaps = 0
+    if max_gap is not None and n > 1:
+        exact = inside & ((f == 0.0) | (f == 1.0))  # at a reference time: no interpolation
+        gap = inside & ~exact & (t_ref[i + 1] - t_ref[i] > max_gap)
+        n_in_gaps = int(gap.sum())
+        keep &= ~gap
+    j = np.flatnonzero(keep)
+    return Association(read_only(i[j], np.intp), read_only(j, np.intp), read_only(np.zeros(j.size)), None, offset,
+                       len(ref), len(est), method="interpolate", ref_fractions=read_only(f[j]),
+                       n_outside=int((~inside).sum()), n_in_gaps=n_in_gaps, max_gap=max_gap)
+
+
+def _interpolated(ref, i, f, times):
+    """The reference at `times`, between its poses i and i + 1 at fractions f: positions
+    (1 − f)·p_i + f·p_{i+1}; orientations R_i·exp(f·log(R_iᵀ·R_{i+1})) (slerp, the shorter way);
+    covariances (1 − f)²·V_i + f²·V_{i+1} (the two poses' errors independent)."""
+    j = np.minimum(i + 1, len(ref) - 1)
+    p, g = ref.positions, f[:, None]
+    positions = (1.0 - g) * p[i] + g * p[j]  # exactly p_i at f = 0 and p_{i+1} at f = 1
+    rot = None
+    if ref.orientations is not None:
+        from scipy.spatial.transform import Rotation
+
+        Ri = ref.orientations[i]
+        rot = Ri * Rotation.from_rotvec(g * (Ri.inv() * ref.orientations[j]).as_rotvec())
+    cov = None
+    if ref.covariances is not None:
+        w = f[:, None, None]
+        cov = (1.0 - w) ** 2 * ref.covariances[i] + w ** 2 * ref.covariances[j]
+    return Trajectory(positions=positions, timestamps=times, orientations=rot, covariances=cov, name=ref.name,
+                      warnings=ref.warnings)

@@ -127,6 +127,8 @@ class TrajectoryEvaluation:
         out = {"pairs": len(a), "ref_poses": a.n_ref, "est_poses": a.n_est, "max_diff": a.max_diff,
                "offset": a.offset, "align": self.kind, "estimator": self.method, "n_align": self.n_align,
                "parameters": self.parameters, "method": self.method,
+               "association": {"method": a.method, "n_outside": a.n_outside, "n_in_gaps": a.n_in_gaps,
+                               "max_gap": a.max_gap},
                "rotation_axis": None if self.rotation_axis is None else list(self.rotation_axis),
                "transform": {"R": self.transform.R.tolist(), "t": self.transform.t.tolist(), "s": self.transform.s},
                "alignment": None if self.alignment is None else self.alignment.to_dict(),
@@ -146,9 +148,10 @@ class TrajectoryEvaluation:
 
 
 def evaluate(ref: Trajectory, est: Trajectory, *, parameters=None, rotation_axis=None, align=True, method=None,
-             n_align=None, max_diff=0.01, offset=0.0, seed=0, kind=None, scale=None,
-             estimator=None) -> TrajectoryEvaluation:
-    """Associate (:func:`associate`: max_diff, offset in seconds), align est to ref (:func:`align`:
+             n_align=None, max_diff=0.01, offset=0.0, seed=0, association="nearest", max_gap=None, kind=None,
+             scale=None, estimator=None) -> TrajectoryEvaluation:
+    """Associate (:func:`associate`: max_diff, offset in seconds; association "nearest" or
+    "interpolate", the latter's max_gap), align est to ref (:func:`align`:
     parameters, rotation_axis, method, n_align; seed for method "robust"; ``align=False``: no
     alignment, the ATE of the trajectories as they are) and measure the ATE (:func:`ate`) —
     what ``evo_ape`` does with
@@ -163,9 +166,13 @@ def evaluate(ref: Trajectory, est: Trajectory, *, parameters=None, rotation_axis
         raise ValueError("align=False aligns nothing: it takes no parameters, rotation_axis or kind")
     if not align:
         alignment = None
-    assoc = associate(ref, est, max_diff=max_diff, offset=offset)
+    assoc = associate(ref, est, max_diff=max_diff, offset=offset, method=association, max_gap=max_gap)
+    if len(assoc) == 0 and association == "interpolate":
+        raise ValueError(f"no pose of {est.name} is within the time span of {ref.name}"
+                         + (f" and its gaps of at most {max_gap:g} s" if max_gap is not None else "")
+                         + f" (offset {offset} s; ref {_span(ref)}, est {_span(est)}): nothing to interpolate")
     if len(assoc) == 0:
-        raise ValueError(f"no poses of {ref.name} and {est.name} are within max_diff = {max_diff} s of each other "
+        raise ValueError(f"no poses of {ref.name} and {est.name} are within {max_diff:g} s of each other "
                          f"(offset {offset} s; ref {_span(ref)}, est {_span(est)})")
     r, e = assoc.apply(ref, est)
     robust = fit = None
