@@ -29,6 +29,8 @@ alignment changes it only through the scale (--align sim3 is evo_rpe -as, se3 or
 length and rotation error in deg/m, in all and per length. Pairs: one-to-one and in time order, nearest in time
 first, within --max-diff seconds after adding --offset to EST's timestamps; or, with --associate
 interpolate, every EST pose within REF's time span with REF interpolated there (docs/trajectory.md).
+--estimate-time-offset estimates the offset jointly with the alignment (its ML: the alignment's J
+minimised over the offset too), with its standard deviation from J's curvature.
 
 exit status: 0 success, 1 degenerate geometry or no convergence, 2 bad input
 """
@@ -59,10 +61,16 @@ def add_traj_parser(sub):
                    help="largest time difference of a pair, seconds (default 0.01)")
     t.add_argument("--offset", type=float, default=0.0, metavar="S",
                    help="seconds added to EST's timestamps before pairing (default 0)")
-    t.add_argument("--associate", choices=["nearest", "interpolate"], default="nearest",
-                   help="nearest: pair each pose with the nearest in time within --max-diff (default); "
+    t.add_argument("--associate", choices=["nearest", "interpolate"], default=None,
+                   help="nearest: pair each pose with the nearest in time within --max-diff (default; interpolate "
+                   "with --estimate-time-offset); "
                    "interpolate: REF interpolated at EST's timestamps (positions linearly, orientations by slerp), "
                    "never extrapolated: EST poses outside REF's time span are left out and counted")
+    t.add_argument("--estimate-time-offset", action="store_true",
+                   help="estimate the offset of EST's clock (REF interpolated at EST's times + offset) jointly with "
+                   "the alignment, within --offset ± --time-offset-range; JSON key time_offset (value, std in s)")
+    t.add_argument("--time-offset-range", type=float, default=0.5, metavar="S",
+                   help="--estimate-time-offset: search the offset within --offset ± S seconds (default 0.5)")
     t.add_argument("--max-gap", type=float, default=None, metavar="S",
                    help="--associate interpolate: leave out EST poses between REF poses more than S seconds apart "
                    "(default: no limit)")
@@ -109,6 +117,22 @@ def run_traj(args, out):
         if not (np.isfinite(value) and (least is None or value >= least)):
             raise ValueError(f"{flag} must be a finite number of seconds{' >= 0' if least is not None else ''}, "
                              f"got {value:g}")
+    if args.associate is None:
+        args.associate = "interpolate" if args.estimate_time_offset else "nearest"
+    if args.estimate_time_offset:
+        if args.associate != "interpolate":
+            raise ValueError("--estimate-time-offset interpolates REF at EST's times plus the offset: it takes "
+                             "--associate interpolate (the default with it), not nearest")
+        if alignment is None:
+            raise ValueError("--estimate-time-offset estimates the offset jointly with the alignment: not with "
+                             "--align none")
+        if args.estimator == "robust":
+            raise ValueError("--estimate-time-offset works with --method isotropic or ml, not robust")
+        if not (np.isfinite(args.time_offset_range) and args.time_offset_range > 0):
+            raise ValueError(f"--time-offset-range must be a finite number of seconds > 0, got "
+                             f"{args.time_offset_range:g}")
+    elif args.time_offset_range != 0.5:
+        raise ValueError("--time-offset-range is an option of --estimate-time-offset")
     if args.associate == "interpolate" and args.max_diff != 0.01:
         raise ValueError("--max-diff is the nearest association's: --associate interpolate pairs every EST pose "
                          "within REF's time span (--max-gap limits the gaps it interpolates across)")
@@ -118,8 +142,12 @@ def run_traj(args, out):
         raise ValueError(f"--max-gap must be a finite number of seconds >= 0, got {args.max_gap:g}")
     ev = evaluate(ref, est, parameters=parameters, rotation_axis=axis, align=alignment is not None,
                   method=args.estimator, n_align=args.n_align, seed=args.seed, max_diff=args.max_diff,
-                  offset=args.offset, association=args.associate, max_gap=args.max_gap)
+                  offset=args.offset, association=args.associate, max_gap=args.max_gap,
+                  estimate_time_offset=args.estimate_time_offset,
+                  time_offset_search=(-args.time_offset_range, args.time_offset_range))
     converged = ev.alignment is None or ev.alignment.converged
+    if ev.time_offset is not None and not ev.time_offset.converged:
+        converged = False
     relative = None
     if args.metric == "rpe":
         _check_delta(args.delta, args.delta_unit)
@@ -149,7 +177,10 @@ def run_traj(args, out):
     else:
         out.write(_report(ev, args, relative, kitti))
     if not converged:  # as `sim3fit fit`: the report is printed, and one line says why it failed
-        print(f"sim3fit: the alignment did not converge: {ev.alignment.message}", file=sys.stderr)
+        if ev.time_offset is not None and not ev.time_offset.converged:
+            print(f"sim3fit: the time offset was not determined: {ev.time_offset.message}", file=sys.stderr)
+        else:
+            print(f"sim3fit: the alignment did not converge: {ev.alignment.message}", file=sys.stderr)
         return 1
     return 0
 
@@ -181,6 +212,10 @@ def _report(ev, args, relative=None, kitti=None):
     else:
         how = "" if a.max_diff is None else f" (max diff {a.max_diff:g} s, offset {a.offset:g} s)"
     lines = [f"pairs: {len(a)} of {a.n_ref} reference and {a.n_est} estimated poses" + how]
+    if ev.time_offset is not None:
+        to = ev.time_offset
+        lines.append(f"time offset: {to.value:.6g} ± {to.std:.3g} s (REF at EST's time + offset; searched "
+                     f"[{to.search[0]:g}, {to.search[1]:g}] s on {to.n_poses} poses; {to.message})")
     fit = ev.alignment
     if fit is None:
         lines.append("alignment: none")

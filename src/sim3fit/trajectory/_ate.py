@@ -11,6 +11,7 @@ from .._arrays import read_only
 from ..transform import Similarity
 from ._align import _aligned, _robust, alignment_argument, estimator_argument, kind_name
 from ._associate import Association, associate
+from ._time_offset import DEFAULT_SEARCH, estimate_time_offset as _estimate_time_offset
 from ._trajectory import Trajectory, _check_trajectory
 
 __all__ = ["ErrorStatistics", "ATE", "ate", "TrajectoryEvaluation", "evaluate"]
@@ -91,6 +92,8 @@ class TrajectoryEvaluation:
     ate : the :class:`ATE` over all pairs.
     robust : for method "robust", the :class:`sim3fit.RobustFit` (``.inliers``: the pairs the
         alignment kept; the ATE is still over all pairs), else None.
+    time_offset : with ``estimate_time_offset=True``, the :class:`TimeOffset` estimated jointly
+        with the alignment (the association is then the reference interpolated at its value).
     """
 
     association: Association
@@ -104,6 +107,7 @@ class TrajectoryEvaluation:
     est_aligned: Trajectory
     ate: ATE
     robust: object = None
+    time_offset: object = None
 
     @property
     def kind(self):
@@ -140,6 +144,8 @@ class TrajectoryEvaluation:
                 "noise of unknown size)" if self.method == "isotropic" else
                 "neither trajectory has position covariances: every pose was given the identity (equal isotropic "
                 "noise)"))
+        if self.time_offset is not None:
+            out["time_offset"] = self.time_offset.to_dict()
         if self.robust is not None:
             out["robust"] = {"inliers": int(self.robust.n_inliers), "outlier_pairs": np.flatnonzero(
                 ~self.robust.inliers).tolist(), "noise_level": self.robust.noise_level, "trials": self.robust.trials,
@@ -148,10 +154,13 @@ class TrajectoryEvaluation:
 
 
 def evaluate(ref: Trajectory, est: Trajectory, *, parameters=None, rotation_axis=None, align=True, method=None,
-             n_align=None, max_diff=0.01, offset=0.0, seed=0, association="nearest", max_gap=None, kind=None,
-             scale=None, estimator=None) -> TrajectoryEvaluation:
+             n_align=None, max_diff=0.01, offset=0.0, seed=0, association="nearest", max_gap=None,
+             estimate_time_offset=False, time_offset_search=DEFAULT_SEARCH, kind=None, scale=None,
+             estimator=None) -> TrajectoryEvaluation:
     """Associate (:func:`associate`: max_diff, offset in seconds; association "nearest" or
-    "interpolate", the latter's max_gap), align est to ref (:func:`align`:
+    "interpolate", the latter's max_gap; ``estimate_time_offset=True``: the offset estimated
+    jointly with the alignment by :func:`estimate_time_offset`, within offset +
+    time_offset_search, and the reference interpolated at it), align est to ref (:func:`align`:
     parameters, rotation_axis, method, n_align; seed for method "robust"; ``align=False``: no
     alignment, the ATE of the trajectories as they are) and measure the ATE (:func:`ate`) —
     what ``evo_ape`` does with
@@ -166,6 +175,20 @@ def evaluate(ref: Trajectory, est: Trajectory, *, parameters=None, rotation_axis
         raise ValueError("align=False aligns nothing: it takes no parameters, rotation_axis or kind")
     if not align:
         alignment = None
+    time_offset = None
+    if not isinstance(estimate_time_offset, bool):
+        raise ValueError(f"estimate_time_offset must be True or False, got {estimate_time_offset!r}")
+    if estimate_time_offset:
+        if alignment is None:
+            raise ValueError("estimate_time_offset=True estimates the offset jointly with the alignment: it needs "
+                             "align=True")
+        if association != "interpolate":
+            raise ValueError("estimate_time_offset=True interpolates the reference at the estimate's times plus the "
+                             "offset: give association='interpolate'")
+        time_offset = _estimate_time_offset(ref, est, parameters=alignment[0], rotation_axis=alignment[1],
+                                            method=estimator, offset=offset, search=time_offset_search,
+                                            max_gap=max_gap, n_align=n_align)
+        offset = time_offset.value
     assoc = associate(ref, est, max_diff=max_diff, offset=offset, method=association, max_gap=max_gap)
     if len(assoc) == 0 and association == "interpolate":
         raise ValueError(f"no pose of {est.name} is within the time span of {ref.name}"
@@ -187,7 +210,8 @@ def evaluate(ref: Trajectory, est: Trajectory, *, parameters=None, rotation_axis
     T = Similarity(np.eye(3), np.zeros(3), 1.0) if fit is None else fit.transform
     aligned = e.transformed(T)
     p, axis = alignment if alignment is not None else (None, None)
-    return TrajectoryEvaluation(assoc, p, axis, estimator, used, fit, T, r, aligned, ate(r, aligned), robust)
+    return TrajectoryEvaluation(assoc, p, axis, estimator, used, fit, T, r, aligned, ate(r, aligned), robust,
+                                time_offset)
 
 
 def _span(traj):
