@@ -119,7 +119,7 @@ def test_cli_rpe_is_the_librarys_on_the_aligned_pairs(cli, tum_files, extra):
     doc = json.loads(out)
     ev = tj.evaluate(tj.read_tum(ref), tj.read_tum(est), parameters="similarity")
     opts = dict(zip(("delta", "delta_unit"), (float(extra[1]), extra[3]))) if extra else {}
-    lib = tj.rpe(ev.ref, ev.est_aligned, all_pairs="--all-pairs" in extra, **opts)
+    lib = tj.rpe(ev.ref, ev.est_aligned, all_pairs="--all-pairs" in extra, alignment=ev.alignment, **opts)
     assert doc["rpe"] == json.loads(json.dumps(lib.to_dict()))
     assert doc["ate"]["translation"]["rmse"] == pytest.approx(ev.ate.translation_stats.rmse, rel=1e-15)
     code, out, err = cli(["traj", ref, est, "--metric", "rpe", *extra])

@@ -153,14 +153,15 @@ def run_traj(args, out):
         _check_delta(args.delta, args.delta_unit)
         from ..trajectory import rpe
 
-        relative = rpe(ev.ref, ev.est_aligned, delta=args.delta, delta_unit=args.delta_unit, all_pairs=args.all_pairs)
+        relative = rpe(ev.ref, ev.est_aligned, delta=args.delta, delta_unit=args.delta_unit, all_pairs=args.all_pairs,
+                       alignment=ev.alignment)
     elif args.all_pairs or args.delta != 1.0 or args.delta_unit != "f":
         raise ValueError("--delta, --delta-unit and --all-pairs are options of --metric rpe")
     kitti = None
     if args.metric == "kitti":
         from ..trajectory import kitti_error
 
-        kitti = kitti_error(ev.ref, ev.est_aligned)
+        kitti = kitti_error(ev.ref, ev.est_aligned, alignment=ev.alignment)
     if args.plot:
         plot(ev, args.plot, rpe=relative, kitti=kitti)
     if args.json:
@@ -238,25 +239,41 @@ def _report(ev, args, relative=None, kitti=None):
                               ("rotation", ev.ate.rotation_stats, "deg")):
         if stats is None:
             continue
-        lines.append(f"ATE {name} [{unit}]: " + "  ".join(f"{k} {v:.6g}" for k, v in stats.to_dict().items()
-                                                          if k != "sse"))
+        lines.append(f"ATE {name} [{unit}]: " + _stats_text(stats))
+    if ev.nees is not None:
+        n = ev.nees
+        lines.append(f"NEES of EST's covariances: mean {n['mean']:.4g} (3 if consistent), χ²({n['dof']}) p-value "
+                     f"{n['p_value']:.3g} over {n['poses']} poses")
     if relative is not None:
         unit = {"f": "frames", "m": "m", "d": "deg", "r": "rad"}[relative.delta_unit]
         lines.append(f"RPE: {relative.pairs.shape[0]} pairs, delta {relative.delta:g} {unit}"
                      + (" (all pairs)" if relative.all_pairs else ""))
         for name, stats, u in (("translation", relative.translation_stats, "m"),
                                ("rotation", relative.rotation_stats, "deg")):
-            lines.append(f"RPE {name} [{u}]: " + "  ".join(f"{k} {v:.6g}" for k, v in stats.to_dict().items()
-                                                          if k != "sse"))
+            lines.append(f"RPE {name} [{u}]: " + _stats_text(stats))
     if kitti is not None:
-        lines.append(f"KITTI: translation {kitti.translation_percent:.6g} %  rotation {kitti.rotation_deg_per_m:.6g} "
-                     f"deg/m over {kitti.first.size} segments of {min(kitti.lengths):g}-{max(kitti.lengths):g} m")
+        sd = kitti.stds or {}
+        pm = {k: f" ± {v:.2g}" for k, v in sd.items()}
+        lines.append(f"KITTI: translation {kitti.translation_percent:.6g}{pm.get('translation_percent', '')} %  "
+                     f"rotation {kitti.rotation_deg_per_m:.6g}{pm.get('rotation_deg_per_m', '')} deg/m over "
+                     f"{kitti.first.size} segments of {min(kitti.lengths):g}-{max(kitti.lengths):g} m")
         for length, v in kitti.per_length.items():
             lines.append(f"  {length:g} m: translation {v['translation_percent']:.6g} %  rotation "
                          f"{v['rotation_deg_per_m']:.6g} deg/m  ({v['segments']} segments)")
     if args.plot:
         lines.append(f"wrote {args.plot}")
     return "\n".join(lines) + "\n"
+
+
+def _stats_text(stats):
+    """The statistics on one line, the rmse with its standard deviation when there is one."""
+    parts = []
+    for k, v in stats.values().items():
+        if k == "sse":
+            continue
+        pm = f" ± {stats.stds[k]:.2g}" if stats.stds is not None and k == "rmse" else ""
+        parts.append(f"{k} {v:.6g}{pm}")
+    return "  ".join(parts)
 
 
 def _vec(v):

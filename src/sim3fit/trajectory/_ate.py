@@ -13,13 +13,19 @@ from ._align import _aligned, _robust, alignment_argument, estimator_argument, k
 from ._associate import Association, associate
 from ._time_offset import DEFAULT_SEARCH, estimate_time_offset as _estimate_time_offset
 from ._trajectory import Trajectory, _check_trajectory
+from ._uncertainty import nees_test, statistic_stds
 
 __all__ = ["ErrorStatistics", "ATE", "ate", "TrajectoryEvaluation", "evaluate"]
 
 
 @dataclass(frozen=True, eq=False)
 class ErrorStatistics:
-    """rmse, mean, median, std (population: 1/N), min, max and sse (Σ error²) of per-pose errors."""
+    """rmse, mean, median, std (population: 1/N), min, max and sse (Σ error²) of per-pose errors.
+
+    stds : {name: standard deviation} of each statistic that the alignment's covariance implies
+        (first order; docs/trajectory.md, "Error bars"), or None (no alignment, or not asked
+        for); ``to_dict`` gives them as "rmse_std" and so on beside each statistic.
+    """
 
     rmse: float
     mean: float
@@ -28,6 +34,7 @@ class ErrorStatistics:
     min: float
     max: float
     sse: float
+    stds: dict | None = None
 
     @classmethod
     def of(cls, errors):
@@ -38,6 +45,21 @@ class ErrorStatistics:
                    std=float(np.std(e)), min=float(np.min(e)), max=float(np.max(e)), sse=float(np.sum(e * e)))
 
     def to_dict(self):
+        out = {}
+        for k in ("rmse", "mean", "median", "std", "min", "max", "sse"):
+            out[k] = getattr(self, k)
+            if self.stds is not None:
+                out[f"{k}_std"] = self.stds[k]
+        return out
+
+    def with_stds(self, stds):
+        """The same statistics with their standard deviations (`stds`: {name: value} or None)."""
+        import dataclasses
+
+        return dataclasses.replace(self, stds=None if stds is None else dict(stds))
+
+    def values(self):
+        """{name: value} of the seven statistics (without their standard deviations)."""
         return {k: getattr(self, k) for k in ("rmse", "mean", "median", "std", "min", "max", "sse")}
 
 
@@ -94,6 +116,8 @@ class TrajectoryEvaluation:
         alignment kept; the ATE is still over all pairs), else None.
     time_offset : with ``estimate_time_offset=True``, the :class:`TimeOffset` estimated jointly
         with the alignment (the association is then the reference interpolated at its value).
+    nees : where the estimate has position covariances, the NEES test of them after alignment
+        ({"mean", "sum", "dof", "p_value", "poses"}; docs/trajectory.md, "Error bars"), else None.
     """
 
     association: Association
@@ -108,6 +132,7 @@ class TrajectoryEvaluation:
     ate: ATE
     robust: object = None
     time_offset: object = None
+    nees: dict | None = None
 
     @property
     def kind(self):
@@ -146,6 +171,8 @@ class TrajectoryEvaluation:
                 "noise)"))
         if self.time_offset is not None:
             out["time_offset"] = self.time_offset.to_dict()
+        if self.nees is not None:
+            out["nees"] = dict(self.nees)
         if self.robust is not None:
             out["robust"] = {"inliers": int(self.robust.n_inliers), "outlier_pairs": np.flatnonzero(
                 ~self.robust.inliers).tolist(), "noise_level": self.robust.noise_level, "trials": self.robust.trials,
@@ -155,12 +182,14 @@ class TrajectoryEvaluation:
 
 def evaluate(ref: Trajectory, est: Trajectory, *, parameters=None, rotation_axis=None, align=True, method=None,
              n_align=None, max_diff=0.01, offset=0.0, seed=0, association="nearest", max_gap=None,
-             estimate_time_offset=False, time_offset_search=DEFAULT_SEARCH, kind=None, scale=None,
-             estimator=None) -> TrajectoryEvaluation:
+             estimate_time_offset=False, time_offset_search=DEFAULT_SEARCH, error_bars=True, kind=None,
+             scale=None, estimator=None) -> TrajectoryEvaluation:
     """Associate (:func:`associate`: max_diff, offset in seconds; association "nearest" or
     "interpolate", the latter's max_gap; ``estimate_time_offset=True``: the offset estimated
     jointly with the alignment by :func:`estimate_time_offset`, within offset +
-    time_offset_search, and the reference interpolated at it), align est to ref (:func:`align`:
+    time_offset_search, and the reference interpolated at it; ``error_bars``: the ATE statistics'
+    standard deviations from the alignment's covariance, and the NEES test where est has
+    covariances), align est to ref (:func:`align`:
     parameters, rotation_axis, method, n_align; seed for method "robust"; ``align=False``: no
     alignment, the ATE of the trajectories as they are) and measure the ATE (:func:`ate`) —
     what ``evo_ape`` does with
@@ -210,8 +239,29 @@ def evaluate(ref: Trajectory, est: Trajectory, *, parameters=None, rotation_axis
     T = Similarity(np.eye(3), np.zeros(3), 1.0) if fit is None else fit.transform
     aligned = e.transformed(T)
     p, axis = alignment if alignment is not None else (None, None)
-    return TrajectoryEvaluation(assoc, p, axis, estimator, used, fit, T, r, aligned, ate(r, aligned), robust,
-                                time_offset)
+    result = ate(r, aligned)
+    nees = None
+    if error_bars and fit is not None:
+        result = _with_error_bars(result, statistic_stds(fit, aligned, lambda a: _ate_values(r, a)))
+    if error_bars and aligned.covariances is not None:
+        nees = nees_test(r, aligned, 0 if fit is None else 3 * fit.n_points - fit.dof)
+    return TrajectoryEvaluation(assoc, p, axis, estimator, used, fit, T, r, aligned, result, robust,
+                                time_offset, nees)
+
+
+def _ate_values(ref, aligned):
+    a = ate(ref, aligned)
+    return {"translation": a.translation_stats.values(),
+            "rotation": None if a.rotation_stats is None else a.rotation_stats.values()}
+
+
+def _with_error_bars(result, stds):
+    """The ATE with its statistics' standard deviations (stds: statistic_stds's, or None)."""
+    if stds is None:
+        return result
+    rot = result.rotation_stats
+    return ATE(result.translation, result.translation_stats.with_stds(stds["translation"]), result.rotation,
+               None if rot is None else rot.with_stds(stds.get("rotation")))
 
 
 def _span(traj):

@@ -40,6 +40,8 @@ class KittiError:
     per_length : {length: {"translation_percent", "rotation_deg_per_m", "segments"}} for every
         nominal length with a segment.
     lengths, step : how the segments were chosen.
+    stds : {"translation_percent", "rotation_deg_per_m"} standard deviations that the alignment's
+        covariance implies (``kitti_error(alignment=...)``; through the scale only), or None.
     """
 
     first: np.ndarray
@@ -52,13 +54,17 @@ class KittiError:
     per_length: dict
     lengths: tuple
     step: int
+    stds: dict | None = None
 
     def to_dict(self):
         """JSON-ready: the two means, the per-length means (keys are the lengths, as text) and the
         number of segments."""
-        return {"translation_percent": self.translation_percent, "rotation_deg_per_m": self.rotation_deg_per_m,
-                "per_length": {f"{k:g}": dict(v) for k, v in self.per_length.items()},
-                "segments": int(self.first.size), "lengths": list(self.lengths), "step": self.step}
+        out = {"translation_percent": self.translation_percent, "rotation_deg_per_m": self.rotation_deg_per_m}
+        if self.stds is not None:
+            out.update({f"{k}_std": v for k, v in self.stds.items()})
+        out.update({"per_length": {f"{k:g}": dict(v) for k, v in self.per_length.items()},
+                    "segments": int(self.first.size), "lengths": list(self.lengths), "step": self.step})
+        return out
 
 
 def _path_length(positions):
@@ -67,10 +73,30 @@ def _path_length(positions):
     return np.concatenate([[0.0], np.cumsum(steps)])
 
 
-def kitti_error(ref: Trajectory, est: Trajectory, *, lengths=KITTI_LENGTHS, step=KITTI_STEP) -> KittiError:
+def kitti_error(ref: Trajectory, est: Trajectory, *, lengths=KITTI_LENGTHS, step=KITTI_STEP,
+                alignment=None) -> KittiError:
     """The KITTI odometry metric of associated trajectories (pose k with pose k), as they are:
     segments on the reference's path (module docs). Both need orientations. Raises ValueError
-    when the reference's path is shorter than the shortest length (no segment)."""
+    when the reference's path is shorter than the shortest length (no segment). `alignment`: the
+    :class:`sim3fit.SimilarityFit` that aligned `est`: the two means then carry the standard
+    deviations its covariance implies (``stds``)."""
+    out = _kitti_error(ref, est, lengths, step)
+    if alignment is None:
+        return out
+    import dataclasses
+
+    from ._uncertainty import statistic_stds
+
+    def values(aligned):
+        k = _kitti_error(ref, aligned, lengths, step)
+        return {"kitti": {"translation_percent": k.translation_percent, "rotation_deg_per_m": k.rotation_deg_per_m}}
+
+    stds = statistic_stds(alignment, est, values)
+    return out if stds is None else dataclasses.replace(out, stds=stds["kitti"])
+
+
+def _kitti_error(ref, est, lengths, step):
+    """kitti_error() without the error bars (the segments depend on the reference only)."""
     _check_pose_pairs(ref, est, "the KITTI metric")
     try:
         lengths = tuple(float(x) for x in np.atleast_1d(np.asarray(lengths, dtype=float)))

@@ -112,11 +112,34 @@ def _pairs_by_angle(orientations, delta, tol, all_pairs):
 
 
 def rpe(ref: Trajectory, est: Trajectory, *, delta=1, delta_unit="f", all_pairs=False, rel_delta_tol=0.1,
-        pairs_from="est") -> RPE:
+        pairs_from="est", alignment=None) -> RPE:
     """The RPE of associated trajectories (pose k with pose k), as they are (module docs): what
     ``evo_rpe`` computes for ``--pose_relation trans_part`` and ``angle_deg`` with ``--delta``,
     ``--delta_unit``, ``--all_pairs`` and its relative delta tolerance (0.1). Both trajectories
-    need orientations. Raises ValueError when the delta gives no pair."""
+    need orientations. Raises ValueError when the delta gives no pair. `alignment`: the
+    :class:`sim3fit.SimilarityFit` that aligned `est`: the statistics then carry the standard
+    deviations its covariance implies (``stds``; through the scale only, for the RPE)."""
+    out = _rpe(ref, est, delta, delta_unit, all_pairs, rel_delta_tol, pairs_from)
+    if alignment is None:
+        return out
+    from ._uncertainty import statistic_stds
+
+    def values(aligned):
+        r = _rpe(ref, aligned, delta, delta_unit, all_pairs, rel_delta_tol, pairs_from, out.pairs)
+        return {"translation": r.translation_stats.values(), "rotation": r.rotation_stats.values()}
+
+    stds = statistic_stds(alignment, est, values)
+    if stds is None:
+        return out
+    import dataclasses
+
+    return dataclasses.replace(out, translation_stats=out.translation_stats.with_stds(stds["translation"]),
+                               rotation_stats=out.rotation_stats.with_stds(stds["rotation"]))
+
+
+def _rpe(ref, est, delta, delta_unit, all_pairs, rel_delta_tol, pairs_from, pairs=None):
+    """rpe() without the error bars; `pairs`: these pose pairs instead of choosing them (the
+    perturbed estimates of the error bars keep the pairs of the estimate)."""
     _check_pose_pairs(ref, est, "the relative pose error")
     if delta_unit not in DELTA_UNITS:
         raise ValueError(f"delta_unit must be one of {DELTA_UNITS} (frames, metres, degrees, radians), got "
@@ -132,7 +155,9 @@ def rpe(ref: Trajectory, est: Trajectory, *, delta=1, delta_unit="f", all_pairs=
         raise ValueError(f"delta and rel_delta_tol must be numbers, got {delta!r} and {rel_delta_tol!r}") from None
     if not (np.isfinite(delta_value) and delta_value >= 0) or not (np.isfinite(tol) and tol >= 0):
         raise ValueError(f"delta and rel_delta_tol must be finite numbers >= 0, got {delta!r} and {rel_delta_tol!r}")
-    if delta_unit == "f":
+    if pairs is not None:
+        pass  # the error bars' perturbed estimates keep the estimate's pairs
+    elif delta_unit == "f":
         if delta_value != int(delta_value) or delta_value < 1:
             raise ValueError(f"delta in frames must be a whole number >= 1, got {delta!r}")
         pairs = _pairs_by_index(len(est), int(delta_value), bool(all_pairs))
