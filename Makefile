@@ -62,16 +62,20 @@ test-native: $(NATIVE_PY)
 	$(NATIVE_PY) -c "import sim3fit._core as c; assert c.VARIANT == 'native', c.VARIANT"
 	$(NATIVE_PY) -m pytest -q -p no:cacheprovider
 
+# OPENBLAS_CORETYPE / OPENBLAS_L2_SIZE, set on some machines, slow numpy's small kernels (the numpy
+# Umeyama of the ratios): unset for the benchmarks alone, never for the tests; each result
+# records the BLAS it ran on (threadpoolctl)
+BENCH_ENV := env -u OPENBLAS_CORETYPE -u OPENBLAS_L2_SIZE
 bench: $(PY)
 	$(PY) -m pip install --quiet -e ".[dev,bench]"
-	$(PY) benchmarks/run.py --out benchmarks/results
-	$(PY) benchmarks/fig2.py --out benchmarks/results
-	$(PY) benchmarks/scale_out.py --out benchmarks/results
-	$(PY) benchmarks/highnoise.py --out benchmarks/results
-	$(PY) benchmarks/robust.py --out benchmarks/results
-	$(PY) benchmarks/io.py --out benchmarks/results
-	$(PY) benchmarks/trajectory.py --out benchmarks/results
-	$(PY) benchmarks/variants.py --out benchmarks/results
+	$(BENCH_ENV) $(PY) benchmarks/run.py --out benchmarks/results
+	$(BENCH_ENV) $(PY) benchmarks/fig2.py --out benchmarks/results
+	$(BENCH_ENV) $(PY) benchmarks/scale_out.py --out benchmarks/results
+	$(BENCH_ENV) $(PY) benchmarks/highnoise.py --out benchmarks/results
+	$(BENCH_ENV) $(PY) benchmarks/robust.py --out benchmarks/results
+	$(BENCH_ENV) $(PY) benchmarks/io.py --out benchmarks/results
+	$(BENCH_ENV) $(PY) benchmarks/trajectory.py --out benchmarks/results
+	$(BENCH_ENV) $(PY) benchmarks/variants.py --out benchmarks/results
 
 clean:
 	rm -rf $(VENV) $(NATIVE_VENV) $(OUT) build *.egg-info src/*.egg-info

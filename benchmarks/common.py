@@ -44,8 +44,19 @@ def machine():
         except Exception:
             versions[name] = None
     return {"cpu": cpu, "logical_cpus": os.cpu_count(), "platform": platform.platform(), "commit": commit,
-            "load_average": os.getloadavg()[0], "versions": versions,
+            "load_average": os.getloadavg()[0], "versions": versions, "blas": blas(),
+            "openblas_env": {k: os.environ.get(k) for k in ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE")},
             "date_utc": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+
+
+def blas():
+    """The BLAS numpy runs on (threadpoolctl: library, version, kernel, threads), or None."""
+    try:
+        from threadpoolctl import threadpool_info
+    except ImportError:
+        return None
+    return [{k: d.get(k) for k in ("internal_api", "version", "architecture", "num_threads")}
+            for d in threadpool_info() if d.get("user_api") == "blas"]
 
 
 def interleaved(contenders, rounds=7, min_seconds=0.05):

@@ -116,7 +116,11 @@ def markdown(res):
          f"{m['date_utc']}, `python benchmarks/run.py`, {res['seconds']:.0f} s in all. Machine: {m['cpu']}, "
          f"{m['logical_cpus']} logical CPUs, {m['platform']}; load average {m['load_average']:.2f} at the start, "
          f"{res['load_end']:.2f} at the end (a shared machine). Commit {m['commit']}; "
-         + ", ".join(f"{k} {v}" for k, v in m["versions"].items() if v) + ".", "",
+         + ", ".join(f"{k} {v}" for k, v in m["versions"].items() if v) + ". BLAS: "
+         + ("; ".join(f"{b['internal_api']} {b['version']} ({b['architecture']} kernel, {b['num_threads']} threads)"
+                      for b in m["blas"]) if m.get("blas") else "unknown (threadpoolctl not installed)")
+         + "; OPENBLAS_CORETYPE and OPENBLAS_L2_SIZE "
+         + ("unset" if not any((m.get("openblas_env") or {}).values()) else f"set: {m['openblas_env']}") + ".", "",
          "## Targets (issue 11)", "", "| target | figure | |", "|---|---|---|"]
     for t in res["targets"]:
         L.append(f"| {t['target']} | {t['figure']} | {'met' if t['met'] else '**missed**'} |")

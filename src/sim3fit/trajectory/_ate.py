@@ -13,7 +13,7 @@ from ._align import _aligned, _robust, alignment_argument, estimator_argument, k
 from ._associate import Association, associate
 from ._time_offset import DEFAULT_SEARCH, estimate_time_offset as _estimate_time_offset
 from ._trajectory import Trajectory, _check_trajectory
-from ._uncertainty import nees_test, statistic_stds
+from ._uncertainty import ate_stds, nees_test
 
 __all__ = ["ErrorStatistics", "ATE", "ate", "TrajectoryEvaluation", "evaluate"]
 
@@ -242,17 +242,11 @@ def evaluate(ref: Trajectory, est: Trajectory, *, parameters=None, rotation_axis
     result = ate(r, aligned)
     nees = None
     if error_bars and fit is not None:
-        result = _with_error_bars(result, statistic_stds(fit, aligned, lambda a: _ate_values(r, a)))
+        result = _with_error_bars(result, ate_stds(fit, r, aligned, lambda e: ErrorStatistics.of(e).values()))
     if error_bars and aligned.covariances is not None:
         nees = nees_test(r, aligned, 0 if fit is None else 3 * fit.n_points - fit.dof)
     return TrajectoryEvaluation(assoc, p, axis, estimator, used, fit, T, r, aligned, result, robust,
                                 time_offset, nees)
-
-
-def _ate_values(ref, aligned):
-    a = ate(ref, aligned)
-    return {"translation": a.translation_stats.values(),
-            "rotation": None if a.rotation_stats is None else a.rotation_stats.values()}
 
 
 def _with_error_bars(result, stds):

@@ -17,7 +17,7 @@ from scipy.spatial.transform import Rotation
 
 from ._trajectory import Trajectory
 
-__all__ = ["statistic_stds", "nees_test"]
+__all__ = ["statistic_stds", "ate_stds", "nees_test"]
 
 def _perturbed(aligned, t, s, delta):
     """The aligned trajectory after the alignment's parameters move by delta = (δω, δt[, δs])."""
@@ -33,10 +33,10 @@ def _perturbed(aligned, t, s, delta):
                       name=aligned.name, warnings=aligned.warnings)
 
 
-def statistic_stds(fit, aligned, metric):
-    """{part: {name: standard deviation}} of metric(aligned) = {part: {name: value} or None} (e.g.
-    {"translation": ErrorStatistics.to_dict(), "rotation": ...}), from the alignment `fit`'s
-    covariance (module docs); None when that covariance is not finite."""
+def _propagated(fit, values_at):
+    """{part: {name: standard deviation}} of values_at(delta) = {part: {name: value} or None}
+    (delta: the alignment's parameters moved by delta), sqrt(gᵀ·C·g) with g by central
+    differences of 10⁻³ of each parameter's standard error; None when C is not finite."""
     C = np.asarray(fit.covariance, dtype=float)
     if not np.all(np.isfinite(C)):
         return None
@@ -49,7 +49,7 @@ def statistic_stds(fit, aligned, metric):
         h = 1e-3 * sigma[i]
         d = np.zeros(k)
         d[i] = h
-        plus, minus = metric(_perturbed(aligned, fit.t, fit.s, d)), metric(_perturbed(aligned, fit.t, fit.s, -d))
+        plus, minus = values_at(d), values_at(-d)
         for part, values in plus.items():
             if values is None:
                 continue
@@ -58,6 +58,46 @@ def statistic_stds(fit, aligned, metric):
                 g[name][i] = (v - minus[part][name]) / (2.0 * h)
     return {part: {name: float(np.sqrt(max(float(gv @ C @ gv), 0.0))) for name, gv in g.items()}
             for part, g in grads.items()}
+
+
+def statistic_stds(fit, aligned, metric):
+    """{part: {name: standard deviation}} of metric(aligned) = {part: {name: value} or None} (e.g.
+    {"translation": ErrorStatistics.values(), "rotation": ...}), from the alignment `fit`'s
+    covariance (module docs); None when that covariance is not finite."""
+    return _propagated(fit, lambda d: metric(_perturbed(aligned, fit.t, fit.s, d)))
+
+
+def _quat_mul(a, b):
+    """Hamilton products of quaternions (x, y, z, w), row by row (either may be one quaternion)."""
+    ax, ay, az, aw = np.moveaxis(np.asarray(a), -1, 0)
+    bx, by, bz, bw = np.moveaxis(np.asarray(b), -1, 0)
+    return np.stack([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz], axis=-1)
+
+
+def ate_stds(fit, ref, aligned, statistics):
+    """statistic_stds of the ATE (translation and, with orientations, rotation), on arrays: the
+    moved positions in numpy and the rotation errors as quaternion products, without building a
+    Trajectory per step (10⁵ poses: milliseconds a step). statistics(errors) -> {name: value}."""
+    p_ref = np.asarray(ref.positions)
+    y0 = np.asarray(aligned.positions) - fit.t
+    rotations = ref.orientations is not None and aligned.orientations is not None
+    if rotations:
+        q_ref_inv = ref.orientations.inv().as_quat()
+        q_al = aligned.orientations.as_quat()
+
+    def values_at(d):
+        E = Rotation.from_rotvec(d[:3])
+        ds = d[6] if d.shape[0] == 7 else 0.0
+        e = (1.0 + ds / fit.s) * E.apply(y0) + fit.t + d[3:6] - p_ref
+        out = {"translation": statistics(np.sqrt(np.einsum("ni,ni->n", e, e))), "rotation": None}
+        if rotations:
+            q = _quat_mul(q_ref_inv, _quat_mul(E.as_quat(), q_al))
+            out["rotation"] = statistics(np.degrees(2.0 * np.arctan2(np.linalg.norm(q[:, :3], axis=1),
+                                                                     np.abs(q[:, 3]))))
+        return out
+
+    return _propagated(fit, values_at)
 
 
 def nees_test(ref, aligned, n_params):
