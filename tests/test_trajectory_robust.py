@@ -17,8 +17,8 @@ from test_trajectory import drift_loop
 TRUTH = sim3fit.Similarity.from_rotvec([0.02, -0.01, 0.4], [1.0, 2.0, 0.5], 1.3)
 
 
-def tracked(seed, n=80, failures=0.2):
-    """ref = TRUTH(est) up to the drift noise of est, except `failures` of the poses of est, which
+def tracked(seed, n=80, failures=0.2, truth=TRUTH):
+    """ref = truth(est) up to the drift noise of est, except `failures` of the poses of est, which
     jumped by metres (a tracking failure) — placed in runs, as failures are."""
     rng = np.random.default_rng(seed)
     pos, cov = drift_loop(n)
@@ -28,7 +28,7 @@ def tracked(seed, n=80, failures=0.2):
     bad[start:start + int(failures * n)] = True
     est[bad] += rng.normal(size=(bad.sum(), 3)) * 3.0 + np.array([5.0, -4.0, 1.0])
     t = np.arange(n) * 0.1
-    return Trajectory(TRUTH.apply(pos), timestamps=t), Trajectory(est, timestamps=t, covariances=cov), bad
+    return Trajectory(truth.apply(pos), timestamps=t), Trajectory(est, timestamps=t, covariances=cov), bad
 
 
 def rotation_error_deg(T):
@@ -81,10 +81,54 @@ def test_evaluate_and_the_command_line_report_the_kept_pairs(tmp_path):
 
 def test_the_robust_alignment_refuses_what_it_cannot_do():
     ref, est, _ = tracked(1)
-    with pytest.raises(ValueError, match="the robust alignment is for kind 'sim3' or 'se3'"), \
+    with pytest.raises(ValueError, match="the robust alignment aligns: kind 'none' aligns nothing"), \
             pytest.warns(DeprecationWarning):
-        align_robust(ref, est, kind="posyaw")
-    with pytest.raises(ValueError, match="the robust alignment has no rotation axis"):
-        align(ref, est, rotation_axis=(0, 0, 1), method="robust")
+        align_robust(ref, est, kind="none")
     with pytest.raises(ValueError, match="needs at least 4"):
         align_robust(ref, est, n_align=3)
+
+
+YAW = sim3fit.Similarity.from_rotvec([0.0, 0.0, 0.7], [1.0, 2.0, 0.5], 1.3)
+
+
+def tracked_yaw(seed, scale=1.3):
+    """tracked() with a truth that turns about z only (rpg's posyaw; scale 1 for the rigid one)."""
+    truth = sim3fit.Similarity(YAW.R, YAW.t, scale)
+    return (*tracked(seed, truth=truth), truth)
+
+
+@pytest.mark.parametrize("parameters,scale", [("rigid", 1.0), ("similarity", 1.3)])
+def test_robust_posyaw_leaves_out_the_failures_and_turns_about_z_only(parameters, scale):
+    for seed in range(4):
+        ref, est, bad, truth = tracked_yaw(seed, scale=scale)
+        r = align_robust(ref, est, parameters=parameters, rotation_axis=(0, 0, 1), seed=seed)
+        assert np.array_equal(~r.inliers, bad), seed
+        assert r.fit.rotation_axis.tolist() == [0.0, 0.0, 1.0]
+        assert r.fit.dof == 3 * (~bad).sum() - (5 if parameters == "similarity" else 4)  # θ, t (, s)
+        # R turns about z: its z column is e_z
+        np.testing.assert_allclose(r.R[:, 2], [0, 0, 1], atol=1e-12)
+        assert np.degrees(Rotation.from_matrix(r.R @ truth.R.T).magnitude()) < 0.1
+        # the fit is the ML fit about the axis on the poses it kept
+        f = sim3fit.fit_similarity(est.positions[~bad], ref.positions[~bad], est.covariances[~bad], 0.0,
+                                   parameters=parameters, rotation_axis=(0, 0, 1))
+        assert np.abs(f.R - r.R).max() < 1e-12 and r.refinement_converged
+        plain = align(ref, est, parameters=parameters, rotation_axis=(0, 0, 1))
+        assert np.degrees(Rotation.from_matrix(plain.R @ truth.R.T).magnitude()) > 1.0  # bent by the failures
+
+
+def test_robust_posyaw_through_evaluate_and_the_command_line(tmp_path):
+    ref, est, bad, _ = tracked_yaw(5, scale=1.0)
+    ev = evaluate(ref, est, parameters="rigid", rotation_axis=(0, 0, 1), method="robust", seed=1)
+    assert np.array_equal(~ev.robust.inliers, bad) and ev.kind == "posyaw"
+    upper = est.covariances[:, [0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]]
+    q = np.tile([0, 0, 0, 1.0], (len(ref), 1))
+    np.savetxt(tmp_path / "ref.txt", np.c_[ref.timestamps, ref.positions, q], fmt="%.17g")
+    np.savetxt(tmp_path / "est.txt", np.c_[est.timestamps, est.positions, q, upper], fmt="%.17g")
+    for metric in ("ate", "rpe"):
+        out, err = io.StringIO(), io.StringIO()
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            code = main(["traj", str(tmp_path / "ref.txt"), str(tmp_path / "est.txt"), "--method", "robust",
+                         "--align", "posyaw", "--scale", "--metric", metric, "--json"])
+        assert code == 0, err.getvalue()
+        doc = json.loads(out.getvalue())
+        assert doc["robust"]["outlier_pairs"] == np.flatnonzero(bad).tolist() and doc["align"] == "posyaw"

@@ -162,7 +162,8 @@ def align(ref: Trajectory, est: Trajectory, *, parameters=None, rotation_axis=No
         maximum-likelihood alignment with the position covariances of both trajectories (a
         trajectory without them counts as exact; neither: the identity for both), by
         :func:`sim3fit.fit_similarity` started from the isotropic solution.
-        "robust" — :func:`align_robust`'s ML fit on the inlier poses (no rotation axis).
+        "robust" — :func:`align_robust`'s ML fit on the inlier poses (about a rotation axis: on
+        the free robust fit's inliers, re-tested).
     n_align : align on the first n pose pairs only (evo's ``--n_to_align``; default all).
     kind, scale : deprecated: rpg/evo's names ("sim3", "se3", "posyaw" with ``scale``, "none",
         which returns None), see :func:`kind_parameters`; estimator : deprecated, ``method``
@@ -232,43 +233,83 @@ def _pose_covariances(ref, est, n):
     return src_cov, dst_cov
 
 
-def align_robust(ref: Trajectory, est: Trajectory, *, parameters=None, n_align=None, noise_level=None, seed=0,
-                 max_iter=100, kind=None):
+def align_robust(ref: Trajectory, est: Trajectory, *, parameters=None, rotation_axis=None, n_align=None,
+                 noise_level=None, seed=0, max_iter=100, kind=None):
     """The robust alignment ref ≈ s·R·est + t (parameters "similarity", the default, or "rigid"):
     :func:`sim3fit.fit_similarity_robust` on the first n pose pairs with the position covariances
     (as for method "ml"), so that poses where tracking failed are found in each pose's own metric
     and left out. noise_level: ε, the scale of the covariances, when it is known (1: they are
-    absolute); None: estimated robustly. kind: deprecated ("sim3" / "se3"). Returns the
-    :class:`sim3fit.RobustFit` (``.fit`` the ML fit on the inliers, ``.inliers`` the kept pairs,
-    deterministic for `seed`)."""
+    absolute); None: estimated robustly. rotation_axis: R about this axis only (rpg's posyaw with
+    (0, 0, 1)): the inliers of the robust fit with a free rotation, then the ML fit about the axis
+    on them, re-tested with the same threshold until the set stands (docs/trajectory.md). kind:
+    deprecated ("sim3" / "se3" / "posyaw"). Returns the :class:`sim3fit.RobustFit` (``.fit`` the
+    ML fit on the inliers, ``.inliers`` the kept pairs, deterministic for `seed`)."""
     _check_trajectory(ref, "ref")
     _check_trajectory(est, "est")
-    alignment = alignment_argument(parameters, None, kind, None, "align_robust")
-    if alignment is None or alignment[1] is not None:
-        raise ValueError(f"the robust alignment is for kind 'sim3' or 'se3' (the robust fit has no fixed rotation "
-                         f"axis), got kind {kind!r}")
+    alignment = alignment_argument(parameters, rotation_axis, kind, None, "align_robust")
+    if alignment is None:
+        raise ValueError(f"the robust alignment aligns: kind {kind!r} aligns nothing")
     if len(ref) != len(est):
         raise ValueError(f"ref and est must be associated pose by pose (same length), got {len(ref)} and {len(est)} "
                          "poses; see associate()")
-    return _robust(ref, est, alignment[0], n_align, noise_level, seed, max_iter)
+    return _robust(ref, est, alignment[0], n_align, noise_level, seed, max_iter, alignment[1])
 
 
 def _robust(ref, est, parameters, n_align, noise_level, seed, max_iter, axis=None):
     """align_robust() with its arguments checked."""
     from ..robust import fit_similarity_robust
 
-    if axis is not None:
-        raise ValueError("the robust alignment has no rotation axis (the robust fit turns freely): "
-                         "use method 'ml' or 'isotropic'")
     n = _check_n_align(n_align, len(ref))
     if n < 4:
         raise ValueError(f"{n} associated pose pair(s): the robust alignment needs at least 4")
     src_cov, dst_cov = _pose_covariances(ref, est, n)
+    src, dst = est.positions[:n], ref.positions[:n]
     try:
-        return fit_similarity_robust(est.positions[:n], ref.positions[:n], src_cov, dst_cov, noise_level=noise_level,
-                                     seed=seed, parameters=parameters, max_iter=max_iter)
+        free = fit_similarity_robust(src, dst, src_cov, dst_cov, noise_level=noise_level, seed=seed,
+                                     parameters=parameters, max_iter=max_iter)
+        return free if axis is None else _robust_about_axis(free, src, dst, src_cov, dst_cov, parameters, axis,
+                                                            max_iter)
     except GeometryError as exc:
         raise GeometryError(f"cannot align the first {n} poses of est to ref: {exc} (src: est, dst: ref)") from None
+
+
+_AXIS_ROUNDS = 10
+
+
+def _robust_about_axis(free, src, dst, src_cov, dst_cov, parameters, axis, max_iter):
+    """The robust alignment with R about `axis`, from the robust fit with a free rotation `free`:
+    its model contains the axis's (an inlier of the yaw-only model is one of the free model's), so
+    its inliers are the start; the ML fit about the axis on them, then every pose re-tested in its
+    own metric against free's threshold ε²·χ²₃(p), until the set stands (at most 10 rounds)."""
+    import dataclasses
+
+    def sub(V, keep):
+        return V if V is None or np.ndim(V) == 0 else V[keep]
+
+    def expanded(V):  # None (both None: the identity), a scalar 0, or (n, 3, 3)
+        if V is None:
+            return np.broadcast_to(np.eye(3), (src.shape[0], 3, 3))
+        return np.broadcast_to(np.asarray(V, dtype=float) * (np.eye(3) if np.ndim(V) == 0 else 1.0),
+                               (src.shape[0], 3, 3))
+
+    Vs, Vd = expanded(src_cov), expanded(dst_cov)
+    inliers = np.array(free.inliers)
+    stood = False
+    for rounds in range(1, _AXIS_ROUNDS + 1):
+        fit = _fit.fit_similarity(src[inliers], dst[inliers], sub(src_cov, inliers), sub(dst_cov, inliers),
+                                  method="ml", parameters=parameters, rotation_axis=axis, max_iter=max_iter)
+        e = dst - fit.transform.apply(src)
+        M = fit.s ** 2 * np.einsum("ij,njk,lk->nil", fit.R, Vs, fit.R) + Vd
+        sizes = np.einsum("ni,ni->n", e, np.linalg.solve(M, e[:, :, None])[:, :, 0])
+        kept = sizes <= free.threshold
+        if np.array_equal(kept, inliers):
+            stood = True
+            break
+        if kept.sum() < 4 or rounds == _AXIS_ROUNDS:
+            break  # the fit stays the one of `inliers` (refinement_converged says the set moved)
+        inliers = kept
+    return dataclasses.replace(free, fit=fit, inliers=read_only(inliers, bool), refinements=free.refinements + rounds,
+                               refinement_converged=free.refinement_converged and stood)
 
 
 def _least_squares_fit(src, dst, R, t, s, parameters, axis):
