@@ -1,5 +1,6 @@
 """A 10⁵-pose trajectory, end to end: read two TUM files, associate by time, align (sim3), ATE —
-sim3fit beside evo, in one run (interleaved rounds), and the results checked to agree.
+sim3fit beside evo, in one run (interleaved rounds), and the results checked to agree; and the RPE
+(10 frames, consecutive and all pairs; 10 m of path) of the associated, aligned poses beside evo's.
 
     python benchmarks/trajectory.py --out DIR   # writes DIR/trajectory.md and DIR/trajectory.json
 """
@@ -85,7 +86,33 @@ def main(argv=None):
             "sim3fit: align (ML)": lambda: tj.align(r, e, method="ml"),
             "sim3fit: ATE": lambda: tj.ate(r, e.transformed(fit.transform)),
         }
+        # the RPE of the same associated, aligned poses (sim3fit's pairs are evo's: tests/test_trajectory_rpe.py)
+        ev0 = ours()
+        r_evo = file_interface.read_tum_trajectory_file(str(ref_path))
+        e_evo = file_interface.read_tum_trajectory_file(str(est_path))
+        r_evo, e_evo = sync.associate_trajectories(r_evo, e_evo, max_diff=0.01)
+        e_evo.align(r_evo, correct_scale=True)
+        rpe_cases = {"10 frames": dict(delta=10, delta_unit="f", all_pairs=False),
+                     "10 frames, all pairs": dict(delta=10, delta_unit="f", all_pairs=True),
+                     "10 m of path": dict(delta=10.0, delta_unit="m", all_pairs=False)}
+        units = {"f": metrics.Unit.frames, "m": metrics.Unit.meters}
+
+        def evo_rpe(case):
+            rp = metrics.RPE(metrics.PoseRelation.translation_part, delta=case["delta"],
+                             delta_unit=units[case["delta_unit"]], all_pairs=case["all_pairs"])
+            rp.process_data((r_evo, e_evo))
+            return rp
+
+        for name, case in rpe_cases.items():
+            contenders[f"sim3fit: RPE, {name}"] = (lambda c=case: tj.rpe(ev0.ref, ev0.est_aligned, **c))
+            contenders[f"evo: RPE, {name}"] = (lambda c=case: evo_rpe(c))
         stats = interleaved(contenders, rounds=args.rounds, min_seconds=0.0)
+        rpe_agree = {}
+        for name, case in rpe_cases.items():
+            a, b = tj.rpe(ev0.ref, ev0.est_aligned, **case), evo_rpe(case)
+            rpe_agree[name] = {"pairs": [int(a.pairs.shape[0]), int(b.error.size)],
+                               "rmse": [a.translation_stats.rmse, float(b.get_statistic(metrics.StatisticsType.rmse))],
+                               "speedup": stats[f"evo: RPE, {name}"][0] / stats[f"sim3fit: RPE, {name}"][0]}
         ev, ape = ours(), theirs()
         agree = {"pairs": [len(ev.association), int(ape.error.size)],
                  "rmse": [ev.ate.translation_stats.rmse, float(ape.get_statistic(metrics.StatisticsType.rmse))]}
@@ -94,7 +121,7 @@ def main(argv=None):
     rows = [(name, fmt_time(med), f"{fmt_time(lo)}–{fmt_time(hi)}", f"{med / ref_time:.3f}")
             for name, (med, lo, hi, _) in stats.items()]
     result = {"machine": machine(), "poses": {"ref": args.poses, "est": n_est}, "pairs": agree["pairs"],
-              "rmse": agree["rmse"], "seconds": {k: list(v) for k, v in stats.items()}}
+              "rmse": agree["rmse"], "rpe": rpe_agree, "seconds": {k: list(v) for k, v in stats.items()}}
     try:
         import evo
 
@@ -112,7 +139,12 @@ def main(argv=None):
              "| what | median | range | / evo end to end |", "|---|---|---|---|"]
     lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in rows]
     lines += ["", f"Both found {agree['pairs'][0]:,} / {agree['pairs'][1]:,} pairs and ATE rmse "
-              f"{agree['rmse'][0]:.12g} / {agree['rmse'][1]:.12g} m."]
+              f"{agree['rmse'][0]:.12g} / {agree['rmse'][1]:.12g} m (sim3fit's evaluate includes the ATE's error "
+              "bars)."]
+    lines += ["", "RPE (translation part) of the associated, aligned poses, sim3fit / evo:", "",
+              "| delta | pairs | rmse [m] | evo / sim3fit time |", "|---|---|---|---|"]
+    lines += [f"| {k} | {v['pairs'][0]:,} / {v['pairs'][1]:,} | {v['rmse'][0]:.12g} / {v['rmse'][1]:.12g} | "
+              f"{v['speedup']:.1f}× |" for k, v in rpe_agree.items()]
     (out / "trajectory.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
