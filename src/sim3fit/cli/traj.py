@@ -66,6 +66,12 @@ def add_traj_parser(sub):
                    "with --estimate-time-offset); "
                    "interpolate: REF interpolated at EST's timestamps (positions linearly, orientations by slerp), "
                    "never extrapolated: EST poses outside REF's time span are left out and counted")
+    t.add_argument("--use-orientations", action="store_true",
+                   help="align the orientations too (each pair's rotation residual weighted by --orientation-std), "
+                   "so that the roll about a nearly straight trajectory is determined; sim3 and se3 only")
+    t.add_argument("--orientation-std", type=float, default=None, metavar="RAD",
+                   help="--use-orientations: the orientation standard deviation of a pose pair, radians, in the "
+                   "positions' scale (with --method ml and the files' absolute position covariances: absolute)")
     t.add_argument("--estimate-time-offset", action="store_true",
                    help="estimate the offset of EST's clock (REF interpolated at EST's times + offset) jointly with "
                    "the alignment, within --offset ± --time-offset-range; JSON key time_offset (value, std in s)")
@@ -117,6 +123,19 @@ def run_traj(args, out):
         if not (np.isfinite(value) and (least is None or value >= least)):
             raise ValueError(f"{flag} must be a finite number of seconds{' >= 0' if least is not None else ''}, "
                              f"got {value:g}")
+    if args.orientation_std is not None and not args.use_orientations:
+        raise ValueError("--orientation-std is an option of --use-orientations")
+    if args.use_orientations:
+        if args.orientation_std is None:
+            raise ValueError("--use-orientations needs --orientation-std RAD, the orientation standard deviation of a "
+                             "pose pair")
+        if not (np.isfinite(args.orientation_std) and args.orientation_std > 0):
+            raise ValueError(f"--orientation-std must be a finite number of radians > 0, got {args.orientation_std:g}")
+        if alignment is None or alignment[1] is not None or args.estimator == "robust":
+            raise ValueError("--use-orientations is for --align sim3 or se3 with --method isotropic or ml")
+        if args.estimate_time_offset:
+            raise ValueError("--use-orientations and --estimate-time-offset do not go together yet: the offset is "
+                             "estimated from the positions")
     if args.associate is None:
         args.associate = "interpolate" if args.estimate_time_offset else "nearest"
     if args.estimate_time_offset:
@@ -144,7 +163,8 @@ def run_traj(args, out):
                   method=args.estimator, n_align=args.n_align, seed=args.seed, max_diff=args.max_diff,
                   offset=args.offset, association=args.associate, max_gap=args.max_gap,
                   estimate_time_offset=args.estimate_time_offset,
-                  time_offset_search=(-args.time_offset_range, args.time_offset_range))
+                  time_offset_search=(-args.time_offset_range, args.time_offset_range),
+                  use_orientations=args.use_orientations, orientation_std=args.orientation_std)
     converged = ev.alignment is None or ev.alignment.converged
     if ev.time_offset is not None and not ev.time_offset.converged:
         converged = False

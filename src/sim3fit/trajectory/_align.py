@@ -149,7 +149,8 @@ def estimator_argument(method, estimator, where, stacklevel=4):
 
 
 def align(ref: Trajectory, est: Trajectory, *, parameters=None, rotation_axis=None, method=None, n_align=None,
-          max_iter=100, kind=None, scale=None, estimator=None) -> SimilarityFit | None:
+          max_iter=100, use_orientations=False, orientation_std=None, kind=None, scale=None,
+          estimator=None) -> SimilarityFit | None:
     """The similarity T with ref ≈ T(est) = s·R·est + t, from associated trajectories (pose k of
     `ref` with pose k of `est`: see :func:`associate` and ``Association.apply``).
 
@@ -165,6 +166,12 @@ def align(ref: Trajectory, est: Trajectory, *, parameters=None, rotation_axis=No
         "robust" — :func:`align_robust`'s ML fit on the inlier poses (about a rotation axis: on
         the free robust fit's inliers, re-tested).
     n_align : align on the first n pose pairs only (evo's ``--n_to_align``; default all).
+    use_orientations, orientation_std : with True, the poses' orientations enter the fit too, each
+        pair's rotation residual log(R_ref·(R·R_est)ᵀ) weighted by 1/orientation_std² [rad, in
+        the positions' scale] beside the positions (method "isotropic": unit position weights;
+        "ml": the files' position covariances), so that the roll about a nearly straight
+        trajectory is determined (docs/trajectory.md, "Orientations in the alignment"); not with
+        a rotation axis or method "robust".
     kind, scale : deprecated: rpg/evo's names ("sim3", "se3", "posyaw" with ``scale``, "none",
         which returns None), see :func:`kind_parameters`; estimator : deprecated, ``method``
         (docs/conventions.md, "Vocabulary").
@@ -183,14 +190,53 @@ def align(ref: Trajectory, est: Trajectory, *, parameters=None, rotation_axis=No
                          "poses; see associate()")
     if alignment is None:
         return None
-    return _aligned(ref, est, *alignment, estimator, n_align, max_iter)
+    return _aligned(ref, est, *alignment, estimator, n_align, max_iter,
+                    orientation_argument(use_orientations, orientation_std, ref, est, alignment[1], estimator))
 
 
-def _aligned(ref, est, parameters, axis, estimator, n_align, max_iter):
-    """align() with its arguments checked."""
+def orientation_argument(use_orientations, orientation_std, ref, est, axis, estimator):
+    """The orientation standard deviation of an alignment with orientations (None: positions only),
+    its arguments checked."""
+    if not isinstance(use_orientations, (bool, np.bool_)):
+        raise ValueError(f"use_orientations must be True or False, got {use_orientations!r}")
+    if not use_orientations:
+        if orientation_std is not None:
+            raise ValueError("orientation_std weighs the orientations: give it with use_orientations=True")
+        return None
+    if ref.orientations is None or est.orientations is None:
+        which = ref.name if ref.orientations is None else est.name
+        raise ValueError(f"{which} has no orientations: use_orientations=True aligns them too")
+    if axis is not None:
+        raise ValueError("use_orientations is for alignments with a free rotation (sim3, se3): about a fixed axis the "
+                         "positions determine the yaw, and there is no roll to determine")
+    if estimator == "robust":
+        raise ValueError("use_orientations works with method 'isotropic' or 'ml', not 'robust'")
+    if orientation_std is None:
+        raise ValueError("use_orientations=True needs orientation_std, the orientation standard deviation of a pose "
+                         "pair [rad, in the positions' scale]")
+    try:
+        sigma = float(orientation_std)
+    except (TypeError, ValueError):
+        raise ValueError(f"orientation_std must be a number of radians, got {orientation_std!r}") from None
+    if not (np.isfinite(sigma) and sigma > 0):
+        raise ValueError(f"orientation_std must be a finite number of radians > 0, got {orientation_std!r}")
+    return sigma
+
+
+def _aligned(ref, est, parameters, axis, estimator, n_align, max_iter, orientation_std=None):
+    """align() with its arguments checked (orientation_std: the orientations' weight, or None)."""
     n = _check_n_align(n_align, len(ref))
     if n < 3:
         raise ValueError(f"{n} associated pose pair(s): at least 3 are needed to align")
+    if orientation_std is not None:
+        from ._orientations import orientation_fit
+
+        src_cov, dst_cov = (None, None) if estimator == "isotropic" else _pose_covariances(ref, est, n)
+        try:
+            return orientation_fit(est.positions[:n], ref.positions[:n], est.orientations[:n], ref.orientations[:n],
+                                   src_cov, dst_cov, orientation_std, parameters, max_iter)
+        except GeometryError as exc:
+            raise GeometryError(f"cannot align the first {n} poses of est to ref: {exc}") from None
     if estimator == "robust":
         return _robust(ref, est, parameters, n_align, None, 0, max_iter, axis).fit
     dst, src = ref.positions[:n], est.positions[:n]

@@ -9,7 +9,7 @@ import numpy as np
 from ..results import SimilarityFit, no_p_value_note
 from .._arrays import read_only
 from ..transform import Similarity
-from ._align import _aligned, _robust, alignment_argument, estimator_argument, kind_name
+from ._align import _aligned, _robust, alignment_argument, estimator_argument, kind_name, orientation_argument
 from ._associate import Association, associate
 from ._time_offset import DEFAULT_SEARCH, estimate_time_offset as _estimate_time_offset
 from ._trajectory import Trajectory, _check_trajectory
@@ -182,14 +182,16 @@ class TrajectoryEvaluation:
 
 def evaluate(ref: Trajectory, est: Trajectory, *, parameters=None, rotation_axis=None, align=True, method=None,
              n_align=None, max_diff=0.01, offset=0.0, seed=0, association="nearest", max_gap=None,
-             estimate_time_offset=False, time_offset_search=DEFAULT_SEARCH, error_bars=True, kind=None,
-             scale=None, estimator=None) -> TrajectoryEvaluation:
+             estimate_time_offset=False, time_offset_search=DEFAULT_SEARCH, error_bars=True,
+             use_orientations=False, orientation_std=None, kind=None, scale=None,
+             estimator=None) -> TrajectoryEvaluation:
     """Associate (:func:`associate`: max_diff, offset in seconds; association "nearest" or
     "interpolate", the latter's max_gap; ``estimate_time_offset=True``: the offset estimated
     jointly with the alignment by :func:`estimate_time_offset`, within offset +
     time_offset_search, and the reference interpolated at it; ``error_bars``: the ATE statistics'
     standard deviations from the alignment's covariance, and the NEES test where est has
-    covariances), align est to ref (:func:`align`:
+    covariances; use_orientations, orientation_std: the orientations in the alignment too, as in
+    :func:`align`), align est to ref (:func:`align`:
     parameters, rotation_axis, method, n_align; seed for method "robust"; ``align=False``: no
     alignment, the ATE of the trajectories as they are) and measure the ATE (:func:`ate`) —
     what ``evo_ape`` does with
@@ -204,6 +206,9 @@ def evaluate(ref: Trajectory, est: Trajectory, *, parameters=None, rotation_axis
         raise ValueError("align=False aligns nothing: it takes no parameters, rotation_axis or kind")
     if not align:
         alignment = None
+    if use_orientations and (alignment is None or estimator == "robust"):
+        raise ValueError("use_orientations=True aligns the orientations too: it needs align=True and method "
+                         "'isotropic' or 'ml'")
     time_offset = None
     if not isinstance(estimate_time_offset, bool):
         raise ValueError(f"estimate_time_offset must be True or False, got {estimate_time_offset!r}")
@@ -232,7 +237,8 @@ def evaluate(ref: Trajectory, est: Trajectory, *, parameters=None, rotation_axis
         robust = _robust(r, e, alignment[0], n_align, None, seed, 100, alignment[1])
         fit, used = robust.fit, robust.n_points
     elif alignment is not None:
-        fit = _aligned(r, e, *alignment, estimator, n_align, 100)
+        fit = _aligned(r, e, *alignment, estimator, n_align, 100,
+                       orientation_argument(use_orientations, orientation_std, r, e, alignment[1], estimator))
         used = fit.n_points
     else:
         used = 0
@@ -244,7 +250,9 @@ def evaluate(ref: Trajectory, est: Trajectory, *, parameters=None, rotation_axis
     if error_bars and fit is not None:
         result = _with_error_bars(result, ate_stds(fit, r, aligned, lambda e: ErrorStatistics.of(e).values()))
     if error_bars and aligned.covariances is not None:
-        nees = nees_test(r, aligned, 0 if fit is None else 3 * fit.n_points - fit.dof)
+        estimated = 0 if fit is None else ((7 if fit.parameters == "similarity" else 6)
+                                           - (2 if fit.rotation_axis is not None else 0))
+        nees = nees_test(r, aligned, estimated)
     return TrajectoryEvaluation(assoc, p, axis, estimator, used, fit, T, r, aligned, result, robust,
                                 time_offset, nees)
 
