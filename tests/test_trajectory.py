@@ -28,7 +28,7 @@ FUZZ = settings(max_examples=100, deadline=None, derandomize=True,
 # (file, format, regular expression of the error after "<path>: ")
 BAD = [
     ("bad_count.tum", "tum", r"line 2: 7 value\(s\), expected 8 as on line 1$"),
-    ("bad_nine.tum", "tum", r"line 1: 9 value\(s\) separated by blanks, expected 8 or 14 for the TUM format$"),
+    ("bad_nine.tum", "tum", r"line 1: 9 value\(s\) separated by blanks, expected 8, 14 or 20 for the TUM format$"),
     ("bad_number.tum", "tum", r"line 2, column tz: 'x' is not a number$"),
     ("bad_nan.tum", "tum", r"line 2, column tz: 'nan' is not finite$"),
     ("bad_underscore.tum", "tum", r"line 1, column tz: '1_000' is not a number$"),
@@ -43,7 +43,9 @@ BAD = [
     ("bad_utf8.tum", "tum", r"not a text file \(invalid UTF-8\)$"),
     ("bad_reflection.kitti", "kitti", r"line 1: r11..r33 is not a rotation \(a reflection \(det < 0\)"),
     ("bad_not_rotation.kitti", "kitti", r"line 1: r11..r33 is not a rotation \(max \|RᵀR − I\| = 3;"),
-    ("bad_count_euroc.csv", "euroc", r"line 1: 10 value\(s\) separated by commas, expected 8, 14, 17 or 23"),
+    ("bad_count_euroc.csv", "euroc", r"line 1: 10 value\(s\) separated by commas, expected 8, 14, 17, 20, 23 or 29"),
+    ("bad_orientation_cov_not_psd.tum", "tum", r"line 1: orientation covariance oxx..ozz is not positive "
+                                               r"semi-definite \(eigenvalues"),
     ("bad_blanks_euroc.csv", "euroc", r"line 1: 1 value.*\(the values are separated by blanks: is this a TUM or KITTI file\?\)$"),
 ]
 
@@ -97,9 +99,25 @@ def test_crossing_candidates_are_not_paired_and_the_pairs_keep_time_order():
     assert len(ev.association) == 3
 
 
+def test_orientation_covariance_columns():
+    a = tj.read_trajectory(CORPUS / "ok_orientation_cov.tum")  # 20 values: both covariances
+    assert a.covariances[0, 0, 0] == 1e-4 and a.orientation_covariances.shape == (3, 3, 3)
+    assert a.orientation_covariances[1, 2, 2] == 1e-4 and a.orientation_covariances[2, 0, 1] == 1e-6
+    assert a.orientation_covariances[2, 1, 0] == 1e-6  # symmetric from the upper triangle
+    k = tj.read_trajectory(CORPUS / "ok_orientation_cov.kitti")  # found by its 24 values
+    assert k.timestamps is None and k.orientation_covariances[1, 0, 0] == 1e-5
+    # they follow the poses: subset, transformed (R·Σ·Rᵀ)
+    R = sim3fit.Similarity.from_rotvec([0.0, 0.0, np.pi / 2], [1, 2, 3], 2.0)
+    moved = a.transformed(R).orientation_covariances
+    np.testing.assert_allclose(moved[2], R.R @ a.orientation_covariances[2] @ R.R.T)
+    assert a.subset([2]).orientation_covariances[0, 0, 1] == 1e-6
+    assert tj.read_trajectory(CORPUS / "good_cov.tum").orientation_covariances is None
+
+
 def test_every_traj_corpus_file_is_tested():
     good = {"good.tum", "good_cov.tum", "ok_tabs_crlf.tum", "good.kitti", "good_euroc.csv", "ok_repeated_pose.tum",
-            "ok_repeated_line.tum", "assoc_cross_ref.tum", "assoc_cross_est.tum"}
+            "ok_repeated_line.tum", "assoc_cross_ref.tum", "assoc_cross_est.tum", "ok_orientation_cov.tum",
+            "ok_orientation_cov.kitti"}
     assert {p.name for p in CORPUS.iterdir()} == good | {case[0] for case in BAD}
 
 

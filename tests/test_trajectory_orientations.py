@@ -119,3 +119,44 @@ def test_cli_use_orientations(cli, tmp_path):
                             "--use-orientations is for --align sim3 or se3")):
         code, _, err = cli(["traj", str(r), str(e), *extra])
         assert code == 2 and message in err and err.count("\n") == 1
+
+
+def with_orientation_covariances(seed, n=100):
+    """straight() whose estimate's orientation noise is anisotropic per pose, and says so in its
+    orientation covariances (left perturbations in the estimate's world frame)."""
+    rng = np.random.default_rng(seed + 1000)
+    ref, est = straight(seed, n=n, rot_noise=0.0)
+    A = rng.normal(scale=0.004, size=(n, 3, 3))
+    S = np.einsum("nij,nkj->nik", A, A) + 1e-6 * np.eye(3)
+    delta = np.einsum("nij,nj->ni", np.linalg.cholesky(S), rng.standard_normal((n, 3)))
+    noisy = Rotation.from_rotvec(delta) * est.orientations
+    return ref, tj.Trajectory(est.positions, est.timestamps, noisy, est.covariances, orientation_covariances=S)
+
+
+def test_per_pose_orientation_covariances_are_calibrated():
+    z = []
+    for seed in range(60):
+        ref, est = with_orientation_covariances(seed)
+        f = tj.align(ref, est, parameters="similarity", method="ml", use_orientations=True)
+        w = Rotation.from_matrix(f.R @ T.R.T).as_rotvec()
+        z.append(np.r_[w, f.t - T.t, f.s - T.s] / np.sqrt(np.diag(f.covariance_apriori)))
+    z = np.array(z)
+    assert np.all(np.abs(z.mean(axis=0)) < 3.5 / np.sqrt(60))
+    assert np.all((0.75 < z.std(axis=0)) & (z.std(axis=0) < 1.3)), z.std(axis=0)
+    with pytest.raises(ValueError, match="the orientations' weight is given twice"):
+        tj.align(ref, est, use_orientations=True, orientation_std=0.01)
+
+
+def test_cli_reads_orientation_covariance_columns(cli, tmp_path):
+    ref, est = with_orientation_covariances(8)
+    r, e = tmp_path / "ref.txt", tmp_path / "est.txt"
+    np.savetxt(r, np.c_[ref.timestamps, ref.positions, ref.orientations.as_quat()], fmt="%.12f")
+    iu = ([0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2])
+    np.savetxt(e, np.c_[est.timestamps, est.positions, est.orientations.as_quat(), est.covariances[:, iu[0], iu[1]],
+                        est.orientation_covariances[:, iu[0], iu[1]]], fmt="%.15g")
+    code, out, err = cli(["traj", str(r), str(e), "--method", "ml", "--use-orientations", "--json"])
+    assert code == 0, err
+    lib = tj.evaluate(tj.read_tum(r), tj.read_tum(e), parameters="similarity", method="ml", use_orientations=True)
+    assert json.loads(out)["transform"]["s"] == pytest.approx(lib.transform.s, rel=1e-12)
+    code, _, err = cli(["traj", str(r), str(e), "--method", "ml", "--use-orientations", "--orientation-std", "0.1"])
+    assert code == 2 and "given twice" in err

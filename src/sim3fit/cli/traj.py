@@ -12,11 +12,13 @@ import numpy as np
 
 _TRAJ_EPILOG = """\
 Formats (--format for both files, or --ref-format / --est-format for each; default auto: commas ->
-euroc, 12 or 18 blank-separated values -> kitti, otherwise tum); lines starting with # are comments:
+euroc, 12, 18 or 24 blank-separated values -> kitti, otherwise tum); lines starting with # are comments:
   tum    timestamp tx ty tz qx qy qz qw           seconds, quaternion scalar last
   kitti  r11 r12 r13 tx r21 r22 r23 ty r31 r32 r33 tz   no timestamps: poses matched by index
   euroc  timestamp,px,py,pz,qw,qx,qy,qz[,9 ignored]     nanoseconds, quaternion scalar first
-Each may end with cxx cxy cxz cyy cyz czz, the position covariance (m²), used by --method ml.
+Each may end with cxx cxy cxz cyy cyz czz, the position covariance (m²), used by --method ml, and
+then oxx oxy oxz oyy oyz ozz, the orientation covariance (rad², a left perturbation in the world
+frame), used by --use-orientations.
 A timestamp repeated on consecutive lines is read once, from its first line (a warning names them).
 
 The estimate is aligned to the reference, REF ≈ s·R·EST + t, on the first --n-align pose pairs
@@ -116,6 +118,14 @@ def run_traj(args, out):
         est = read_trajectory(args.est, est_format)
     for w in ref.warnings + est.warnings:
         print(f"sim3fit: warning: {w}", file=sys.stderr)
+    if args.use_orientations:
+        has = ref.orientation_covariances is not None or est.orientation_covariances is not None
+        if args.orientation_std is None and not has:
+            raise ValueError("--use-orientations needs --orientation-std RAD, or the orientation covariance columns "
+                             "oxx..ozz in REF or EST")
+        if args.orientation_std is not None and has:
+            raise ValueError("--orientation-std and the files' orientation covariances (oxx..ozz) both weigh the "
+                             "orientations: the orientation weight is given twice; give one of them")
     if args.estimator == "ml" and args.align != "none" and ref.covariances is None and est.covariances is None:
         raise ValueError("--method ml needs position covariances (cxx..czz columns) in REF or EST")
     parameters, axis = alignment if alignment is not None else (None, None)
@@ -126,10 +136,7 @@ def run_traj(args, out):
     if args.orientation_std is not None and not args.use_orientations:
         raise ValueError("--orientation-std is an option of --use-orientations")
     if args.use_orientations:
-        if args.orientation_std is None:
-            raise ValueError("--use-orientations needs --orientation-std RAD, the orientation standard deviation of a "
-                             "pose pair")
-        if not (np.isfinite(args.orientation_std) and args.orientation_std > 0):
+        if args.orientation_std is not None and not (np.isfinite(args.orientation_std) and args.orientation_std > 0):
             raise ValueError(f"--orientation-std must be a finite number of radians > 0, got {args.orientation_std:g}")
         if alignment is None or alignment[1] is not None or args.estimator == "robust":
             raise ValueError("--use-orientations is for --align sim3 or se3 with --method isotropic or ml")

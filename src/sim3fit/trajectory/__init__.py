@@ -16,12 +16,12 @@ from ._associate import ASSOCIATIONS, Association, associate
 from ._kitti import KITTI_LENGTHS, KITTI_STEP, KittiError, kitti_error
 from ._ate import ATE, ErrorStatistics, TrajectoryEvaluation, ate, evaluate
 from ._plot import plot
-from ._readers import COV_COLUMNS, FORMATS, read_euroc, read_kitti, read_trajectory, read_tum
+from ._readers import COV_COLUMNS, FORMATS, ORIENTATION_COV_COLUMNS, read_euroc, read_kitti, read_trajectory, read_tum
 from ._rpe import DELTA_UNITS, RPE, rpe
 from ._time_offset import TimeOffset, estimate_time_offset
 from ._trajectory import Trajectory, TrajectoryWarning
 
-__all__ = ["align_robust", "Trajectory", "TrajectoryWarning", "read_tum", "read_kitti", "read_euroc", "read_trajectory", "FORMATS", "COV_COLUMNS",
+__all__ = ["align_robust", "Trajectory", "TrajectoryWarning", "read_tum", "read_kitti", "read_euroc", "read_trajectory", "FORMATS", "COV_COLUMNS", "ORIENTATION_COV_COLUMNS",
            "Association", "associate", "ASSOCIATIONS", "align", "umeyama", "posyaw_closed_form", "KINDS", "kind_parameters",
            "kind_name", "ESTIMATORS", "ATE",
            "ErrorStatistics", "ate", "TrajectoryEvaluation", "evaluate", "plot", "RPE", "rpe", "DELTA_UNITS",

@@ -168,7 +168,8 @@ def align(ref: Trajectory, est: Trajectory, *, parameters=None, rotation_axis=No
     n_align : align on the first n pose pairs only (evo's ``--n_to_align``; default all).
     use_orientations, orientation_std : with True, the poses' orientations enter the fit too, each
         pair's rotation residual log(R_ref·(R·R_est)ᵀ) weighted by 1/orientation_std² [rad, in
-        the positions' scale] beside the positions (method "isotropic": unit position weights;
+        the positions' scale], or (orientation_std None) by the inverse of the trajectories'
+        orientation covariances (R·Σ_est·Rᵀ + Σ_ref), beside the positions (method "isotropic": unit position weights;
         "ml": the files' position covariances), so that the roll about a nearly straight
         trajectory is determined (docs/trajectory.md, "Orientations in the alignment"); not with
         a rotation axis or method "robust".
@@ -211,9 +212,16 @@ def orientation_argument(use_orientations, orientation_std, ref, est, axis, esti
                          "positions determine the yaw, and there is no roll to determine")
     if estimator == "robust":
         raise ValueError("use_orientations works with method 'isotropic' or 'ml', not 'robust'")
+    given = ref.orientation_covariances is not None or est.orientation_covariances is not None
     if orientation_std is None:
+        if given:
+            return _FILE_COVARIANCES
         raise ValueError("use_orientations=True needs orientation_std, the orientation standard deviation of a pose "
-                         "pair [rad, in the positions' scale]")
+                         "pair [rad, in the positions' scale], or orientation covariances in ref or est "
+                         "(Trajectory.orientation_covariances; the oxx..ozz columns of the files)")
+    if given:
+        raise ValueError("the orientations' weight is given twice: orientation_std and the trajectories' orientation "
+                         "covariances; give one of them")
     try:
         sigma = float(orientation_std)
     except (TypeError, ValueError):
@@ -221,6 +229,9 @@ def orientation_argument(use_orientations, orientation_std, ref, est, axis, esti
     if not (np.isfinite(sigma) and sigma > 0):
         raise ValueError(f"orientation_std must be a finite number of radians > 0, got {orientation_std!r}")
     return sigma
+
+
+_FILE_COVARIANCES = "covariances"  # orientation_argument's answer: weigh by the trajectories' own
 
 
 def _aligned(ref, est, parameters, axis, estimator, n_align, max_iter, orientation_std=None):
@@ -232,9 +243,15 @@ def _aligned(ref, est, parameters, axis, estimator, n_align, max_iter, orientati
         from ._orientations import orientation_fit
 
         src_cov, dst_cov = (None, None) if estimator == "isotropic" else _pose_covariances(ref, est, n)
+        own = orientation_std is _FILE_COVARIANCES
+
+        def ocov(traj):
+            return None if not own or traj.orientation_covariances is None else traj.orientation_covariances[:n]
+
         try:
             return orientation_fit(est.positions[:n], ref.positions[:n], est.orientations[:n], ref.orientations[:n],
-                                   src_cov, dst_cov, orientation_std, parameters, max_iter)
+                                   src_cov, dst_cov, None if own else orientation_std, parameters, max_iter,
+                                   ocov(est), ocov(ref))
         except GeometryError as exc:
             raise GeometryError(f"cannot align the first {n} poses of est to ref: {exc}") from None
     if estimator == "robust":

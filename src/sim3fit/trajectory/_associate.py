@@ -242,9 +242,11 @@ def _interpolated(ref, i, f, times):
 
         Ri = ref.orientations[i]
         rot = Ri * Rotation.from_rotvec(g * (Ri.inv() * ref.orientations[j]).as_rotvec())
-    cov = None
+    w = f[:, None, None]
+    cov = ocov = None
     if ref.covariances is not None:
-        w = f[:, None, None]
         cov = (1.0 - w) ** 2 * ref.covariances[i] + w ** 2 * ref.covariances[j]
+    if ref.orientation_covariances is not None:  # to first order, as the positions'
+        ocov = (1.0 - w) ** 2 * ref.orientation_covariances[i] + w ** 2 * ref.orientation_covariances[j]
     return Trajectory(positions=positions, timestamps=times, orientations=rot, covariances=cov, name=ref.name,
-                      warnings=ref.warnings)
+                      warnings=ref.warnings, orientation_covariances=ocov)

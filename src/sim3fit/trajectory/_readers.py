@@ -11,9 +11,12 @@ Layouts (one pose a line; blank lines and lines starting with # are skipped):
   truth's 9 further columns (velocity, gyroscope and accelerometer biases) are read and ignored.
 
 Each format may end with six more values ``cxx cxy cxz cyy cyz czz``: the upper triangle of the
-position's 3×3 covariance (length unit squared). So a TUM line has 8 or 14 values, a KITTI line
-12 or 18, an EuRoC line 8, 14, 17 or 23 (8 + 6 and 17 + 6 with covariances); every line of a
-file has the same count. Every problem is a ValueError naming the file, the line and the column.
+position's 3×3 covariance (length unit squared), and after them six more, ``oxx oxy oxz oyy oyz
+ozz``: the upper triangle of the orientation's covariance [rad²], of δ in R = exp([δ]×)·R̄ (a left
+perturbation in the world frame, the frame of the positions; ``Trajectory.orientation_covariances``).
+So a TUM line has 8, 14 or 20 values, a KITTI line 12, 18 or 24, an EuRoC line 8, 14, 20, 17, 23 or
+29 (8 or 17, + 6 position, + 6 orientation); every line of a file has the same count. Every problem
+is a ValueError naming the file, the line and the column.
 
 Timestamps must not decrease. A timestamp repeated on consecutive lines (real files have them:
 TUM fr2_desk's ground truth once, an EuRoC V1_02 estimate four times) keeps the first of those
@@ -37,7 +40,11 @@ from ..io import COV_COLUMNS
 from ..io._text import data_lines, read_text
 from ._trajectory import Trajectory, TrajectoryWarning
 
-__all__ = ["read_tum", "read_kitti", "read_euroc", "read_trajectory", "FORMATS", "COV_COLUMNS"]
+__all__ = ["read_tum", "read_kitti", "read_euroc", "read_trajectory", "FORMATS", "COV_COLUMNS",
+           "ORIENTATION_COV_COLUMNS"]
+
+#: The orientation covariance's upper triangle [rad²], after the position covariance's columns.
+ORIENTATION_COV_COLUMNS = ("oxx", "oxy", "oxz", "oyy", "oyz", "ozz")
 
 FORMATS = ("tum", "kitti", "euroc")
 _TUM = ("timestamp", "tx", "ty", "tz", "qx", "qy", "qz", "qw")
@@ -45,10 +52,12 @@ _KITTI = ("r11", "r12", "r13", "tx", "r21", "r22", "r23", "ty", "r31", "r32", "r
 _EUROC = ("timestamp", "px", "py", "pz", "qw", "qx", "qy", "qz")
 _EUROC_GT = _EUROC + ("vx", "vy", "vz", "bwx", "bwy", "bwz", "bax", "bay", "baz")
 # column names by count of values per line: (names, has covariances)
+_BOTH = COV_COLUMNS + ORIENTATION_COV_COLUMNS
 _LAYOUTS = {
-    "tum": {8: _TUM, 14: _TUM + COV_COLUMNS},
-    "kitti": {12: _KITTI, 18: _KITTI + COV_COLUMNS},
-    "euroc": {8: _EUROC, 14: _EUROC + COV_COLUMNS, 17: _EUROC_GT, 23: _EUROC_GT + COV_COLUMNS},
+    "tum": {8: _TUM, 14: _TUM + COV_COLUMNS, 20: _TUM + _BOTH},
+    "kitti": {12: _KITTI, 18: _KITTI + COV_COLUMNS, 24: _KITTI + _BOTH},
+    "euroc": {8: _EUROC, 14: _EUROC + COV_COLUMNS, 20: _EUROC + _BOTH, 17: _EUROC_GT, 23: _EUROC_GT + COV_COLUMNS,
+              29: _EUROC_GT + _BOTH},
 }
 # a unit quaternion / rotation matrix is accepted up to this deviation (rounded files), then made exact
 _UNIT_TOL = 1e-2
@@ -81,7 +90,8 @@ def _rows(path, text, fmt):
 def _layout(path, fmt, lines, rows):
     counts = _LAYOUTS[fmt]
     first = len(rows[0])
-    expected = ", ".join(str(c) for c in list(counts)[:-1]) + f" or {list(counts)[-1]}"
+    known = sorted(counts)
+    expected = ", ".join(str(c) for c in known[:-1]) + f" or {known[-1]}"
     delim = "commas" if fmt == "euroc" else "blanks"
     if first not in counts:
         hint = ""
@@ -122,7 +132,7 @@ def _numbers(path, lines, rows, names):
     return values
 
 
-def _covariances(path, lines, upper):
+def _covariances(path, lines, upper, what="covariance cxx..czz"):
     n = upper.shape[0]
     cov = np.empty((n, 3, 3))
     for k, (i, j) in enumerate(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))):
@@ -133,7 +143,7 @@ def _covariances(path, lines, upper):
         detail = DEFECT_MESSAGES[int(codes[r])]
         if "positive" in detail:
             detail += f" (eigenvalues {np.array2string(np.linalg.eigvalsh(cov[r]), precision=4)})"
-        raise ValueError(f"{path}: line {lines[r]}: covariance cxx..czz {detail}")
+        raise ValueError(f"{path}: line {lines[r]}: {what} {detail}")
     return cov
 
 
@@ -185,7 +195,8 @@ def _unit_quaternions(path, lines, q, order):
 
 
 def _finish(path, lines, rows, values, names, t, q_cols, order):
-    """(positions, orientations, covariances, timestamps, warnings) of the rows read."""
+    """(positions, orientations, covariances, timestamps, warnings, orientation covariances) of the
+    rows read."""
     warned = ()
     if t is not None:
         _check_increasing(path, lines, t)
@@ -198,26 +209,30 @@ def _finish(path, lines, rows, values, names, t, q_cols, order):
     n = values.shape[0]
     col = {name: k for k, name in enumerate(names)}
     positions = values[:, [col[c] for c in names if c in ("tx", "ty", "tz", "px", "py", "pz")]]
-    cov = _covariances(path, lines, values[:, -6:]) if names[-1] == "czz" else None
+    cov = _covariances(path, lines, values[:, [col[c] for c in COV_COLUMNS]]) if "czz" in col else None
+    ocov = None
+    if "ozz" in col:
+        ocov = _covariances(path, lines, values[:, [col[c] for c in ORIENTATION_COV_COLUMNS]],
+                            "orientation covariance oxx..ozz")
     rot = None
     if q_cols is not None:
         rot = _unit_quaternions(path, lines, values[:, [col[c] for c in q_cols]], order)
     assert positions.shape == (n, 3)
-    return positions, rot, cov, t, warned
+    return positions, rot, cov, t, warned, ocov
 
 
 def read_tum(path) -> Trajectory:
-    """Read a TUM trajectory (``timestamp tx ty tz qx qy qz qw [cxx cxy cxz cyy cyz czz]``; see the
-    module docstring). Timestamps in seconds, positions in the file's unit (metres)."""
+    """Read a TUM trajectory (``timestamp tx ty tz qx qy qz qw [cxx cxy cxz cyy cyz czz [oxx oxy oxz oyy
+    oyz ozz]]``; see the module docstring). Timestamps in seconds, positions in the file's unit (metres)."""
     text = _text(path)
     lines, rows = _rows(path, text, "tum")
     names = _layout(path, "tum", lines, rows)
     values = _numbers(path, lines, rows, names)
     t = values[:, 0].copy()
-    positions, rot, cov, t, warned = _finish(path, lines, rows, values, names, t, ("qx", "qy", "qz", "qw"),
-                                             "qx qy qz qw")
+    positions, rot, cov, t, warned, ocov = _finish(path, lines, rows, values, names, t, ("qx", "qy", "qz", "qw"),
+                                                   "qx qy qz qw")
     return Trajectory(positions=positions, timestamps=t, orientations=rot, covariances=cov, name=str(path),
-                      warnings=warned)
+                      warnings=warned, orientation_covariances=ocov)
 
 
 def read_kitti(path) -> Trajectory:
@@ -230,7 +245,7 @@ def read_kitti(path) -> Trajectory:
     lines, rows = _rows(path, text, "kitti")
     names = _layout(path, "kitti", lines, rows)
     values = _numbers(path, lines, rows, names)
-    positions, _, cov, _, _ = _finish(path, lines, rows, values, names, None, None, "")
+    positions, _, cov, _, _, ocov = _finish(path, lines, rows, values, names, None, None, "")
     M = values[:, [0, 1, 2, 4, 5, 6, 8, 9, 10]].reshape(-1, 3, 3)
     dev = np.abs(np.einsum("nji,njk->nik", M, M) - np.eye(3)).max(axis=(1, 2))
     det = np.linalg.det(M)
@@ -241,7 +256,7 @@ def read_kitti(path) -> Trajectory:
         raise ValueError(f"{path}: line {lines[i]}: r11..r33 is not a rotation ({what}; accepted within "
                          f"{_UNIT_TOL:g})")
     return Trajectory(positions=positions, timestamps=None, orientations=Rotation.from_matrix(M), covariances=cov,
-                      name=str(path))
+                      name=str(path), orientation_covariances=ocov)
 
 
 def read_euroc(path) -> Trajectory:
@@ -254,15 +269,15 @@ def read_euroc(path) -> Trajectory:
     values = _numbers(path, lines, rows, names)
     # nanoseconds beyond 2⁵³ are not exact in float64: divide the integers exactly, then round once
     t = np.array([int(r[0]) / 10**9 if _INTEGER.fullmatch(r[0]) else float(r[0]) / 1e9 for r in rows])
-    positions, rot, cov, t, warned = _finish(path, lines, rows, values, names, t, ("qx", "qy", "qz", "qw"),
-                                             "qw qx qy qz")
+    positions, rot, cov, t, warned, ocov = _finish(path, lines, rows, values, names, t, ("qx", "qy", "qz", "qw"),
+                                                   "qw qx qy qz")
     return Trajectory(positions=positions, timestamps=t, orientations=rot, covariances=cov, name=str(path),
-                      warnings=warned)
+                      warnings=warned, orientation_covariances=ocov)
 
 
 def read_trajectory(path, format="auto") -> Trajectory:
     """Read a trajectory file in `format` ("tum", "kitti", "euroc"), or find it ("auto"): values
-    separated by commas are EuRoC, by blanks 12 or 18 values KITTI, otherwise TUM."""
+    separated by commas are EuRoC, by blanks 12, 18 or 24 values KITTI, otherwise TUM."""
     if format not in FORMATS + ("auto",):
         raise ValueError(f"format must be one of {FORMATS + ('auto',)}, got {format!r}")
     if format == "auto":
@@ -275,5 +290,5 @@ def _guess_format(path):
     for _, s in data_lines(text):
         if "," in s:
             return "euroc"
-        return "kitti" if len(s.split()) in (12, 18) else "tum"
+        return "kitti" if len(s.split()) in (12, 18, 24) else "tum"
     raise ValueError(f"{path}: no poses (the file is empty or has only comments)")

@@ -10,6 +10,18 @@ from .._validate import DEFECT_MESSAGES, RANGE_MAX, _as_float_array, covariance_
 from .._arrays import read_only
 
 
+def _checked_covariances(value, name, field, n):
+    """The (n, 3, 3) covariances of `field`, read-only, checked as a fit checks them."""
+    c = _as_float_array(value, f"{name}: {field}")
+    if c.shape != (n, 3, 3):
+        raise ValueError(f"{name}: {field} must have shape ({n}, 3, 3), got {c.shape}")
+    codes = covariance_defects(c) if n else np.zeros(0)
+    if np.any(codes):
+        i = int(np.argmax(codes > 0))
+        raise ValueError(f"{name}: {field}[{i}] {DEFECT_MESSAGES[int(codes[i])]}")
+    return read_only(c)
+
+
 class TrajectoryWarning(UserWarning):
     """A trajectory file was read with a repair (repeated timestamps: the first line of each kept)."""
 
@@ -27,6 +39,9 @@ class Trajectory:
         None.
     covariances : (N, 3, 3) covariances of the positions (length unit squared), or None. They
         are the V0 of :func:`sim3fit.fit_similarity`: absolute, or known up to one common factor.
+    orientation_covariances : (N, 3, 3) covariances of the orientations [rad²], or None: of δ in
+        R = exp([δ]×)·R̄, a left perturbation in the world frame (the frame of the positions), in
+        the same scale as ``covariances``. Used by the alignment with orientations.
     name : where it came from (a file name), for messages.
     warnings : what the reader repaired (repeated timestamps), one message each; also issued as a
         :class:`TrajectoryWarning` when the file was read.
@@ -38,6 +53,7 @@ class Trajectory:
     covariances: np.ndarray | None = None
     name: str = "trajectory"
     warnings: tuple = ()
+    orientation_covariances: np.ndarray | None = None
 
     def __post_init__(self):
         name = self.name
@@ -72,15 +88,11 @@ class Trajectory:
             q = self.orientations
             if not isinstance(q, Rotation) or q.single or len(q) != n:
                 raise ValueError(f"{name}: orientations must be a scipy Rotation of {n} rotations")
-        if self.covariances is not None:
-            c = _as_float_array(self.covariances, f"{name}: covariances")
-            if c.shape != (n, 3, 3):
-                raise ValueError(f"{name}: covariances must have shape ({n}, 3, 3), got {c.shape}")
-            codes = covariance_defects(c) if n else np.zeros(0)
-            if np.any(codes):
-                i = int(np.argmax(codes > 0))
-                raise ValueError(f"{name}: covariances[{i}] {DEFECT_MESSAGES[int(codes[i])]}")
-            object.__setattr__(self, "covariances", read_only(c))
+        if self.orientation_covariances is not None and self.orientations is None:
+            raise ValueError(f"{name}: orientation_covariances need orientations")
+        for field in ("covariances", "orientation_covariances"):
+            if getattr(self, field) is not None:
+                object.__setattr__(self, field, _checked_covariances(getattr(self, field), name, field, n))
 
     def __len__(self):
         return self.positions.shape[0]
@@ -94,11 +106,13 @@ class Trajectory:
             timestamps=None if self.timestamps is None else self.timestamps[idx],
             orientations=None if self.orientations is None else self.orientations[idx],
             covariances=None if self.covariances is None else self.covariances[idx],
-            name=self.name, warnings=self.warnings)
+            name=self.name, warnings=self.warnings,
+            orientation_covariances=None if self.orientation_covariances is None else self.orientation_covariances[idx])
 
     def transformed(self, transform) -> Trajectory:
         """The trajectory moved by a :class:`sim3fit.Similarity` T: positions s·R·p + t,
-        orientations R·R_i, covariances s²·R·V·Rᵀ (timestamps unchanged)."""
+        orientations R·R_i, covariances s²·R·V·Rᵀ, orientation covariances R·Σ·Rᵀ (timestamps
+        unchanged)."""
         from scipy.spatial.transform import Rotation
 
         R, s = transform.R, transform.s
@@ -108,9 +122,12 @@ class Trajectory:
         rot = None
         if self.orientations is not None:
             rot = Rotation.from_matrix(R) * self.orientations
+        ocov = None
+        if self.orientation_covariances is not None:
+            ocov = np.einsum("ij,njk,lk->nil", R, self.orientation_covariances, R)
         return Trajectory(positions=transform.apply(self.positions) if len(self) else self.positions,
                           timestamps=self.timestamps, orientations=rot, covariances=cov, name=self.name,
-                          warnings=self.warnings)
+                          warnings=self.warnings, orientation_covariances=ocov)
 
     def __repr__(self):
         span = ""

@@ -29,8 +29,12 @@ def _perturbed(aligned, t, s, delta):
     if aligned.covariances is not None:
         M = (1.0 + ds / s) * E.as_matrix()
         cov = np.einsum("ij,njk,lk->nil", M, aligned.covariances, M)
+    ocov = None
+    if aligned.orientation_covariances is not None:
+        Em = E.as_matrix()
+        ocov = np.einsum("ij,njk,lk->nil", Em, aligned.orientation_covariances, Em)
     return Trajectory(positions=y, timestamps=aligned.timestamps, orientations=rot, covariances=cov,
-                      name=aligned.name, warnings=aligned.warnings)
+                      name=aligned.name, warnings=aligned.warnings, orientation_covariances=ocov)
 
 
 def _propagated(fit, values_at):
