@@ -142,3 +142,31 @@ def test_cli_rpe_errors_are_one_line_and_name_flags(cli, tum_files, extra, messa
     ref, est = tum_files
     code, out, err = cli(["traj", ref, est, *extra])
     assert code == 2 and out == "" and re.match(message, err.strip()) and err.count("\n") == 1, err
+
+
+@pytest.mark.parametrize("align,evo_align", [("sim3", dict(correct_scale=True)), ("se3", dict(correct_scale=False)),
+                                             ("none", None)])
+@pytest.mark.parametrize("unit,delta", [("f", 7), ("m", 2.5), ("d", 20.0)])
+def test_cli_rpe_equals_evo_for_each_alignment(cli, tum_files, align, evo_align, unit, delta):
+    """sim3fit traj --metric rpe --align A against evo_rpe's pipeline on the same files: evo's
+    association, its alignment (-as, -a, none), then its RPE; every delta unit."""
+    import json
+
+    ref_path, est_path = tum_files
+    code, out, err = cli(["traj", ref_path, est_path, "--metric", "rpe", "--align", align, "--delta", str(delta),
+                          "--delta-unit", unit, "--json"])
+    assert code == 0, err
+    ours = json.loads(out)["rpe"]
+    r = file_interface.read_tum_trajectory_file(ref_path)
+    e = file_interface.read_tum_trajectory_file(est_path)
+    r, e = sync.associate_trajectories(r, e, max_diff=0.01)
+    if evo_align is not None:
+        e.align(r, **evo_align)
+    for relation, key in ((metrics.PoseRelation.translation_part, "translation"),
+                          (metrics.PoseRelation.rotation_angle_deg, "rotation")):
+        theirs = metrics.RPE(relation, delta=delta, delta_unit=UNITS[unit])
+        theirs.process_data((copy.deepcopy(r), copy.deepcopy(e)))
+        assert ours["pairs"] == len(theirs.delta_ids)
+        got = theirs.get_all_statistics()
+        for stat in ("rmse", "mean", "median", "max"):
+            assert ours[key][stat] == pytest.approx(got[stat], rel=1e-9, abs=1e-12), (key, stat)
