@@ -23,6 +23,14 @@ src = rng.normal(size=(20, 3))
 T = sim3fit.Similarity.from_rotvec([0.1, -0.2, 0.3], [1.0, 2.0, 3.0], 1.5)
 fit = sim3fit.fit_similarity(src, T.apply(src) + 1e-6 * rng.normal(size=(20, 3)))
 assert fit.converged and abs(fit.s - 1.5) < 1e-5
+# every subpackage is in the wheel, with its newest modules
+import sim3fit.cli  # noqa: E402
+import sim3fit.geodesy  # noqa: E402
+import sim3fit.io  # noqa: E402
+import sim3fit.trajectory as tj  # noqa: E402
+
+for name in ("rpe", "kitti_error", "estimate_time_offset", "associate", "align_robust"):
+    assert callable(getattr(tj, name)), name
 print(f"sim3fit {importlib.metadata.version('sim3fit')}: {len(names)} files, core {_core.VARIANT}, fit ok")
 if os.environ.get("SIM3FIT_CORE") is None:
     subprocess.run([sys.executable, __file__], env=dict(os.environ, SIM3FIT_CORE="base"), check=True)
