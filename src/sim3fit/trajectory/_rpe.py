@@ -137,6 +137,21 @@ def rpe(ref: Trajectory, est: Trajectory, *, delta=1, delta_unit="f", all_pairs=
                                rotation_stats=out.rotation_stats.with_stds(stds["rotation"]))
 
 
+def _chosen_pairs(ref, est, delta, delta_value, delta_unit, tol, all_pairs, pairs_from):
+    """The pose pairs of a delta in its unit (module docs)."""
+    if delta_unit == "f":
+        if delta_value != int(delta_value) or delta_value < 1:
+            raise ValueError(f"delta in frames must be a whole number >= 1, got {delta!r}")
+        return _pairs_by_index(len(est), int(delta_value), bool(all_pairs))
+    poses = est if pairs_from == "est" else ref
+    if delta_unit == "m":
+        return _pairs_by_path(poses.positions, delta_value, delta_value * tol, bool(all_pairs))
+    if delta_value > (180.0 if delta_unit == "d" else np.pi):
+        raise ValueError(f"delta must be an angle within [0, {'180' if delta_unit == 'd' else 'pi'}], got {delta!r}")
+    radians = np.radians(delta_value) if delta_unit == "d" else delta_value
+    return _pairs_by_angle(poses.orientations, radians, radians * tol, bool(all_pairs))
+
+
 def _rpe(ref, est, delta, delta_unit, all_pairs, rel_delta_tol, pairs_from, pairs=None):
     """rpe() without the error bars; `pairs`: these pose pairs instead of choosing them (the
     perturbed estimates of the error bars keep the pairs of the estimate)."""
@@ -155,21 +170,8 @@ def _rpe(ref, est, delta, delta_unit, all_pairs, rel_delta_tol, pairs_from, pair
         raise ValueError(f"delta and rel_delta_tol must be numbers, got {delta!r} and {rel_delta_tol!r}") from None
     if not (np.isfinite(delta_value) and delta_value >= 0) or not (np.isfinite(tol) and tol >= 0):
         raise ValueError(f"delta and rel_delta_tol must be finite numbers >= 0, got {delta!r} and {rel_delta_tol!r}")
-    if pairs is not None:
-        pass  # the error bars' perturbed estimates keep the estimate's pairs
-    elif delta_unit == "f":
-        if delta_value != int(delta_value) or delta_value < 1:
-            raise ValueError(f"delta in frames must be a whole number >= 1, got {delta!r}")
-        pairs = _pairs_by_index(len(est), int(delta_value), bool(all_pairs))
-    elif delta_unit == "m":
-        poses = est if pairs_from == "est" else ref
-        pairs = _pairs_by_path(poses.positions, delta_value, delta_value * tol, bool(all_pairs))
-    else:
-        if delta_value > (180.0 if delta_unit == "d" else np.pi):
-            raise ValueError(f"delta must be an angle within [0, {'180' if delta_unit == 'd' else 'pi'}], got {delta!r}")
-        radians = np.radians(delta_value) if delta_unit == "d" else delta_value
-        poses = est if pairs_from == "est" else ref
-        pairs = _pairs_by_angle(poses.orientations, radians, radians * tol, bool(all_pairs))
+    if pairs is None:  # (the error bars' perturbed estimates keep the estimate's pairs)
+        pairs = _chosen_pairs(ref, est, delta, delta_value, delta_unit, tol, all_pairs, pairs_from)
     if pairs.shape[0] == 0:
         raise OptionError(f"delta = {delta_value:g} ({delta_unit}) gives no pose pair among {len(est)} poses: try a smaller "
                           "delta, or {how}", "all_pairs")
