@@ -148,3 +148,18 @@ def test_cli_interpolate(cli, tmp_path):
     assert d["ate"]["translation"]["rmse"] < 1e-6
     code, out, err = cli(["traj", ref, est, "--associate", "interpolate", "--max-gap", "0.5", "--align", "none"])
     assert code == 0 and "reference interpolated at the estimate's times" in out and "outside its time span" in out
+
+
+def test_an_empty_reference_is_named():
+    empty = tj.Trajectory(np.zeros((0, 3)), np.zeros(0), name="gt.txt")
+    with pytest.raises(ValueError, match="gt.txt has no poses to interpolate"):
+        tj.associate(empty, trajectory([0.5, 1.5]), method="interpolate")
+
+
+def test_cli_flags_given_at_their_default_are_still_refused_where_they_do_not_apply(cli, tmp_path):
+    ref = write_tum(tmp_path / "ref.txt", trajectory(np.arange(0.0, 10.0, 0.1)))
+    est = write_tum(tmp_path / "est.txt", trajectory(np.arange(0.05, 9.9, 0.033)))
+    for extra, message in ((["--associate", "interpolate", "--max-diff", "0.01"], "--max-diff is the nearest"),
+                           (["--time-offset-range", "0.5"], "--time-offset-range is an option of")):
+        code, _, err = cli(["traj", ref, est, "--align", "none", *extra])
+        assert code == 2 and message in err

@@ -183,3 +183,12 @@ def test_cli_kitti_metric(cli, tmp_path, pair):
     short = write_kitti(tmp_path / "short.txt", tj.Trajectory(gt.positions[:40], None, gt.orientations[:40]))
     code, _, err = cli(["traj", str(short), str(short), "--metric", "kitti"])
     assert code == 2 and err.startswith("sim3fit: ") and "no KITTI segment" in err and err.count("\n") == 1
+
+
+def test_lengths_repeated_are_refused_and_their_order_is_kept(pair):
+    gt, est = pair
+    with pytest.raises(ValueError, match="lengths must be distinct"):
+        tj.kitti_error(gt, est, lengths=(100.0, 100.0))
+    k = tj.kitti_error(gt, est, lengths=(200.0, 100.0))
+    theirs = devkit_definition(gt, est, lengths=(200.0, 100.0))
+    assert list(zip(k.first.tolist(), k.length.tolist())) == [(f, L) for f, _, L, _, _ in theirs]

@@ -160,3 +160,28 @@ def test_cli_reads_orientation_covariance_columns(cli, tmp_path):
     assert json.loads(out)["transform"]["s"] == pytest.approx(lib.transform.s, rel=1e-12)
     code, _, err = cli(["traj", str(r), str(e), "--method", "ml", "--use-orientations", "--orientation-std", "0.1"])
     assert code == 2 and "given twice" in err
+
+
+def test_isotropic_with_weightless_orientations_is_least_squares():
+    """method "isotropic" weighs the reference's positions by 1 and takes the estimate's as exact,
+    as align's least squares (Umeyama) does (review finding: it had the identity on both)."""
+    rng = np.random.default_rng(11)
+    n = 80
+    p = np.cumsum(rng.normal(size=(n, 3)), axis=0)  # a random walk: positions alone determine the fit well
+    R = Rotation.random(n, random_state=12)
+    ref = tj.Trajectory(p, np.arange(n) * 0.1, R)
+    est = tj.Trajectory(T.inverse().apply(p) + 0.01 * rng.standard_normal((n, 3)), np.arange(n) * 0.1,
+                        Rotation.from_matrix(T.inverse().R) * R)
+    plain = tj.align(ref, est, parameters="similarity")
+    joint = tj.align(ref, est, parameters="similarity", use_orientations=True, orientation_std=1e6)
+    assert joint.s == pytest.approx(plain.s, rel=1e-9)
+    np.testing.assert_allclose(joint.R, plain.R, atol=1e-9)
+
+
+def test_evaluate_refuses_what_align_refuses():
+    ref, est = straight(10)
+    with pytest.raises(ValueError, match="give it with use_orientations=True"):
+        tj.evaluate(ref, est, align=False, orientation_std=0.1)
+    with pytest.raises(ValueError, match="do not go together yet"):
+        tj.evaluate(ref, est, association="interpolate", estimate_time_offset=True, use_orientations=True,
+                    orientation_std=0.1)

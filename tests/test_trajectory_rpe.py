@@ -86,7 +86,9 @@ def test_a_similarity_changes_the_rpe_only_through_its_scale(associated):
     (dict(delta=200.0, delta_unit="d"), r"delta must be an angle within \[0, 180\], got 200.0"),
     (dict(delta=-1.0, delta_unit="m"), r"delta and rel_delta_tol must be finite numbers >= 0"),
     (dict(delta=10_000, delta_unit="f"), r"delta = 10000 \(f\) gives no pose pair among \d+ poses: try a smaller "
-                                         r"delta, or pass all_pairs=True"),
+                                         r"delta$"),
+    (dict(delta=10_000.0, delta_unit="m"), r"delta = 10000 \(m\) gives no pose pair among \d+ poses: try a smaller "
+                                           r"delta, or pass all_pairs=True$"),
     (dict(pairs_from="both"), r"pairs_from must be 'est' or 'ref', got 'both'"),
     (dict(all_pairs="yes"), r"all_pairs must be True or False, got 'yes'"),
 ])
@@ -132,7 +134,9 @@ def test_cli_rpe_is_the_librarys_on_the_aligned_pairs(cli, tum_files, extra):
     (["--metric", "rpe", "--delta", "200", "--delta-unit", "d"],
      r"^sim3fit: error: --delta must be an angle within \[0, 180\] \(--delta-unit d\), got 200$"),
     (["--metric", "rpe", "--delta", "100000"],
-     r"^sim3fit: error: delta = 100000 \(f\) gives no pose pair among \d+ poses: try a smaller delta, or give "
+     r"^sim3fit: error: delta = 100000 \(f\) gives no pose pair among \d+ poses: try a smaller delta$"),
+    (["--metric", "rpe", "--delta", "100000", "--delta-unit", "m"],
+     r"^sim3fit: error: delta = 100000 \(m\) gives no pose pair among \d+ poses: try a smaller delta, or give "
      r"--all-pairs$"),
     (["--all-pairs"], r"^sim3fit: error: --delta, --delta-unit and --all-pairs are options of --metric rpe$"),
 ])
@@ -170,3 +174,9 @@ def test_cli_rpe_equals_evo_for_each_alignment(cli, tum_files, align, evo_align,
         got = theirs.get_all_statistics()
         for stat in ("rmse", "mean", "median", "max"):
             assert ours[key][stat] == pytest.approx(got[stat], rel=1e-9, abs=1e-12), (key, stat)
+
+
+def test_no_pair_with_all_pairs_suggests_only_a_smaller_delta(associated):
+    _, _, ref, est = associated
+    with pytest.raises(ValueError, match=r"try a smaller delta$"):
+        tj.rpe(ref, est, delta=10_000, all_pairs=True)

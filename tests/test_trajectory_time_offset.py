@@ -116,3 +116,24 @@ def test_cli_estimate_time_offset(cli, tmp_path):
         assert code == 2 and message in err and err.count("\n") == 1
     code, _, err = cli(["traj", r, e, "--time-offset-range", "0.2"])
     assert code == 2 and "--time-offset-range is an option of --estimate-time-offset" in err
+
+
+def test_an_offset_near_the_end_of_the_range_but_inside_it_is_found():
+    """The grid's best may be its last point while the optimum lies inside: only an optimum within
+    3 standard deviations of an end counts as pressed against it (review finding)."""
+    ref, est = scene(5, noise=1e-4, dt=0.49)
+    to = tj.estimate_time_offset(ref, est, parameters="similarity", search=(-0.5, 0.5))
+    assert to.converged, to.message
+    assert to.value == pytest.approx(0.49, abs=5 * to.std)
+
+
+def test_the_curvature_uses_the_same_poses_as_the_search():
+    """With a slow reference (2 Hz) the curvature's step (one reference period, capped at a quarter
+    of the range) stays within the poses chosen for the search."""
+    rng = np.random.default_rng(6)
+    t_ref = np.arange(0.0, 40.0, 0.5)
+    ref = tj.Trajectory(path(t_ref), t_ref)
+    t_est = np.arange(1.0, 39.0, 0.1)
+    est = tj.Trajectory(path(t_est + DT) + 1e-3 * rng.standard_normal((t_est.size, 3)), t_est)
+    to = tj.estimate_time_offset(ref, est, parameters="rigid", search=(-0.4, 0.4))
+    assert to.converged and to.n_poses == np.sum((t_est - 0.4 - 0.2 >= 0.0) & (t_est + 0.4 + 0.2 <= t_ref[-1]))

@@ -59,7 +59,7 @@ def add_traj_parser(sub):
     t.add_argument("--seed", type=int, default=0, help="seed of the robust alignment's sampler (default 0)")
     t.add_argument("--n-align", type=int, default=None, metavar="N",
                    help="align on the first N pose pairs only (default: all)")
-    t.add_argument("--max-diff", type=float, default=0.01, metavar="S",
+    t.add_argument("--max-diff", type=float, default=None, metavar="S",
                    help="largest time difference of a pair, seconds (default 0.01)")
     t.add_argument("--offset", type=float, default=0.0, metavar="S",
                    help="seconds added to EST's timestamps before pairing (default 0)")
@@ -77,7 +77,7 @@ def add_traj_parser(sub):
     t.add_argument("--estimate-time-offset", action="store_true",
                    help="estimate the offset of EST's clock (REF interpolated at EST's times + offset) jointly with "
                    "the alignment, within --offset ± --time-offset-range; JSON key time_offset (value, std in s)")
-    t.add_argument("--time-offset-range", type=float, default=0.5, metavar="S",
+    t.add_argument("--time-offset-range", type=float, default=None, metavar="S",
                    help="--estimate-time-offset: search the offset within --offset ± S seconds (default 0.5)")
     t.add_argument("--max-gap", type=float, default=None, metavar="S",
                    help="--associate interpolate: leave out EST poses between REF poses more than S seconds apart "
@@ -129,6 +129,9 @@ def run_traj(args, out):
     if args.estimator == "ml" and args.align != "none" and ref.covariances is None and est.covariances is None:
         raise ValueError("--method ml needs position covariances (cxx..czz columns) in REF or EST")
     parameters, axis = alignment if alignment is not None else (None, None)
+    max_diff_given, range_given = args.max_diff is not None, args.time_offset_range is not None
+    args.max_diff = 0.01 if args.max_diff is None else args.max_diff
+    args.time_offset_range = 0.5 if args.time_offset_range is None else args.time_offset_range
     for flag, value, least in (("--max-diff", args.max_diff, 0.0), ("--offset", args.offset, None)):
         if not (np.isfinite(value) and (least is None or value >= least)):
             raise ValueError(f"{flag} must be a finite number of seconds{' >= 0' if least is not None else ''}, "
@@ -157,9 +160,9 @@ def run_traj(args, out):
         if not (np.isfinite(args.time_offset_range) and args.time_offset_range > 0):
             raise ValueError(f"--time-offset-range must be a finite number of seconds > 0, got "
                              f"{args.time_offset_range:g}")
-    elif args.time_offset_range != 0.5:
+    elif range_given:
         raise ValueError("--time-offset-range is an option of --estimate-time-offset")
-    if args.associate == "interpolate" and args.max_diff != 0.01:
+    if args.associate == "interpolate" and max_diff_given:
         raise ValueError("--max-diff is the nearest association's: --associate interpolate pairs every EST pose "
                          "within REF's time span (--max-gap limits the gaps it interpolates across)")
     if args.max_gap is not None and args.associate != "interpolate":

@@ -242,7 +242,8 @@ def _aligned(ref, est, parameters, axis, estimator, n_align, max_iter, orientati
     if orientation_std is not None:
         from ._orientations import orientation_fit
 
-        src_cov, dst_cov = (None, None) if estimator == "isotropic" else _pose_covariances(ref, est, n)
+        # "isotropic": least squares on the positions (unit weights on ref, est exact), as align's
+        src_cov, dst_cov = (0.0, 1.0) if estimator == "isotropic" else _pose_covariances(ref, est, n)
         own = orientation_std is _FILE_COVARIANCES
 
         def ocov(traj):

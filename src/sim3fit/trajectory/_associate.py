@@ -208,6 +208,8 @@ def _interpolated_association(ref, est, offset, max_gap):
                          "matches poses by index)")
     if max_gap is not None:
         max_gap = _check_seconds(max_gap, "max_gap", 0.0)
+    if len(ref) == 0:
+        raise ValueError(f"{ref.name} has no poses to interpolate")
     t_ref, tau = ref.timestamps, est.timestamps + offset
     n = t_ref.shape[0]
     inside = (tau >= t_ref[0]) & (tau <= t_ref[-1])

@@ -206,9 +206,14 @@ def evaluate(ref: Trajectory, est: Trajectory, *, parameters=None, rotation_axis
         raise ValueError("align=False aligns nothing: it takes no parameters, rotation_axis or kind")
     if not align:
         alignment = None
+    if orientation_std is not None and not use_orientations:
+        raise ValueError("orientation_std weighs the orientations: give it with use_orientations=True")
     if use_orientations and (alignment is None or estimator == "robust"):
         raise ValueError("use_orientations=True aligns the orientations too: it needs align=True and method "
                          "'isotropic' or 'ml'")
+    if use_orientations and estimate_time_offset:
+        raise ValueError("use_orientations=True and estimate_time_offset=True do not go together yet: the offset is "
+                         "estimated from the positions")
     time_offset = None
     if not isinstance(estimate_time_offset, bool):
         raise ValueError(f"estimate_time_offset must be True or False, got {estimate_time_offset!r}")

@@ -104,6 +104,9 @@ def _kitti_error(ref, est, lengths, step):
         raise ValueError(f"lengths must be numbers, got {lengths!r}") from None
     if not lengths or not all(np.isfinite(x) and x > 0 for x in lengths):
         raise ValueError(f"lengths must be finite numbers > 0, got {lengths!r}")
+    if len(set(lengths)) != len(lengths):
+        raise ValueError(f"lengths must be distinct (a repeated length would count its segments twice), got "
+                         f"{lengths!r}")
     if isinstance(step, (bool, np.bool_)) or not isinstance(step, (int, np.integer)) or step < 1:
         raise ValueError(f"step must be a whole number >= 1, got {step!r}")
     dist = _path_length(ref.positions)
@@ -121,7 +124,8 @@ def _kitti_error(ref, est, lengths, step):
     if first.size == 0:
         raise ValueError(f"no KITTI segment: the reference's path is {dist[-1]:.6g} m long, shorter than the "
                          f"shortest segment length {min(lengths):g} m")
-    order = np.lexsort((np.searchsorted(np.asarray(lengths), length), first))
+    position = {L: k for k, L in enumerate(lengths)}  # the devkit's loop: by first pose, then as the lengths come
+    order = np.lexsort((np.array([position[L] for L in length.tolist()]), first))
     first, last, length = first[order], last[order], length[order]
     # E = P⁻¹·Q: rot(E) = P_Rᵀ·Q_R, trans(E) = P_Rᵀ·(Q_t − P_t)
     Rr, Re = ref.orientations, est.orientations

@@ -53,7 +53,7 @@ def orientation_fit(src, dst, R_src, R_dst, src_cov, dst_cov, orientation_std, p
                     src_ocov=None, dst_ocov=None):
     """The SimilarityFit of dst ≈ s·R·src + t with R_dst ≈ R·R_src (module docs): src, dst (M, 3)
     positions (est, ref), R_src, R_dst their orientations (scipy Rotations of M), src_cov, dst_cov
-    the positions' covariances ((M, 3, 3), a scalar 0, or None for both: the identity); the
+    the positions' covariances ((M, 3, 3), a scalar variance, or None: the identity); the
     orientations' weight: orientation_std σ > 0 [rad, in the positions' scale], or (when σ is
     None) their covariances src_ocov, dst_ocov ((M, 3, 3) or None: exact)."""
     M = src.shape[0]

@@ -173,8 +173,10 @@ def _rpe(ref, est, delta, delta_unit, all_pairs, rel_delta_tol, pairs_from, pair
     if pairs is None:  # (the error bars' perturbed estimates keep the estimate's pairs)
         pairs = _chosen_pairs(ref, est, delta, delta_value, delta_unit, tol, all_pairs, pairs_from)
     if pairs.shape[0] == 0:
-        raise OptionError(f"delta = {delta_value:g} ({delta_unit}) gives no pose pair among {len(est)} poses: try a smaller "
-                          "delta, or {how}", "all_pairs")
+        text = f"delta = {delta_value:g} ({delta_unit}) gives no pose pair among {len(est)} poses: try a smaller delta"
+        if all_pairs or delta_unit == "f":  # in frames, consecutive pairs exist whenever any pair does
+            raise ValueError(text)
+        raise OptionError(text + ", or {how}", "all_pairs")
     i, j = pairs[:, 0], pairs[:, 1]
     # Q = T_ref,i⁻¹·T_ref,j, P = T_est,i⁻¹·T_est,j, E = Q⁻¹·P: rot(E) = Q_Rᵀ·P_R and
     # trans(E) = Q_Rᵀ·(P_t − Q_t)

@@ -11,8 +11,10 @@ value; the curvature of a profile is the Schur complement of Δt's block in the 
 Gauss–Newton H, so this is the joint fit's marginal variance.
 
 The estimated poses used are the same for every Δt tried: those whose times plus any Δt of the
-search range fall within the reference's time span (and, with max_gap, outside its gaps), so
-that J(Δt) compares like with like.
+search range, widened by the curvature's step, fall within the reference's time span (and, with
+max_gap, outside its gaps), so that J(Δt) compares like with like. With n_align the alignment
+of each Δt uses the first n of those poses, which may differ from the first n of the final
+association (the poses near the reference's start that some offsets of the range would lose).
 """
 
 from __future__ import annotations
@@ -104,7 +106,11 @@ def estimate_time_offset(ref: Trajectory, est: Trajectory, *, parameters=None, r
     if max_gap is not None:
         max_gap = _check_seconds(max_gap, "max_gap", 0.0)
     lo, hi = offset + lo, offset + hi
-    idx = _usable(ref, est, lo, hi, max_gap)
+    step = float(np.median(np.diff(ref.timestamps))) if len(ref) > 1 else hi - lo
+    # the curvature's step: one reference period, within a quarter of the range; the poses used are
+    # those usable for every offset the estimate and its curvature try, [lo - h, hi + h]
+    h = min(step, 0.25 * (hi - lo))
+    idx = _usable(ref, est, lo - h, hi + h, max_gap)
     npar = (6 if alignment[0] == "rigid" else 7) - (2 if alignment[1] is not None else 0)
     if idx.size < 3 or 3 * idx.size <= npar + 1:
         raise ValueError(f"only {idx.size} poses of {est.name} stay within the time span of {ref.name} for every "
@@ -115,7 +121,7 @@ def estimate_time_offset(ref: Trajectory, est: Trajectory, *, parameters=None, r
     def fit(dt):
         nonlocal evaluations
         evaluations += 1
-        a = associate(ref, sub, offset=dt, method="interpolate")
+        a = associate(ref, sub, offset=dt, method="interpolate", max_gap=max_gap)
         r, e = a.apply(ref, sub)
         return _aligned(r, e, *alignment, estimator, n_align, 100)
 
@@ -125,8 +131,7 @@ def estimate_time_offset(ref: Trajectory, est: Trajectory, *, parameters=None, r
     grid = np.linspace(lo, hi, _GRID)
     values = np.array([cost(dt) for dt in grid])
     k = int(np.argmin(values))
-    a, b = grid[max(k - 1, 0)], grid[min(k + 1, _GRID - 1)]
-    step = float(np.median(np.diff(ref.timestamps)))
+    a, b = grid[max(k - 1, 0)], grid[min(k + 1, _GRID - 1)]  # the bracket around the grid's best
     xatol = max(1e-9, 1e-6 * step)
     best = minimize_scalar(cost, bounds=(a, b), method="bounded", options={"xatol": xatol})
     value = float(best.x)
@@ -134,14 +139,9 @@ def estimate_time_offset(ref: Trajectory, est: Trajectory, *, parameters=None, r
     # the profile's curvature by central differences one reference period wide: the profile is
     # piecewise smooth (the interpolation's kinks at the reference's times), nearly quadratic over
     # that scale
-    h = step
     curvature = (cost(value + h) - 2.0 * J + cost(value - h)) / (h * h)
     dof = 3 * idx.size - npar - 1 if n_align is None else 3 * min(int(n_align), idx.size) - npar - 1
     converged, message = True, "converged"
-    if k in (0, _GRID - 1) or not (a < value < b) or value - lo < xatol or hi - value < xatol:
-        converged = False
-        message = (f"the optimum is at the end of the search range [{lo:g}, {hi:g}] s: widen it (the offset may "
-                   "lie outside)")
     if not (curvature > 0.0 and math.isfinite(curvature)):
         std = std_ap = math.inf
         converged = False
@@ -154,6 +154,11 @@ def estimate_time_offset(ref: Trajectory, est: Trajectory, *, parameters=None, r
             converged = False
             message = (f"the time offset is not determined: its standard deviation {std:.3g} s exceeds the search "
                        f"range (a motion that the alignment absorbs, e.g. uniform along a circle or a line)")
+    margin = max(10.0 * xatol, 3.0 * std) if math.isfinite(std) else 10.0 * xatol
+    if converged and (value - lo < margin or hi - value < margin):  # pressed against an end of the range
+        converged = False
+        message = (f"the optimum is at the end of the search range [{lo:g}, {hi:g}] s: widen it (the offset may "
+                   "lie outside)")
     return TimeOffset(value=value, std=std, std_apriori=std_ap, cost=J, curvature=curvature, dof=dof,
                       search=(lo, hi), n_poses=int(idx.size), evaluations=evaluations, converged=converged,
                       message=message)
