@@ -411,3 +411,34 @@ def test_any_input_gives_a_result_or_a_clear_error():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", sim3fit.GeometryWarning)
         check()
+
+
+@pytest.mark.parametrize("parameters", ["similarity", "rigid"])
+def test_robust_fit_about_an_axis(parameters):
+    """rotation_axis: the free robust fit's inliers, then the ML fit about the axis on them,
+    re-tested until the set stands: the blunders are left out, R turns about the axis, and the
+    result is the ML fit about the axis on the points kept."""
+    from sim3fit.problems import random_problem as problem
+
+    axis = np.array([0.0, 0.0, 1.0])
+    for seed in range(300, 305):
+        p = problem(seed, n=60, noise=0.01, condition=100.0)
+        truth = sim3fit.Similarity.from_rotvec(0.7 * axis, [1.0, -2.0, 0.5], 1.0 if parameters == "rigid" else 1.4)
+        rng = np.random.default_rng(seed)
+        dst = truth.apply(p.src) + 0.01 * sim3fit.problems.sample_noise(rng, np.array(p.dst_cov))
+        dst, out = add_blunders(seed + 1, dst, np.zeros((3, 3)), p.dst_cov, truth, 0.4, noise=0.01)
+        r = sim3fit.fit_similarity_robust(p.src, dst, 0.0, p.dst_cov, seed=seed, parameters=parameters,
+                                          rotation_axis=axis)
+        assert np.array_equal(~r.inliers, out), seed
+        np.testing.assert_allclose(r.R[:, 2], axis, atol=1e-12)  # about z only
+        ml = sim3fit.fit_similarity(p.src[r.inliers], dst[r.inliers], 0.0, p.dst_cov[r.inliers],
+                                    parameters=parameters, rotation_axis=axis)
+        np.testing.assert_allclose(r.R, ml.R, atol=1e-12)
+        assert r.fit.rotation_axis.tolist() == axis.tolist() and r.refinement_converged
+        assert np.degrees(rotation_error(r.R, truth.R)) < 0.1
+
+
+def test_a_bad_rotation_axis_is_named_before_any_work():
+    p, dst, _ = contaminated(7)
+    with pytest.raises(ValueError, match=r"^rotation_axis must be a non-zero vector"):
+        sim3fit.fit_similarity_robust(p.src, dst, p.src_cov, p.dst_cov, rotation_axis=[0, 0, 0])

@@ -210,7 +210,7 @@ def _raise_no_model(stop, n):
 
 def fit_similarity_robust(src, dst, src_cov=None, dst_cov=None, *, noise_level=None, inlier_probability=0.999,
                           confidence=0.999, max_trials=100_000, min_trials=0, seed=0, fix_scale=None,
-                          min_inlier_ratio=0.3, max_iter=100, parameters=None) -> RobustFit:
+                          min_inlier_ratio=0.3, max_iter=100, parameters=None, rotation_axis=None) -> RobustFit:
     """Robust ML similarity dst ≈ s·R·src + t from correspondences with outliers, every point
     tested in the metric of its own covariance.
 
@@ -240,6 +240,13 @@ def fit_similarity_robust(src, dst, src_cov=None, dst_cov=None, *, noise_level=N
         κ: with noise_level None, the hypotheses are scored by the κ-quantile of the sizes
         e_αᵀW_αe_α; at least this fraction of the points must be inliers.
     max_iter : LM iteration limit of each ML fit.
+    rotation_axis : (3,) array_like, optional
+        R turns about this axis only (as in :func:`sim3fit.fit_similarity`; (0, 0, 1): rpg's
+        posyaw). The sampling runs with a free rotation, whose model contains the axis's (a point
+        that fits the axis model fits it too), so its inliers are the start; then the ML fit about
+        the axis on them, and every point re-tested in its own metric against the same threshold,
+        refitted until the set stands (at most 10 rounds; ``refinement_converged`` says whether it
+        did).
 
     Returns
     -------
@@ -266,10 +273,12 @@ def fit_similarity_robust(src, dst, src_cov=None, dst_cov=None, *, noise_level=N
     the result reports it; ``fit.noise_level`` is the fit's own sqrt(2J/dof) over the inliers.
     """
     from .diagnostics import checked_inputs
-    from .fit import _compiled_result
+    from .fit import _compiled_result, _unit_axis
 
     opts, p = _options(noise_level, inlier_probability, confidence, max_trials, min_trials, seed, min_inlier_ratio,
                        max_iter)
+    if rotation_axis is not None:
+        rotation_axis = _unit_axis(rotation_axis)  # refused before any work
     src, dst, Vs, Vd = checked_inputs(src, dst, src_cov, dst_cov, min_points=4)
     n = src.shape[0]
     rigid = parameter_set(parameters, fix_scale, ("similarity", "rigid"), "fit_similarity_robust") == "rigid"
@@ -285,12 +294,49 @@ def fit_similarity_robust(src, dst, src_cov=None, dst_cov=None, *, noise_level=N
                                names=("src[inliers]", "dst[inliers]"))
     except ValueError as exc:  # degenerate inliers (GeometryError is a ValueError)
         raise type(exc)(f"the {int(n_in)} inliers of the robust fit: {exc}") from None
-    return RobustFit(fit=fit, inliers=inliers, n_points=n, noise_level=float(eps),
+    free = RobustFit(fit=fit, inliers=inliers, n_points=n, noise_level=float(eps),
                      noise_level_given=noise_level is not None, threshold=float(eps) ** 2 * opts["chi2"],
                      trials=int(run["trials"]), local_optimisations=int(run["local_optimisations"]),
                      stop_reason=_STOP_NAMES[stop], refinements=int(run["refinements"]),
                      refinement_converged=bool(run["refinement_converged"]), seed=int(seed),
                      confidence=opts["confidence"], inlier_probability=p)
+    if rotation_axis is None:
+        return free
+    return _about_axis(free, src, dst, Vs, Vd, "rigid" if rigid else "similarity", rotation_axis, opts["max_iter"])
+
+
+_AXIS_ROUNDS = 10
+
+
+def _about_axis(free, src, dst, Vs, Vd, parameters, axis, max_iter):
+    """fit_similarity_robust(rotation_axis=...) from the free robust fit `free` (see its docs):
+    the ML fit about the axis on free's inliers, every point re-tested against free's threshold,
+    until the set stands."""
+    import dataclasses
+
+    from .fit import fit_similarity
+
+    sub = lambda V, keep: V if V.shape[0] == 1 else V[keep]  # noqa: E731
+    inliers = np.array(free.inliers)
+    stood = False
+    for rounds in range(1, _AXIS_ROUNDS + 1):
+        try:
+            fit = fit_similarity(src[inliers], dst[inliers], sub(Vs, inliers), sub(Vd, inliers), parameters=parameters,
+                                 rotation_axis=axis, max_iter=max_iter)
+        except ValueError as exc:  # degenerate inliers (GeometryError is a ValueError)
+            raise type(exc)(f"the {int(inliers.sum())} inliers of the robust fit about the axis: {exc}") from None
+        e = dst - fit.transform.apply(src)
+        M = fit.s ** 2 * np.einsum("ij,njk,lk->nil", fit.R, np.broadcast_to(Vs, (src.shape[0], 3, 3)), fit.R) + Vd
+        sizes = np.einsum("ni,ni->n", e, np.linalg.solve(M, e[:, :, None])[:, :, 0])
+        kept = sizes <= free.threshold
+        if np.array_equal(kept, inliers):
+            stood = True
+            break
+        if kept.sum() < 4 or rounds == _AXIS_ROUNDS:
+            break  # the fit stays the one of `inliers` (refinement_converged says the set moved)
+        inliers = kept
+    return dataclasses.replace(free, fit=fit, inliers=read_only(inliers, bool), refinements=free.refinements + rounds,
+                               refinement_converged=free.refinement_converged and stood)
 
 
 @dataclass(frozen=True, eq=False)

@@ -329,51 +329,10 @@ def _robust(ref, est, parameters, n_align, noise_level, seed, max_iter, axis=Non
     src_cov, dst_cov = _pose_covariances(ref, est, n)
     src, dst = est.positions[:n], ref.positions[:n]
     try:
-        free = fit_similarity_robust(src, dst, src_cov, dst_cov, noise_level=noise_level, seed=seed,
-                                     parameters=parameters, max_iter=max_iter)
-        return free if axis is None else _robust_about_axis(free, src, dst, src_cov, dst_cov, parameters, axis,
-                                                            max_iter)
+        return fit_similarity_robust(src, dst, src_cov, dst_cov, noise_level=noise_level, seed=seed,
+                                     parameters=parameters, max_iter=max_iter, rotation_axis=axis)
     except GeometryError as exc:
         raise GeometryError(f"cannot align the first {n} poses of est to ref: {exc} (src: est, dst: ref)") from None
-
-
-_AXIS_ROUNDS = 10
-
-
-def _robust_about_axis(free, src, dst, src_cov, dst_cov, parameters, axis, max_iter):
-    """The robust alignment with R about `axis`, from the robust fit with a free rotation `free`:
-    its model contains the axis's (an inlier of the yaw-only model is one of the free model's), so
-    its inliers are the start; the ML fit about the axis on them, then every pose re-tested in its
-    own metric against free's threshold ε²·χ²₃(p), until the set stands (at most 10 rounds)."""
-    import dataclasses
-
-    def sub(V, keep):
-        return V if V is None or np.ndim(V) == 0 else V[keep]
-
-    def expanded(V):  # None (both None: the identity), a scalar 0, or (n, 3, 3)
-        if V is None:
-            return np.broadcast_to(np.eye(3), (src.shape[0], 3, 3))
-        return np.broadcast_to(np.asarray(V, dtype=float) * (np.eye(3) if np.ndim(V) == 0 else 1.0),
-                               (src.shape[0], 3, 3))
-
-    Vs, Vd = expanded(src_cov), expanded(dst_cov)
-    inliers = np.array(free.inliers)
-    stood = False
-    for rounds in range(1, _AXIS_ROUNDS + 1):
-        fit = _fit.fit_similarity(src[inliers], dst[inliers], sub(src_cov, inliers), sub(dst_cov, inliers),
-                                  method="ml", parameters=parameters, rotation_axis=axis, max_iter=max_iter)
-        e = dst - fit.transform.apply(src)
-        M = fit.s ** 2 * np.einsum("ij,njk,lk->nil", fit.R, Vs, fit.R) + Vd
-        sizes = np.einsum("ni,ni->n", e, np.linalg.solve(M, e[:, :, None])[:, :, 0])
-        kept = sizes <= free.threshold
-        if np.array_equal(kept, inliers):
-            stood = True
-            break
-        if kept.sum() < 4 or rounds == _AXIS_ROUNDS:
-            break  # the fit stays the one of `inliers` (refinement_converged says the set moved)
-        inliers = kept
-    return dataclasses.replace(free, fit=fit, inliers=read_only(inliers, bool), refinements=free.refinements + rounds,
-                               refinement_converged=free.refinement_converged and stood)
 
 
 def _least_squares_fit(src, dst, R, t, s, parameters, axis):
