@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .._arrays import read_only
-from ._trajectory import Trajectory, _check_pose_pairs
+from ._trajectory import Trajectory, _check_pose_pairs, _path_length
 
 __all__ = ["KittiError", "kitti_error", "KITTI_LENGTHS", "KITTI_STEP"]
 
@@ -65,12 +65,6 @@ class KittiError:
         out.update({"per_length": {f"{k:g}": dict(v) for k, v in self.per_length.items()},
                     "segments": int(self.first.size), "lengths": list(self.lengths), "step": self.step})
         return out
-
-
-def _path_length(positions):
-    """Path length from the first pose to each pose (the devkit's trajectoryDistances)."""
-    steps = np.sqrt(np.sum(np.diff(positions, axis=0) ** 2, axis=1))
-    return np.concatenate([[0.0], np.cumsum(steps)])
 
 
 def kitti_error(ref: Trajectory, est: Trajectory, *, lengths=KITTI_LENGTHS, step=KITTI_STEP,

@@ -25,7 +25,7 @@ import numpy as np
 from .._arrays import read_only
 from .._validate import OptionError
 from ._ate import ErrorStatistics
-from ._trajectory import Trajectory, _check_pose_pairs
+from ._trajectory import Trajectory, _check_pose_pairs, _path_length, _path_steps
 
 __all__ = ["RPE", "rpe", "DELTA_UNITS"]
 
@@ -70,9 +70,8 @@ def _pairs_by_index(n, delta, all_pairs):
 
 
 def _pairs_by_path(positions, delta, tol, all_pairs):
-    steps = np.sqrt(np.sum(np.diff(positions, axis=0) ** 2, axis=1))
     if all_pairs:
-        path = np.concatenate([[0.0], np.cumsum(steps)])
+        path = _path_length(positions)
         out = []
         for i in range(path.size - 1):
             ahead = path[i + 1:] - path[i]
@@ -82,6 +81,7 @@ def _pairs_by_path(positions, delta, tol, all_pairs):
         return np.array(out, dtype=np.int64).reshape(-1, 2)
     # consecutive: the first pose starts the first stretch; a pose ends one (and starts the next)
     # once the path walked since the last end reaches delta
+    steps = _path_steps(positions)
     ids, walked = [0], 0.0
     for k in range(1, positions.shape[0]):
         walked += float(steps[k - 1])

@@ -157,3 +157,14 @@ def _check_pose_pairs(ref, est, metric):
         which = "ref" if ref.orientations is None else "est"
         raise ValueError(f"{which} has no orientations: {metric} compares relative poses (a file format with "
                          "orientations, or Trajectory(orientations=...))")
+
+
+def _path_steps(positions):
+    """The distance from each pose to the next, (N − 1,)."""
+    return np.sqrt(np.sum(np.diff(positions, axis=0) ** 2, axis=1))
+
+
+def _path_length(positions):
+    """The path length from the first pose to each pose, (N,) (the KITTI devkit's
+    trajectoryDistances; the RPE's path in metres)."""
+    return np.concatenate([[0.0], np.cumsum(_path_steps(positions))])
