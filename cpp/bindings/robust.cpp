@@ -98,6 +98,8 @@ void bind_robust(nb::module_& m) {
       .value("NO_MODEL", kStopNoModel)
       .value("FEW_INLIERS", kStopFewInliers);
   m.attr("UNCONTROLLED_TOL") = kUncontrolledTol;
+  m.attr("SPLIT_WARN") = robust_detail::kSplitWarn;
+  m.attr("SPLIT_ROUNDS") = robust_detail::kSplitRounds;
 
   m.def(
       "point_diagnostics",
@@ -188,6 +190,10 @@ void bind_robust(nb::module_& m) {
         d["noise_level"] = r.noise_level;
         d["refinements"] = r.refinements;
         d["refinement_converged"] = r.refinement_converged;
+        d["log_nfa"] = r.log_nfa;
+        d["rival_log_nfa"] = r.rival_log_nfa;
+        d["scale_splits"] = r.scale_splits;
+        d["split_statistic"] = r.split_statistic;
         return d;
       },
       nb::arg("src"), nb::arg("dst"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("npar"), nb::arg("noise_level"),
@@ -195,7 +201,9 @@ void bind_robust(nb::module_& m) {
       nb::arg("min_trials"), nb::arg("min_inlier_ratio"), nb::arg("seed"), nb::arg("max_iter"),
       "LO-RANSAC with the per-point inlier test: a dict of fit (the Fit of the final ML fit on the inliers), "
       "inliers (uint8 mask), n_inliers, trials, local_optimisations, stop, noise_level (of the test), "
-      "refinements and refinement_converged.");
+      "refinements, refinement_converged, log_nfa and rival_log_nfa (epsilon unknown: the scale phase's best "
+      "a-contrario log NFA and that of another structure; NaN and inf with epsilon known or kappa given), "
+      "scale_splits and split_statistic (two scales in the final inliers' sizes, 2 log LR).");
 
   m.def(
       "fit_robust_batch",
@@ -207,7 +215,8 @@ void bind_robust(nb::module_& m) {
                                                min_trials, min_inlier_ratio, seed, max_iter);
         const size_t B = static_cast<size_t>(in.B), N = static_cast<size_t>(in.N);
         BatchFitArrays fits(B, npar);
-        NumpyArray eps = new_array({B});
+        NumpyArray eps = new_array({B}), log_nfa = new_array({B}), rival = new_array({B}), split = new_array({B});
+        auto splits = owned_array<int64_t>(&B, 1);
         auto ints = [&] { return owned_array<int64_t>(&B, 1); };
         auto n_inliers = ints(), trials = ints(), local = ints(), refinements = ints(), stop = ints();
         auto refined = owned_array<bool>(&B, 1);
@@ -218,6 +227,10 @@ void bind_robust(nb::module_& m) {
           fit_robust_batch(in, o, threads, [&](int64_t b, const RobustResult& r) {
             fits.store(b, CoreFit(r.fit, std::max<int64_t>(r.n_inliers, 3), npar, true));
             eps.data()[b] = r.noise_level;
+            log_nfa.data()[b] = r.log_nfa;
+            rival.data()[b] = r.rival_log_nfa;
+            split.data()[b] = r.split_statistic;
+            splits.data()[b] = r.scale_splits;
             n_inliers.data()[b] = r.n_inliers;
             trials.data()[b] = r.trials;
             local.data()[b] = r.local_optimisations;
@@ -230,6 +243,10 @@ void bind_robust(nb::module_& m) {
         nb::dict d;
         fits.add_to(d);
         d["noise_level"] = eps;
+        d["log_nfa"] = log_nfa;
+        d["rival_log_nfa"] = rival;
+        d["split_statistic"] = split;
+        d["scale_splits"] = splits;
         d["n_inliers"] = n_inliers;
         d["trials"] = trials;
         d["local_optimisations"] = local;
@@ -244,6 +261,6 @@ void bind_robust(nb::module_& m) {
       nb::arg("min_trials"), nb::arg("min_inlier_ratio"), nb::arg("seed"), nb::arg("max_iter"), nb::arg("threads"),
       "fit_robust of B problems in parallel, problem b with seed + b: a dict of named arrays with a leading B: "
       "the final ML fits' fields as fit_batch has them (R ... singular_h; covariances over the inliers), "
-      "noise_level (of the inlier test), n_inliers, trials, local_optimisations, refinements, stop "
+      "noise_level (of the inlier test), log_nfa, rival_log_nfa, split_statistic, scale_splits, n_inliers, trials, local_optimisations, refinements, stop "
       "(RobustStop), refinement_converged and inliers (B, N) uint8.");
 }

@@ -78,6 +78,34 @@ NB_MODULE(_core_testing, m) {
       nb::arg("src"), nb::arg("dst"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("R"), nb::arg("t"), nb::arg("s"),
       "The inlier test's e^T W e of every point under (R, t, s) (inf where W is singular).");
   m.def(
+      "contrario_score",
+      [](const CArray& src, const CArray& dst, const CArray& Vs, const CArray& Vd, const CArray& R, const CArray& t,
+         double s, int64_t k_min) {
+        const Problem p = as_problem(src, dst, Vs, Vd);
+        const robust_detail::Packed d = robust_detail::pack(p);
+        double Rm[3][3];
+        for (int k = 0; k < 9; ++k) Rm[k / 3][k % 3] = R.data()[k];
+        const robust_detail::Model model = robust_detail::from_user(d, Rm, t.data(), s);
+        std::vector<double> m(static_cast<size_t>(p.n)), logdet(static_cast<size_t>(p.n));
+        robust_detail::mahalanobis_sizes(d, model, m.data(), logdet.data());
+        robust_detail::ContrarioScore score(d, k_min);
+        const robust_detail::Contrario c = score(m.data(), logdet.data(), p.n);
+        return std::make_tuple(c.log_nfa, c.k, c.delta, score.log_volume());
+      },
+      nb::arg("src"), nb::arg("dst"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("R"), nb::arg("t"), nb::arg("s"),
+      nb::arg("k_min"),
+      "The a-contrario score of (R, t, s): (log NFA, k, delta, log volume of the background box).");
+  m.def(
+      "two_scales_statistic",
+      [](const CArray& y) {
+        std::vector<double> v(y.data(), y.data() + y.shape(0));
+        std::vector<uint8_t> inner;
+        double statistic = 0.0;
+        const bool split = robust_detail::two_scales(v, inner, &statistic);
+        return std::make_tuple(split, statistic);
+      },
+      nb::arg("y"), "two_scales of the sizes y: (split, 2 log LR).");
+  m.def(
       "robust_minimal",
       [](const CArray& src, const CArray& dst, int64_t i, int64_t j, int64_t k, int npar) {
         const double V[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1};

@@ -66,7 +66,7 @@ def _options(noise_level, inlier_probability, confidence, max_trials, min_trials
     min_trials = _count(min_trials, "min_trials", 0)
     if not (isinstance(seed, (int, np.integer)) and not isinstance(seed, bool) and 0 <= seed < 2**64):
         raise ValueError(f"seed must be an integer in [0, 2**64), got {seed!r}")
-    kappa = _number(min_inlier_ratio, "min_inlier_ratio", 0.0, 1.0, hi_open=False)
+    kappa = 0.0 if min_inlier_ratio is None else _number(min_inlier_ratio, "min_inlier_ratio", 0.0, 1.0, hi_open=False)
     max_iter = check_max_iter(max_iter)
     c = float(chdtri(3, 1.0 - p))  # χ²₃(p)
     return dict(noise_level=0.0 if noise_level is None else float(noise_level), chi2=c,
@@ -95,8 +95,17 @@ class RobustFit:
     refinements : ML fits of the final stage; refinement_converged : the inliers of the final fit
         are the points it was fitted to (False: the inlier set still changed at the limit).
     seed, confidence, inlier_probability : as given.
+    log_nfa : ε unknown (noise_level and min_inlier_ratio None): the scale phase's best
+        a-contrario log NFA (< 0: a meaningful structure); None otherwise. rival_log_nfa : the best
+        one of a local optimum with another inlier set (inf: none).
+    scale_splits : ML fits on an inner population before ε was taken (docs/outliers.md).
+    split_statistic : 2·log LR of two scaled χ²₃ populations against one in the final inliers'
+        sizes (0 when not computed).
+    structure_problem : None, or why the data do not single out one inlier structure (no
+        meaningful structure, the inliers two populations, the separation not settled); then
+        converged is False and message says it.
     R, t, s, transform, covariance, std_errors, converged, message : those of ``fit``
-    (converged also requires refinement_converged).
+    (converged also requires refinement_converged and no structure_problem).
     """
 
     fit: SimilarityFit
@@ -113,6 +122,14 @@ class RobustFit:
     seed: int
     confidence: float
     inlier_probability: float
+    log_nfa: float = None
+    rival_log_nfa: float = math.inf
+    scale_splits: int = 0
+    split_statistic: float = 0.0
+
+    @property
+    def structure_problem(self):
+        return _structure_problem(self.log_nfa, self.scale_splits, self.split_statistic)
 
     @property
     def R(self):
@@ -149,12 +166,14 @@ class RobustFit:
 
     @property
     def converged(self) -> bool:
-        return bool(self.fit.converged and self.refinement_converged)
+        return bool(self.fit.converged and self.refinement_converged and self.structure_problem is None)
 
     @property
     def message(self) -> str:
-        return _robust_message(self.stop_reason, self.trials, self.confidence, self.n_inliers, self.n_points,
+        text = _robust_message(self.stop_reason, self.trials, self.confidence, self.n_inliers, self.n_points,
                                self.refinement_converged, self.refinements, self.fit.message)
+        problem = self.structure_problem
+        return text if problem is None else f"{problem}; {text}"
 
     def diagnostics(self, src, dst, src_cov=None, dst_cov=None):
         """Per-point diagnostics of all N points against the final fit, the outliers as points
@@ -172,13 +191,34 @@ class RobustFit:
                        "trials": self.trials, "local_optimisations": self.local_optimisations,
                        "stop_reason": self.stop_reason, "refinements": self.refinements,
                        "refinement_converged": self.refinement_converged, "seed": self.seed,
-                       "confidence": self.confidence, "message": self.message}
+                       "confidence": self.confidence, "message": self.message,
+                       "log_nfa": self.log_nfa, "rival_log_nfa": _finite_or_none(self.rival_log_nfa),
+                       "scale_splits": self.scale_splits, "split_statistic": self.split_statistic,
+                       "structure_problem": self.structure_problem}
         return d
 
     def __repr__(self):
         return (f"RobustFit(n_inliers={self.n_inliers}/{self.n_points}, noise_level={self.noise_level:.4g}"
                 f"{'' if self.noise_level_given else ' (estimated)'}, trials={self.trials}, "
                 f"stop_reason={self.stop_reason!r}, fit={self.fit!r})")
+
+
+def _finite_or_none(x):
+    return float(x) if x is not None and math.isfinite(x) else None
+
+
+def _structure_problem(log_nfa, scale_splits, split_statistic):
+    """Why the data do not single out one inlier structure (ε unknown), or None."""
+    if log_nfa is not None and not log_nfa < 0.0:
+        return (f"no meaningful inlier structure (best log NFA {log_nfa:.3g} >= 0: as concentrated sets arise by "
+                "chance among points of no structure); give noise_level")
+    if scale_splits >= _core.SPLIT_ROUNDS:
+        return (f"the inliers were still two populations after {scale_splits} fits on the inner one: blunders "
+                "of a size close to the noise may be among them; give noise_level")
+    if split_statistic > _core.SPLIT_WARN:
+        return (f"the inliers' sizes look like two populations (2·log LR {split_statistic:.3g} > "
+                f"{_core.SPLIT_WARN:g}): blunders of a size close to the noise may be among them; give noise_level")
+    return None
 
 
 def _robust_message(stop_reason, trials, confidence, n_inliers, n_points, refinement_converged, refinements,
@@ -210,7 +250,7 @@ def _raise_no_model(stop, n):
 
 def fit_similarity_robust(src, dst, src_cov=None, dst_cov=None, *, noise_level=None, inlier_probability=0.999,
                           confidence=0.999, max_trials=100_000, min_trials=0, seed=0, fix_scale=None,
-                          min_inlier_ratio=0.3, max_iter=100, parameters=None, rotation_axis=None) -> RobustFit:
+                          min_inlier_ratio=None, max_iter=100, parameters=None, rotation_axis=None) -> RobustFit:
     """Robust ML similarity dst ≈ s·R·src + t from correspondences with outliers, every point
     tested in the metric of its own covariance.
 
@@ -236,9 +276,10 @@ def fit_similarity_robust(src, dst, src_cov=None, dst_cov=None, *, noise_level=N
         As in :func:`sim3fit.fit_similarity` (default "similarity"; "rigid": s = 1).
     fix_scale : bool, deprecated
         True is ``parameters="rigid"`` (a DeprecationWarning; both given must agree).
-    min_inlier_ratio : float in (0, 1]
-        κ: with noise_level None, the hypotheses are scored by the κ-quantile of the sizes
-        e_αᵀW_αe_α; at least this fraction of the points must be inliers.
+    min_inlier_ratio : float in (0, 1], optional
+        κ, with noise_level None: the hypotheses are scored by the κ-quantile of the sizes
+        e_αᵀW_αe_α (at least this fraction of the points must be inliers). None (default): by
+        their a-contrario log NFA, which needs no κ (see Notes).
     max_iter : LM iteration limit of each ML fit.
     rotation_axis : (3,) array_like, optional
         R turns about this axis only (as in :func:`sim3fit.fit_similarity`; (0, 0, 1): rpg's
@@ -263,14 +304,17 @@ def fit_similarity_robust(src, dst, src_cov=None, dst_cov=None, *, noise_level=N
 
     Notes
     -----
-    With noise_level None, a first phase on a random subset of at most 256 points scores the
-    samples by the κ-quantile of the sizes m_α = e_αᵀW_αe_α (scale free) for the trials that an
-    inlier ratio κ needs; ε is estimated from its best model by growing the set of the smallest
-    sizes while the next one is within ε_j²·c, ε_j² solving mean(set) = ε_j²·E[χ²₃ | χ²₃ ≤
-    max(set)/ε_j²] (consistent at any inlier ratio above κ; it stops at the first size beyond the
-    p-ellipsoid, so blunders of ≳ 6σ stay out). The second phase is the known-ε one with that ε,
-    and the final stage re-estimates ε from the final fit's blunder statistics. ``noise_level`` of
-    the result reports it; ``fit.noise_level`` is the fit's own sqrt(2J/dof) over the inliers.
+    With noise_level and min_inlier_ratio None, a first phase on a random subset of at most 256
+    points scores the samples by their a-contrario log NFA in each point's own metric (the
+    background: dst anywhere in the data's principal box); from its best model, while the set of
+    its smallest sizes is two scaled χ²₃ populations, the ML fit on the inner one; ε from the
+    model left by growing the set of its smallest sizes while the next one is within ε_j²·c (after
+    MSSE); then the known-ε phase with that ε, and the final stage re-estimates ε from the final
+    fit's blunder statistics. ``converged`` is False with a ``structure_problem`` when no structure
+    is meaningful or the inliers are two populations (docs/outliers.md, with what is not solved
+    yet: 80–90 % blunders of 10–100σ across the ellipsoids). With κ given, the first phase scores
+    by the κ-quantile for the trials an inlier ratio κ needs. ``noise_level`` of the result reports
+    ε; ``fit.noise_level`` is the fit's own sqrt(2J/dof) over the inliers.
     """
     from .diagnostics import checked_inputs
     from .fit import _compiled_result, _unit_axis
@@ -294,12 +338,15 @@ def fit_similarity_robust(src, dst, src_cov=None, dst_cov=None, *, noise_level=N
                                names=("src[inliers]", "dst[inliers]"))
     except ValueError as exc:  # degenerate inliers (GeometryError is a ValueError)
         raise type(exc)(f"the {int(n_in)} inliers of the robust fit: {exc}") from None
+    contrario = noise_level is None and opts["min_inlier_ratio"] == 0.0
     free = RobustFit(fit=fit, inliers=inliers, n_points=n, noise_level=float(eps),
                      noise_level_given=noise_level is not None, threshold=float(eps) ** 2 * opts["chi2"],
                      trials=int(run["trials"]), local_optimisations=int(run["local_optimisations"]),
                      stop_reason=_STOP_NAMES[stop], refinements=int(run["refinements"]),
                      refinement_converged=bool(run["refinement_converged"]), seed=int(seed),
-                     confidence=opts["confidence"], inlier_probability=p)
+                     confidence=opts["confidence"], inlier_probability=p,
+                     log_nfa=float(run["log_nfa"]) if contrario else None, rival_log_nfa=float(run["rival_log_nfa"]),
+                     scale_splits=int(run["scale_splits"]), split_statistic=float(run["split_statistic"]))
     if rotation_axis is None:
         return free
     return _about_axis(free, src, dst, Vs, Vd, "rigid" if rigid else "similarity", rotation_axis, opts["max_iter"])
@@ -349,7 +396,9 @@ class RobustFitBatch:
     covariance and covariance_apriori (B, 7, 7) (6×6 rigid; inf where there is no fit),
     iterations (B,), status (B,) (the LM's, or 10 bad input, 11 degenerate: no model), message
     (B strings, as RobustFit.message) and warnings (B tuples: the final fits' GeometryWarning
-    texts, collected, not issued)."""
+    texts, collected, not issued); with ε unknown log_nfa, rival_log_nfa, scale_splits and
+    split_statistic (B,) as RobustFit's (log_nfa NaN where not computed), and converged False with
+    the reason first in message where RobustFit.structure_problem would say so."""
 
     R: np.ndarray
     t: np.ndarray
@@ -369,6 +418,10 @@ class RobustFitBatch:
     message: tuple = ()
     warnings: tuple = ()
     parameters: str = "similarity"
+    log_nfa: np.ndarray = None
+    rival_log_nfa: np.ndarray = None
+    scale_splits: np.ndarray = None
+    split_statistic: np.ndarray = None
 
     @property
     def std_errors(self) -> np.ndarray:
@@ -380,8 +433,11 @@ class RobustFitBatch:
         concepts are shared)."""
         d = {}
         for name in ("R", "t", "s", "cost", "dof", "covariance", "covariance_apriori", "std_errors", "iterations",
-                     "converged", "status", "inliers", "n_inliers", "trials", "noise_level"):
+                     "converged", "status", "inliers", "n_inliers", "trials", "noise_level", "scale_splits",
+                     "split_statistic"):
             d[name] = np.asarray(getattr(self, name)).tolist()
+        for name in ("log_nfa", "rival_log_nfa"):
+            d[name] = [_finite_or_none(x) for x in np.asarray(getattr(self, name)).tolist()]
         d["message"], d["stop_reason"] = list(self.message), list(self.stop_reason)
         d["warnings"] = [list(w) for w in self.warnings]
         d["parameters"] = self.parameters
@@ -393,7 +449,7 @@ class RobustFitBatch:
 
 def fit_similarity_robust_batch(src, dst, src_cov=None, dst_cov=None, *, noise_level=None,
                                 inlier_probability=0.999, confidence=0.999, max_trials=100_000, min_trials=0,
-                                seed=0, fix_scale=None, min_inlier_ratio=0.3, max_iter=100,
+                                seed=0, fix_scale=None, min_inlier_ratio=None, max_iter=100,
                                 threads=None, parameters=None) -> RobustFitBatch:
     """:func:`fit_similarity_robust` of B problems (src, dst (B, N, 3); covariances in the forms
     of :func:`sim3fit.fit_similarity_batch`) in parallel over the core's threads; problem b is
@@ -427,6 +483,15 @@ def fit_similarity_robust_batch(src, dst, src_cov=None, dst_cov=None, *, noise_l
     converged = ((out["code"] == _core.ProblemCode.OK) & (out["status"] == _core.LmStatus.CONVERGED)
                  & ~out["singular_h"] & out["refinement_converged"] & fitted)
     status, messages, warns = _batch_outcomes(out, Vs, Vd, fitted, opts, N)
+    log_nfa = out["log_nfa"] if noise_level is None and opts["min_inlier_ratio"] == 0.0 else np.full(B, np.nan)
+    messages = list(messages)
+    for b in range(B):
+        problem = _structure_problem(None if np.isnan(log_nfa[b]) else float(log_nfa[b]), int(out["scale_splits"][b]),
+                                     float(out["split_statistic"][b])) if fitted[b] else None
+        if problem is not None:
+            converged[b] = False
+            messages[b] = f"{problem}; {messages[b]}"
+    messages = tuple(messages)
     return RobustFitBatch(R=read_only(out["R"]), t=read_only(out["t"]), s=read_only(out["s"]), cost=read_only(out["cost"]),
                           inliers=read_only(out["inliers"].view(bool), None),
                           n_inliers=read_only(out["n_inliers"], None), trials=read_only(out["trials"], None),
@@ -436,7 +501,10 @@ def fit_similarity_robust_batch(src, dst, src_cov=None, dst_cov=None, *, noise_l
                           dof=read_only(np.where(fitted, 3 * out["n_inliers"] - npar, 0), None),
                           covariance=read_only(out["covariance"]), covariance_apriori=read_only(out["covariance_apriori"]),
                           iterations=read_only(out["iterations"], None), status=read_only(status, None),
-                          message=messages, warnings=warns, parameters="rigid" if rigid else "similarity")
+                          message=messages, warnings=warns, parameters="rigid" if rigid else "similarity",
+                          log_nfa=read_only(log_nfa), rival_log_nfa=read_only(out["rival_log_nfa"]),
+                          scale_splits=read_only(out["scale_splits"], None),
+                          split_statistic=read_only(out["split_statistic"]))
 
 
 def _batch_outcomes(out, Vs, Vd, fitted, opts, N):

@@ -26,6 +26,7 @@
 #include <cstdint>
 #include <initializer_list>
 #include <limits>
+#include <utility>
 #include <vector>
 
 #include "diagnostics.hpp"
@@ -77,7 +78,8 @@ struct RobustOptions {
   double confidence = 0.999;
   int64_t max_trials = 10000;
   int64_t min_trials = 0;
-  double min_inlier_ratio = 0.3; // κ of the quantile score (ε unknown)
+  double min_inlier_ratio = 0.0; // κ (ε unknown): sets of fewer points are not scored, and the
+                                 // scale phase draws at least the trials an inlier ratio κ needs
   uint64_t seed = 0;
   int max_iter = 100;            // LM iterations of every ML fit
   double lo_gtol = 1e-8;         // Newton-decrement tolerance of the local optimisations
@@ -102,6 +104,14 @@ struct RobustResult {
   int refinements = 0;          // refits of the final model
   bool refinement_converged = false;  // the final fit's inliers are the points it was fitted to
   FitResult fit;                // the ML fit on the inliers (Method 3 from Method 1, as fit_ml)
+  // ε unknown: the scale phase's best log NFA, and the best of a local optimum of another
+  // structure (inf: none) — the evidence that one inlier structure stands out
+  double log_nfa = std::numeric_limits<double>::quiet_NaN();
+  double rival_log_nfa = std::numeric_limits<double>::infinity();
+  int scale_splits = 0;  // ML fits on an inner population (two_scales) before ε was taken
+  // 2·log LR of two populations against one in the final inliers' sizes (two_scales; 0: not
+  // computed, with ε known, κ given or fewer than kSplitMinSizes inliers)
+  double split_statistic = 0.0;
 };
 
 namespace robust_detail {
@@ -171,9 +181,11 @@ inline Model from_user(const Packed& d, const double R[3][3], const double t[3],
   return m;
 }
 
-// m_α = e_αᵀ W_α e_α of every point under a model (inf where W_α is singular). One branch-free
-// pass, vectorised over the points; W_α by the unit-trace cofactor inverse of cost.hpp.
-inline void mahalanobis_sizes(const Packed& d, const Model& m, double* out) {
+// m_α = e_αᵀ W_α e_α of every point under a model (inf where W_α is singular), and with logdet
+// also log det M_α (M_α = W_α⁻¹, what the a-contrario score needs). One branch-free pass,
+// vectorised over the points; W_α by the unit-trace cofactor inverse of cost.hpp.
+template <bool kLogDet>
+inline void sizes_pass(const Packed& d, const Model& m, double* out, double* logdet) {
   const double r00 = m.R[0][0], r01 = m.R[0][1], r02 = m.R[0][2];
   const double r10 = m.R[1][0], r11 = m.R[1][1], r12 = m.R[1][2];
   const double r20 = m.R[2][0], r21 = m.R[2][1], r22 = m.R[2][2];
@@ -208,7 +220,15 @@ inline void mahalanobis_sizes(const Packed& d, const Model& m, double* out) {
     const double quad = ex * (K.k00 * ex + K.k01 * ey + K.k02 * ez) + ey * (K.k01 * ex + K.k11 * ey + K.k12 * ez) +
                         ez * (K.k02 * ex + K.k12 * ey + K.k22 * ez);
     out[i] = K.ok ? K.fs * quad / K.det : inf;
+    if constexpr (kLogDet) logdet[i] = K.ok ? std::log(K.det) - 3.0 * std::log(K.fs) : inf;  // det M = det/fs³
   }
+}
+
+inline void mahalanobis_sizes(const Packed& d, const Model& m, double* out, double* logdet = nullptr) {
+  if (logdet)
+    sizes_pass<true>(d, m, out, logdet);
+  else
+    sizes_pass<false>(d, m, out, nullptr);
 }
 
 // Method 1 (§6: centroids, RMS scale, SVD rotation) on three points; false when they are
@@ -258,13 +278,6 @@ inline bool minimal_model(const Packed& d, const int64_t idx[3], int npar, Model
   matvec3(m.R, cx, Rc);
   for (int k = 0; k < 3; ++k) m.tau[k] = cy[k] - m.s * Rc[k];
   return std::isfinite(m.s) && m.s > 0;
-}
-
-// The k-th smallest (1-based) of values (copied into work).
-inline double kth_smallest(const double* values, int64_t n, int64_t k, std::vector<double>& work) {
-  work.assign(values, values + n);
-  std::nth_element(work.begin(), work.begin() + (k - 1), work.end());
-  return work[static_cast<size_t>(k - 1)];
 }
 
 // ε² by the fixed point ε² = mean{m : m ≤ ε²c} / E[χ²₃ | χ²₃ ≤ c] (g), started from below at
@@ -389,6 +402,188 @@ inline int64_t needed_trials(int64_t n_in, int64_t n, double confidence, int64_t
   return !(k < double(cap)) ? cap : static_cast<int64_t>(k);
 }
 
+// The a-contrario score of a hypothesis when ε is unknown (after Moisan & Stival's ORSA, 2004,
+// and Moulon, Monasse & Marlet's AC-RANSAC, 2012), in each point's own metric. Background: a
+// point of no structure has its dst anywhere in the box B of the data (the dst points' principal
+// box, each side at least kMinBoxSide of the longest), so that its size under a hypothesis is at
+// most δ with probability α_α(δ) = (4π/3)·δ^{3/2}·sqrt(det M_α)/V, the volume of its δ-ellipsoid
+// against B's. For the k points of smallest size at δ = the k-th size,
+//   NFA(k) = (n − 3)·C(n, k)·C(k, 3)·Π_{j=4..k} α_(j)(δ)
+// (the three smallest stand for the sample) bounds the expected number of so concentrated sets
+// among n background points; the score is min_k log NFA (< 0: meaningful). It is scale free (ε
+// scales δ and det M inversely), so the inlier set and its scale come out together; a blunder
+// close to its point is part of the structure it finds (docs/outliers.md), which is why the
+// inlier threshold is then estimated from the best model's smallest sizes (robust_scale).
+constexpr double kMinBoxSide = 1e-2;
+
+struct Contrario {
+  double log_nfa = std::numeric_limits<double>::infinity();
+  int64_t k = 0;       // the points of the set (the three of the sample included)
+  double delta = 0.0;  // its largest size
+  // The largest gain per point that a set could have under this hypothesis: −log α of a point of
+  // the set's mean det M_α at the set's fourth smallest size (what bounds the size of a rival set
+  // that could score better, for the stopping rule of the scale phase)
+  double point_gain = 0.0;
+};
+
+class ContrarioScore {
+ public:
+  ContrarioScore(const Packed& d, int64_t k_min) : k_min_(std::max<int64_t>(k_min, 4)) {
+    double S[3][3] = {};
+    for (int64_t i = 0; i < d.n; ++i)
+      for (int a = 0; a < 3; ++a)
+        for (int b = 0; b < 3; ++b) S[a][b] += d.v(a)[i] * d.v(b)[i];
+    double w[3], E[3][3];
+    eigh3(S, w, E);
+    double side[3];
+    for (int a = 0; a < 3; ++a) {
+      double lo = 0.0, hi = 0.0;
+      for (int64_t i = 0; i < d.n; ++i) {
+        const double x = E[0][a] * d.v(0)[i] + E[1][a] * d.v(1)[i] + E[2][a] * d.v(2)[i];
+        lo = std::min(lo, x);
+        hi = std::max(hi, x);
+      }
+      side[a] = hi - lo;
+    }
+    const double longest = std::max({side[0], side[1], side[2]});
+    log_volume_ = 0.0;
+    for (double x : side) log_volume_ += longest > 0.0 ? std::log(std::max(x, kMinBoxSide * longest)) : 0.0;
+    log_factorial_.assign(static_cast<size_t>(d.n + 1), 0.0);
+    for (int64_t i = 2; i <= d.n; ++i)
+      log_factorial_[static_cast<size_t>(i)] = log_factorial_[static_cast<size_t>(i - 1)] + std::log(double(i));
+  }
+
+  double log_volume() const { return log_volume_; }
+
+  // The score of sizes m with log det M_α in logdet (n points; infinite sizes are left out).
+  Contrario operator()(const double* m, const double* logdet, int64_t n) {
+    order_.clear();
+    for (int64_t i = 0; i < n; ++i)
+      if (std::isfinite(m[i]) && std::isfinite(logdet[i])) order_.emplace_back(m[i], logdet[i]);
+    const int64_t nf = static_cast<int64_t>(order_.size());
+    Contrario best;
+    if (nf < k_min_) return best;
+    std::sort(order_.begin(), order_.end());
+    const double log_ball = std::log(4.0 * 3.14159265358979323846 / 3.0) - log_volume_;
+    const double* lf = log_factorial_.data();
+    const double head = std::log(double(nf - 3)) + lf[nf] - lf[3];
+    double half_logdets = 0.0;
+    for (int64_t k = 4; k <= nf; ++k) {
+      const auto& [size, ld] = order_[static_cast<size_t>(k - 1)];
+      half_logdets += 0.5 * ld;
+      if (k < k_min_) continue;
+      const double delta = std::max(size, std::numeric_limits<double>::min());
+      // log C(nf, k) + log C(k, 3) = lf[nf] − lf[nf − k] − lf[3] − lf[k − 3]
+      const double log_nfa = head - lf[nf - k] - lf[k - 3] + half_logdets +
+                             double(k - 3) * (log_ball + 1.5 * std::log(delta));
+      if (log_nfa < best.log_nfa) best = Contrario{log_nfa, k, size, half_logdets / double(k - 3)};
+    }
+    if (best.k > 0)  // point_gain held the mean ½ log det M_α of the set
+      best.point_gain = -(log_ball + 1.5 * std::log(std::max(order_[3].first, std::numeric_limits<double>::min())) +
+                          best.point_gain);
+    return best;
+  }
+
+ private:
+  int64_t k_min_;
+  double log_volume_ = 0.0;
+  std::vector<double> log_factorial_;
+  std::vector<std::pair<double, double>> order_;
+};
+
+// Two scales in one set of sizes (ε unknown). The a-contrario score finds a structure against a
+// uniform background, and a blunder close to its point is part of it: with many blunders of
+// 10–100σ, "every point an inlier at a large ε" is the more meaningful structure, and its
+// growing set of smallest sizes runs through the blunders. What tells the inliers apart is the
+// shape of their sizes: one ε²χ²₃ population. The test: the likelihood of a mixture of two
+// scaled χ²₃ populations (EM from three starts) against one; a split counts when 2·log LR
+// exceeds kSplitRatioTest and the scales differ by kSplitScales (on pure χ²₃ samples of 20–1000
+// 2·log LR stayed below 14 in 300 draws each, docs/outliers.md), and the inner population's points
+// (responsibility > ½) are the next set to fit.
+constexpr double kSplitRatioTest = 16.0;
+constexpr double kSplitScales = 4.0;  // ε₂²/ε₁²
+constexpr int kSplitRounds = 10;
+constexpr int kSplitIterations = 200;
+
+inline double log_chi2_3(double y, double scale) {  // the density of y when y/scale is χ²₃
+  const double x = std::max(y / scale, std::numeric_limits<double>::min());
+  return 0.5 * std::log(x) - 0.5 * x - 0.91893853320467274178 - std::log(scale);
+}
+
+// The final inlier set is reported as not one population when 2·log LR exceeds this (the 99.9 %
+// quantile on pure χ²₃ samples of 20–1000 sizes is 10–12.5; docs/outliers.md has the rates).
+constexpr double kSplitWarn = 10.0;
+constexpr int64_t kSplitMinSizes = 8;
+
+// True when the sizes y (n ≥ kSplitMinSizes) are two populations; inner[i] then says which are
+// the smaller. statistic receives 2·log LR (0 with fewer sizes).
+inline bool two_scales(const std::vector<double>& y, std::vector<uint8_t>& inner, double* statistic = nullptr) {
+  const int64_t n = static_cast<int64_t>(y.size());
+  if (statistic) *statistic = 0.0;
+  if (n < kSplitMinSizes) return false;
+  std::vector<double> sorted(y);
+  std::sort(sorted.begin(), sorted.end());
+  double total = 0.0;
+  for (double v : y) total += v;
+  const double one = total / (3.0 * double(n));
+  if (!(one > 0.0)) return false;
+  double ll1 = 0.0;
+  for (double v : y) ll1 += log_chi2_3(v, one);
+  double best_lr = 0.0, best_s1 = 0.0, best_s2 = 0.0, best_pi = 0.0;
+  for (double q : {0.1, 0.25, 0.5}) {
+    const int64_t k = std::max<int64_t>(2, static_cast<int64_t>(q * double(n)));
+    double lo = 0.0, hi = 0.0;
+    for (int64_t i = 0; i < n; ++i) (i < k ? lo : hi) += sorted[static_cast<size_t>(i)];
+    double s1 = std::max(lo / (3.0 * double(k)), std::numeric_limits<double>::min());
+    double s2 = std::max(hi / (3.0 * double(n - k)), std::numeric_limits<double>::min());
+    double pi = double(k) / double(n), ll = -std::numeric_limits<double>::infinity();
+    for (int it = 0; it < kSplitIterations; ++it) {  // EM (the statistic needs a few digits)
+      double r_sum = 0.0, ry = 0.0, qy = 0.0, ll_new = 0.0;
+      for (double v : y) {
+        const double a = std::log(pi) + log_chi2_3(v, s1), b = std::log1p(-pi) + log_chi2_3(v, s2);
+        const double mx = std::max(a, b), lse = mx + std::log(std::exp(a - mx) + std::exp(b - mx));
+        const double r = std::exp(a - lse);
+        r_sum += r;
+        ry += r * v;
+        qy += (1.0 - r) * v;
+        ll_new += lse;
+      }
+      pi = std::min(std::max(r_sum / double(n), 1e-12), 1.0 - 1e-12);
+      s1 = std::max(ry / (3.0 * std::max(r_sum, 1e-300)), std::numeric_limits<double>::min());
+      s2 = std::max(qy / (3.0 * std::max(double(n) - r_sum, 1e-300)), std::numeric_limits<double>::min());
+      const bool done = std::abs(ll_new - ll) <= 1e-3;  // of a log likelihood
+      ll = ll_new;
+      if (done) break;
+    }
+    const double lr = 2.0 * (ll - ll1);
+    if (s1 > s2) {
+      std::swap(s1, s2);
+      pi = 1.0 - pi;
+    }
+    if (lr > best_lr) {
+      best_lr = lr;
+      best_s1 = s1;
+      best_s2 = s2;
+      best_pi = pi;
+    }
+  }
+  if (statistic) *statistic = best_lr;
+  if (!(best_lr > kSplitRatioTest && best_s2 > kSplitScales * best_s1)) return false;
+  inner.assign(static_cast<size_t>(n), 0);
+  for (int64_t i = 0; i < n; ++i) {
+    const double v = y[static_cast<size_t>(i)];
+    inner[static_cast<size_t>(i)] = std::log(best_pi) + log_chi2_3(v, best_s1) > std::log1p(-best_pi) + log_chi2_3(v, best_s2);
+  }
+  return true;
+}
+
+// The k-th smallest (1-based) of values (copied into work).
+inline double kth_smallest(const double* values, int64_t n, int64_t k, std::vector<double>& work) {
+  work.assign(values, values + n);
+  std::nth_element(work.begin(), work.begin() + (k - 1), work.end());
+  return work[static_cast<size_t>(k - 1)];
+}
+
 // The rows with mask[i] != 0 of p, gathered (covariances shared by all points stay shared).
 struct Gathered {
   std::vector<double> src, dst, Vs, Vd;
@@ -414,17 +609,33 @@ inline void gather(const Problem& p, const std::vector<uint8_t>& mask, Gathered&
 
 // With the quantile score, hypotheses within this factor of the best are locally optimised too.
 constexpr double kNearBest = 2.0;
+// With the a-contrario score, hypotheses with at least this share of the best's log NFA (both
+// meaningful) are locally optimised too.
+constexpr double kNearBestShare = 0.5;
+// Local optima of the scale phase that share less than this fraction of the smaller inlier set
+// are different structures (the rival of RobustResult).
+constexpr double kDistinctOverlap = 0.5;
+constexpr size_t kMaxOptima = 16;
 
 // The state of one robust fit: the data, its options and the work buffers.
 class Ransac {
  public:
-  // known: the inlier test's ε² is eps2 and hypotheses are scored by MSAC; otherwise by the
-  // κ-quantile of their sizes, and ε is estimated from each best.
+  // known: the inlier test's ε² is eps2 and hypotheses are scored by MSAC; otherwise by their
+  // a-contrario log NFA, and ε is estimated from each best.
   Ransac(const Problem& p, const RobustOptions& opt, bool known, double eps2)
       : p_(p), opt_(opt), d_(pack(p)), m_(static_cast<size_t>(p.n)), best_m_(static_cast<size_t>(p.n)),
-        mask_(static_cast<size_t>(p.n)), previous_(static_cast<size_t>(p.n)), known_(known), eps2_known_(eps2) {
-    k_ = std::max<int64_t>(1, static_cast<int64_t>(std::ceil(opt.min_inlier_ratio * double(p.n - 3))));
-    k_ = std::min<int64_t>(k_, std::max<int64_t>(p.n - 3, 1));
+        logdet_(static_cast<size_t>(p.n)), mask_(static_cast<size_t>(p.n)), previous_(static_cast<size_t>(p.n)),
+        known_(known), eps2_known_(eps2),
+        contrario_(d_, static_cast<int64_t>(std::ceil(opt.min_inlier_ratio * double(p.n)))) {
+    // κ given: the κ-quantile score, whose scale estimates start from the κ(n − 3) smallest sizes;
+    // otherwise the a-contrario score, and they start from the 4 smallest (the sample and one)
+    quantile_ = opt.min_inlier_ratio > 0.0;
+    if (quantile_) {
+      k_ = std::max<int64_t>(1, static_cast<int64_t>(std::ceil(opt.min_inlier_ratio * double(p.n - 3))));
+      k_ = std::min<int64_t>(k_, std::max<int64_t>(p.n - 3, 1));
+    } else {
+      k_ = std::min<int64_t>(4, p.n);
+    }
   }
 
   // Draws up to `cap` samples; with `adaptive`, stops once an all-inlier sample has been drawn
@@ -443,28 +654,34 @@ class Ransac {
       do idx[2] = static_cast<int64_t>(rng.below(static_cast<uint64_t>(n))); while (idx[2] == idx[0] || idx[2] == idx[1]);
       Model h;
       if (!minimal_model(d_, idx, opt_.npar, h)) continue;
-      mahalanobis_sizes(d_, h, m_.data());
-      if (!known_)  // the quantile score is over the points the sample did not fit
+      sizes_of(h);
+      if (!known_ && quantile_)  // the quantile score is over the points the sample did not fit
         for (int64_t j : idx) m_[static_cast<size_t>(j)] = std::numeric_limits<double>::infinity();
-      if (have_best_ && !beats_best()) {
+      const double score = score_of(m_.data());
+      if (have_best_ && !(score < best_score_)) {
         // The score of a 3-point hypothesis is noisy (3 good points far from each other's
         // ellipsoid axes fit the rest poorly): a near-best one is locally optimised too, and kept
         // if that makes it the best (measured: without this, a few % of the problems at 80 %
         // outliers, blunders across the ellipsoids, lost the true model, docs/outliers.md).
-        // Near: within kNearBest of the quantile (ε unknown), or half the best's inliers (known).
-        if (known_ ? 2 * inliers_of(m_.data(), eps2_known_) < best_inliers_ : !beats_best(kNearBest)) continue;
+        // Near: half the best's inliers (ε known), within kNearBest of its quantile, or half its
+        // log NFA (both meaningful).
+        const bool near = known_      ? 2 * inliers_of(m_.data(), eps2_known_) >= best_inliers_
+                          : quantile_ ? score < kNearBest * best_score_
+                                      : best_score_ < 0.0 && score < kNearBestShare * best_score_;
+        if (!near) continue;
         Model lo = h;
         ++local_optimisations;
         if (local_optimisation(lo, opt_.lo_steps, opt_.lo_gtol, nullptr).fitted) {
           const double lo_score = score_of(m_.data());
+          if (!known_ && !quantile_) record_optimum(lo_score);
           if (lo_score < best_score_) {
             take_best(lo, lo_score);
-            needed_ = needed_trials(inliers_of(best_m_.data(), best_eps2_), p_.n, opt_.confidence, opt_.max_trials);
+            update_needed();
           }
         }
         continue;
       }
-      take_best(h, score_of(m_.data()));
+      take_best(h, score);
       ++local_optimisations;
       optimise_best();
     }
@@ -474,17 +691,83 @@ class Ransac {
   // Takes the model (R, t, s) as the best so far and optimises it locally.
   void seed(const double R[3][3], const double t[3], double s, int64_t& local_optimisations) {
     const Model h = from_user(d_, R, t, s);
-    mahalanobis_sizes(d_, h, m_.data());
+    sizes_of(h);
     take_best(h, score_of(m_.data()));
     ++local_optimisations;
     optimise_best();
   }
 
+  // ε unknown, from the model (R, t, s): while the set of its smallest sizes (robust_scale) is two
+  // populations (two_scales), the ML fit on the inner one; (R, t, s) receive the last model, the
+  // return value is the number of splits.
+  int separate_scales(double R[3][3], double t[3], double& s) {
+    Model h = from_user(d_, R, t, s);
+    int splits = 0;
+    std::vector<double> y;
+    std::vector<uint8_t> inner;
+    for (; splits < kSplitRounds; ++splits) {
+      mahalanobis_sizes(d_, h, m_.data());
+      const double thr = robust_scale(m_.data(), p_.n, k_, opt_.chi2, work_) * opt_.chi2;
+      y.clear();
+      for (int64_t i = 0; i < p_.n; ++i)
+        if (m_[static_cast<size_t>(i)] <= thr) y.push_back(m_[static_cast<size_t>(i)]);
+      if (!two_scales(y, inner)) break;
+      int64_t count = 0;
+      for (int64_t i = 0, j = 0; i < p_.n; ++i) {
+        const bool in_set = m_[static_cast<size_t>(i)] <= thr;
+        mask_[static_cast<size_t>(i)] = in_set && inner[static_cast<size_t>(j)];
+        j += in_set;
+        count += mask_[static_cast<size_t>(i)];
+      }
+      if (count < 4) break;
+      gather(p_, mask_, g_);
+      FitResult fr;
+      Start start;
+      to_user(d_, h, start.R, start.t, start.s);
+      fit_ml(g_.problem(p_), opt_.npar, opt_.max_iter, opt_.lo_gtol, 1, fr, &start);
+      if (fr.info.code != kOk) break;
+      h = from_user(d_, fr.R, fr.t, fr.s);
+    }
+    to_user(d_, h, R, t, s);
+    return splits;
+  }
+
+  // two_scales' statistic of the sizes of the points in mask under (R, t, s).
+  double split_statistic(const double R[3][3], const double t[3], double s, const std::vector<uint8_t>& mask) {
+    mahalanobis_sizes(d_, from_user(d_, R, t, s), m_.data());
+    std::vector<double> y;
+    for (int64_t i = 0; i < p_.n; ++i)
+      if (mask[static_cast<size_t>(i)]) y.push_back(m_[static_cast<size_t>(i)]);
+    std::vector<uint8_t> inner;
+    double statistic = 0.0;
+    two_scales(y, inner, &statistic);
+    return statistic;
+  }
+
+  // ε² by robust_scale from the sizes of the model (R, t, s).
+  double scale_of(const double R[3][3], const double t[3], double s) {
+    mahalanobis_sizes(d_, from_user(d_, R, t, s), m_.data());
+    return robust_scale(m_.data(), p_.n, k_, opt_.chi2, work_);
+  }
+
   bool have_best() const { return have_best_; }
-  bool confident(int64_t trials) const { return have_best_ && trials >= needed_; }
-  double best_eps2() const { return best_eps2_; }
   // The robust estimate of ε² from the best model's sizes.
   double scale_of_best() { return robust_scale(best_m_.data(), p_.n, k_, opt_.chi2, work_); }
+  double best_score() const { return best_score_; }
+  void set_known(double eps2) {
+    known_ = true;
+    eps2_known_ = eps2;
+  }
+  // The best log NFA among the local optima whose inliers are not mostly the best's (inf: none).
+  double rival_score() const {
+    const std::vector<uint8_t> mine = inlier_mask(best_m_.data(), best_eps2_);
+    double rival = std::numeric_limits<double>::infinity();
+    for (const Optimum& o : optima_)
+      if (!same_structure(o.inliers, mine)) rival = std::min(rival, o.score);
+    return rival;
+  }
+  bool confident(int64_t trials) const { return have_best_ && trials >= needed_; }
+  double best_eps2() const { return best_eps2_; }
   void best_user(double R[3][3], double t[3], double& s) const { to_user(d_, best_, R, t, s); }
 
   // The final model from the best: ML fits from Method 1 on the inliers until they are the
@@ -507,9 +790,68 @@ class Ransac {
     Model lo = best_;
     if (local_optimisation(lo, opt_.lo_steps, opt_.lo_gtol, nullptr).fitted) {
       const double lo_score = score_of(m_.data());
+      if (!known_ && !quantile_) record_optimum(lo_score);
       if (lo_score <= best_score_) take_best(lo, lo_score);
     }
-    needed_ = needed_trials(inliers_of(best_m_.data(), best_eps2_), p_.n, opt_.confidence, opt_.max_trials);
+    update_needed();
+  }
+
+  // The trials for the confidence at the best's inlier count; with ε unknown only once the best
+  // is meaningful (log NFA < 0): a wrong hypothesis has a large, self-consistent scale.
+  // The count is then also at most the size of the smallest set that could beat the best's log NFA
+  // at the largest gain per point that the best's sizes show (Contrario::point_gain): a tight
+  // structure of few points is sampled for before a loose, meaningful one stops the search.
+  void update_needed() {
+    int64_t count = inliers_of(best_m_.data(), best_eps2_);
+    if (!known_ && !quantile_) {
+      if (!(best_score_ < 0.0) || !(best_contrario_.point_gain > 0.0)) {
+        needed_ = opt_.max_trials;
+        return;
+      }
+      const double smallest_rival = std::ceil(-best_score_ / best_contrario_.point_gain) + 3.0;
+      if (smallest_rival < double(count)) count = static_cast<int64_t>(smallest_rival);
+    }
+    needed_ = needed_trials(count, p_.n, opt_.confidence, opt_.max_trials);
+  }
+
+  void sizes_of(const Model& h) {
+    mahalanobis_sizes(d_, h, m_.data(), known_ || quantile_ ? nullptr : logdet_.data());
+  }
+
+  std::vector<uint8_t> inlier_mask(const double* m, double eps2) const {
+    std::vector<uint8_t> mask(static_cast<size_t>(p_.n));
+    const double thr = eps2 * opt_.chi2;
+    for (int64_t i = 0; i < p_.n; ++i) mask[static_cast<size_t>(i)] = m[i] <= thr;
+    return mask;
+  }
+
+  static bool same_structure(const std::vector<uint8_t>& a, const std::vector<uint8_t>& b) {
+    int64_t na = 0, nb = 0, both = 0;
+    for (size_t i = 0; i < a.size(); ++i) {
+      na += a[i];
+      nb += b[i];
+      both += a[i] & b[i];
+    }
+    return double(both) >= kDistinctOverlap * double(std::min(na, nb));
+  }
+
+  // A local optimum of the scale phase (model in m_ with its compact core as inliers): merged
+  // with the one of the same structure (the better score kept), else added while there is room
+  // or in place of the worst.
+  void record_optimum(double score) {
+    Optimum o{score, inlier_mask(m_.data(), eps2_of(m_.data()))};
+    for (Optimum& x : optima_)
+      if (same_structure(x.inliers, o.inliers)) {
+        if (score < x.score) x = std::move(o);
+        return;
+      }
+    if (optima_.size() < kMaxOptima) {
+      optima_.push_back(std::move(o));
+      return;
+    }
+    auto worst = std::max_element(optima_.begin(), optima_.end(),
+                                  [](const Optimum& a, const Optimum& b) { return a.score < b.score; });
+    if (score < worst->score) *worst = std::move(o);
   }
 
   // The inlier threshold's ε² for the sizes in m: the known one, or estimated — the compact core
@@ -520,24 +862,16 @@ class Ransac {
                  : core_scale(m, p_.n, k_, opt_.chi2, chi2_3_truncated_mean(opt_.chi2), work_);
   }
 
+  // MSAC's Σ min(m_α, ε²c) (ε known), or the a-contrario log NFA of m with logdet_ (the sizes
+  // and log det M_α of the last sizes_of).
   double score_of(const double* m) {
-    if (!known_) return kth_smallest(m, p_.n, k_, work_);
+    if (!known_ && quantile_) return kth_smallest(m, p_.n, k_, work_);
+    if (!known_) return contrario_(m, logdet_.data(), p_.n).log_nfa;
     const double thr = eps2_known_ * opt_.chi2;
     double score = 0.0;
 #pragma omp simd reduction(+ : score)
     for (int64_t i = 0; i < p_.n; ++i) score += m[i] < thr ? m[i] : thr;
     return score;
-  }
-
-  // Does the hypothesis whose sizes are in m_ score below the best? (Cheap: without the quantile.)
-  bool beats_best(double factor = 1.0) {
-    const double* m = m_.data();
-    if (known_) return score_of(m) < factor * best_score_;
-    int64_t below = 0;  // the k-th smallest is below the bound when k values are
-    const double q = factor * best_score_;
-#pragma omp simd reduction(+ : below)
-    for (int64_t i = 0; i < p_.n; ++i) below += m[i] < q ? 1 : 0;
-    return below >= k_;
   }
 
   void take_best(const Model& h, double score) {
@@ -546,6 +880,7 @@ class Ransac {
     best_score_ = score;
     std::copy(m_.begin(), m_.end(), best_m_.begin());
     best_eps2_ = eps2_of(best_m_.data());
+    if (!known_ && !quantile_) best_contrario_ = contrario_(m_.data(), logdet_.data(), p_.n);
     best_inliers_ = inliers_of(best_m_.data(), best_eps2_);
   }
 
@@ -610,7 +945,7 @@ class Ransac {
       if (final)
         blunder_statistics(p_, fr.R, fr.t, fr.s, opt_.npar, previous_.data(), m_.data());
       else
-        mahalanobis_sizes(d_, h, m_.data());
+        sizes_of(h);
       out.fitted = true;
     }
     if (!out.fitted) return out;
@@ -625,10 +960,19 @@ class Ransac {
   const Problem& p_;
   const RobustOptions& opt_;
   Packed d_;
-  std::vector<double> m_, best_m_, work_;
+  struct Optimum {
+    double score;
+    std::vector<uint8_t> inliers;
+  };
+
+  std::vector<double> m_, best_m_, logdet_, work_;
   std::vector<uint8_t> mask_, previous_;
   bool known_;
+  bool quantile_ = false;
   double eps2_known_;
+  ContrarioScore contrario_;
+  Contrario best_contrario_;
+  std::vector<Optimum> optima_;
   int64_t k_ = 1;
   bool have_best_ = false;
   int64_t needed_ = 0;
@@ -678,27 +1022,52 @@ inline void fit_robust(const Problem& p, const RobustOptions& opt, RobustResult&
   gather(p, pick, subset);
   const Problem ps = subset.problem(p);
   Ransac scale(ps, opt, false, 0.0);
-  const int64_t n_min = std::max<int64_t>(static_cast<int64_t>(std::ceil(opt.min_inlier_ratio * double(ps.n))), 3);
-  const int64_t needed = std::max<int64_t>(needed_trials(n_min, ps.n, opt.confidence, opt.max_trials), 1);
-  const int64_t cap = std::min(opt.max_trials, std::max(needed, opt.min_trials));
-  res.trials = scale.sample(rng, cap, false, 0, res.local_optimisations);
-  if (!scale.have_best()) {
-    res.stop = kStopNoModel;
-    return;
-  }
-  res.stop = res.trials >= needed ? kStopConfidence : kStopMaxTrials;
-  // ε from the scale phase's best model: the growing set of its smallest sizes (robust_scale);
-  // then the known-ε sampling on all points with it, seeded with that model
-  const double eps2 = scale.scale_of_best();
   double R0[3][3], t0[3], s0 = 1.0;
+  if (opt.min_inlier_ratio > 0.0) {
+    // κ given: the κ-quantile score for the trials that an inlier ratio κ needs (no hypothesis's own
+    // ε is trusted to stop earlier: a wrong hypothesis has a large, self-consistent one), ε from
+    // its best model (robust_scale)
+    const int64_t n_min = std::max<int64_t>(static_cast<int64_t>(std::ceil(opt.min_inlier_ratio * double(ps.n))), 3);
+    const int64_t needed = std::max<int64_t>(needed_trials(n_min, ps.n, opt.confidence, opt.max_trials), 1);
+    const int64_t cap = std::min(opt.max_trials, std::max(needed, opt.min_trials));
+    res.trials = scale.sample(rng, cap, false, 0, res.local_optimisations);
+    if (!scale.have_best()) {
+      res.stop = kStopNoModel;
+      return;
+    }
+    res.stop = res.trials >= needed ? kStopConfidence : kStopMaxTrials;
+  } else {
+    // the a-contrario score, adaptive once the best is meaningful (update_needed)
+    res.trials = scale.sample(rng, opt.max_trials, true, opt.min_trials, res.local_optimisations);
+    if (!scale.have_best()) {
+      res.stop = kStopNoModel;
+      return;
+    }
+    res.stop = scale.confident(res.trials) ? kStopConfidence : kStopMaxTrials;
+    res.log_nfa = scale.best_score();
+    res.rival_log_nfa = scale.rival_score();
+  }
   scale.best_user(R0, t0, s0);
-  Ransac ransac(p, opt, true, eps2);
+  double eps2;
+  Ransac ransac(p, opt, false, 0.0);
+  if (opt.min_inlier_ratio > 0.0) {
+    eps2 = scale.scale_of_best();
+  } else {
+    // on all points, while the model's inlier set is two populations, the fit on the inner one
+    // (separate_scales); ε from the model left, by the growing set of its smallest sizes
+    res.scale_splits = ransac.separate_scales(R0, t0, s0);
+    eps2 = ransac.scale_of(R0, t0, s0);
+  }
+  // the known-ε sampling on all points with that ε, seeded with that model
+  ransac.set_known(eps2);
   ransac.seed(R0, t0, s0, res.local_optimisations);
   const int64_t min_adaptive = std::max<int64_t>(opt.min_trials - res.trials, 0);
   const int64_t adaptive = ransac.sample(rng, opt.max_trials - res.trials, true, min_adaptive, res.local_optimisations);
   res.trials += adaptive;
   if (!(res.trials < opt.max_trials) && !ransac.confident(adaptive)) res.stop = kStopMaxTrials;
   ransac.finish(res, true);
+  if (opt.min_inlier_ratio <= 0.0 && res.fit.info.code == kOk && res.stop != kStopFewInliers)
+    res.split_statistic = ransac.split_statistic(res.fit.R, res.fit.t, res.fit.s, res.inlier);
 }
 
 // B problems in parallel (one per thread), problem b with seed opt.seed + b; store(b, result).
