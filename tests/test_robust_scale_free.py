@@ -6,6 +6,8 @@ populations. The measurements over many problems are in benchmarks/robust.py."""
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -157,8 +159,10 @@ def stereo_near_blunders(seed, fraction=0.9):
     return src, dst, Vs, Vd, out
 
 
+@functools.lru_cache(maxsize=None)
 def composite_results(seeds):
-    """(flagged, silent): the results that keep most blunders, reported or returned as converged."""
+    """(flagged, silent): the results that keep most blunders, reported or returned as converged
+    (cached: two tests read the same runs)."""
     flagged = silent = 0
     for seed in seeds:
         src, dst, Vs, Vd, out = stereo_near_blunders(seed)
@@ -173,12 +177,12 @@ def test_near_blunders_at_90_percent_are_reported_when_they_are_kept():
     """Blunders of 10–100σ near their points form a structure with the inliers ("all points at a
     large ε"), which no scale-free score tells apart by concentration: the result keeps them, and
     the two-scales test reports most of those results as not converged (docs/outliers.md)."""
-    flagged, _ = composite_results(range(8))
+    flagged, _ = composite_results(tuple(range(8)))
     assert flagged >= 4
 
 
 @pytest.mark.xfail(strict=True, reason="issue 25 open: 4 of 20 such results at 90 % are returned as converged "
                                        "(their inliers' 2·log LR is 5–10, inside the pure-χ²₃ range)")
 def test_near_blunders_at_90_percent_are_never_returned_as_converged():
-    _, silent = composite_results(range(8))
+    _, silent = composite_results(tuple(range(8)))
     assert silent == 0

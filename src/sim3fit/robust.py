@@ -203,6 +203,11 @@ class RobustFit:
                 f"stop_reason={self.stop_reason!r}, fit={self.fit!r})")
 
 
+def _computed(x):
+    """The core's log NFA, None where it was not computed (NaN: ε known or κ given)."""
+    return None if math.isnan(x) else float(x)
+
+
 def _finite_or_none(x):
     return float(x) if x is not None and math.isfinite(x) else None
 
@@ -338,14 +343,13 @@ def fit_similarity_robust(src, dst, src_cov=None, dst_cov=None, *, noise_level=N
                                names=("src[inliers]", "dst[inliers]"))
     except ValueError as exc:  # degenerate inliers (GeometryError is a ValueError)
         raise type(exc)(f"the {int(n_in)} inliers of the robust fit: {exc}") from None
-    contrario = noise_level is None and opts["min_inlier_ratio"] == 0.0
     free = RobustFit(fit=fit, inliers=inliers, n_points=n, noise_level=float(eps),
                      noise_level_given=noise_level is not None, threshold=float(eps) ** 2 * opts["chi2"],
                      trials=int(run["trials"]), local_optimisations=int(run["local_optimisations"]),
                      stop_reason=_STOP_NAMES[stop], refinements=int(run["refinements"]),
                      refinement_converged=bool(run["refinement_converged"]), seed=int(seed),
                      confidence=opts["confidence"], inlier_probability=p,
-                     log_nfa=float(run["log_nfa"]) if contrario else None, rival_log_nfa=float(run["rival_log_nfa"]),
+                     log_nfa=_computed(run["log_nfa"]), rival_log_nfa=float(run["rival_log_nfa"]),
                      scale_splits=int(run["scale_splits"]), split_statistic=float(run["split_statistic"]))
     if rotation_axis is None:
         return free
@@ -483,10 +487,9 @@ def fit_similarity_robust_batch(src, dst, src_cov=None, dst_cov=None, *, noise_l
     converged = ((out["code"] == _core.ProblemCode.OK) & (out["status"] == _core.LmStatus.CONVERGED)
                  & ~out["singular_h"] & out["refinement_converged"] & fitted)
     status, messages, warns = _batch_outcomes(out, Vs, Vd, fitted, opts, N)
-    log_nfa = out["log_nfa"] if noise_level is None and opts["min_inlier_ratio"] == 0.0 else np.full(B, np.nan)
     messages = list(messages)
     for b in range(B):
-        problem = _structure_problem(None if np.isnan(log_nfa[b]) else float(log_nfa[b]), int(out["scale_splits"][b]),
+        problem = _structure_problem(_computed(out["log_nfa"][b]), int(out["scale_splits"][b]),
                                      float(out["split_statistic"][b])) if fitted[b] else None
         if problem is not None:
             converged[b] = False
@@ -502,7 +505,7 @@ def fit_similarity_robust_batch(src, dst, src_cov=None, dst_cov=None, *, noise_l
                           covariance=read_only(out["covariance"]), covariance_apriori=read_only(out["covariance_apriori"]),
                           iterations=read_only(out["iterations"], None), status=read_only(status, None),
                           message=messages, warnings=warns, parameters="rigid" if rigid else "similarity",
-                          log_nfa=read_only(log_nfa), rival_log_nfa=read_only(out["rival_log_nfa"]),
+                          log_nfa=read_only(out["log_nfa"]), rival_log_nfa=read_only(out["rival_log_nfa"]),
                           scale_splits=read_only(out["scale_splits"], None),
                           split_statistic=read_only(out["split_statistic"]))
 

@@ -26,6 +26,7 @@
 #include <cstdint>
 #include <initializer_list>
 #include <limits>
+#include <optional>
 #include <utility>
 #include <vector>
 
@@ -624,17 +625,20 @@ class Ransac {
   // a-contrario log NFA, and ε is estimated from each best.
   Ransac(const Problem& p, const RobustOptions& opt, bool known, double eps2)
       : p_(p), opt_(opt), d_(pack(p)), m_(static_cast<size_t>(p.n)), best_m_(static_cast<size_t>(p.n)),
-        logdet_(static_cast<size_t>(p.n)), mask_(static_cast<size_t>(p.n)), previous_(static_cast<size_t>(p.n)),
-        known_(known), eps2_known_(eps2),
-        contrario_(d_, static_cast<int64_t>(std::ceil(opt.min_inlier_ratio * double(p.n)))) {
+        mask_(static_cast<size_t>(p.n)), previous_(static_cast<size_t>(p.n)), known_(known), eps2_known_(eps2) {
     // κ given: the κ-quantile score, whose scale estimates start from the κ(n − 3) smallest sizes;
-    // otherwise the a-contrario score, and they start from the 4 smallest (the sample and one)
+    // otherwise the a-contrario score (its background and log det M_α only where it scores), and
+    // they start from the 4 smallest (the sample and one)
     quantile_ = opt.min_inlier_ratio > 0.0;
     if (quantile_) {
       k_ = std::max<int64_t>(1, static_cast<int64_t>(std::ceil(opt.min_inlier_ratio * double(p.n - 3))));
       k_ = std::min<int64_t>(k_, std::max<int64_t>(p.n - 3, 1));
     } else {
       k_ = std::min<int64_t>(4, p.n);
+      if (!known) {
+        contrario_.emplace(d_, 4);
+        logdet_.resize(static_cast<size_t>(p.n));
+      }
     }
   }
 
@@ -673,7 +677,7 @@ class Ransac {
         ++local_optimisations;
         if (local_optimisation(lo, opt_.lo_steps, opt_.lo_gtol, nullptr).fitted) {
           const double lo_score = score_of(m_.data());
-          if (!known_ && !quantile_) record_optimum(lo_score);
+          if (scored_by_contrario()) record_optimum(lo_score);
           if (lo_score < best_score_) {
             take_best(lo, lo_score);
             update_needed();
@@ -698,25 +702,25 @@ class Ransac {
   }
 
   // ε unknown, from the model (R, t, s): while the set of its smallest sizes (robust_scale) is two
-  // populations (two_scales), the ML fit on the inner one; (R, t, s) receive the last model, the
-  // return value is the number of splits.
-  int separate_scales(double R[3][3], double t[3], double& s) {
+  // populations (two_scales), the ML fit on the inner one, at most kSplitRounds fits. (R, t, s)
+  // receive the last model and eps2 its robust_scale; the return value is the number of fits.
+  int separate_scales(double R[3][3], double t[3], double& s, double& eps2) {
     Model h = from_user(d_, R, t, s);
     int splits = 0;
     std::vector<double> y;
     std::vector<uint8_t> inner;
-    for (; splits < kSplitRounds; ++splits) {
+    for (;;) {
       mahalanobis_sizes(d_, h, m_.data());
-      const double thr = robust_scale(m_.data(), p_.n, k_, opt_.chi2, work_) * opt_.chi2;
-      y.clear();
-      for (int64_t i = 0; i < p_.n; ++i)
-        if (m_[static_cast<size_t>(i)] <= thr) y.push_back(m_[static_cast<size_t>(i)]);
+      eps2 = robust_scale(m_.data(), p_.n, k_, opt_.chi2, work_);
+      if (splits == kSplitRounds) break;
+      const double thr = eps2 * opt_.chi2;
+      for (int64_t i = 0; i < p_.n; ++i) mask_[static_cast<size_t>(i)] = m_[static_cast<size_t>(i)] <= thr;
+      masked_sizes(mask_, y);
       if (!two_scales(y, inner)) break;
       int64_t count = 0;
       for (int64_t i = 0, j = 0; i < p_.n; ++i) {
-        const bool in_set = m_[static_cast<size_t>(i)] <= thr;
-        mask_[static_cast<size_t>(i)] = in_set && inner[static_cast<size_t>(j)];
-        j += in_set;
+        if (!mask_[static_cast<size_t>(i)]) continue;
+        mask_[static_cast<size_t>(i)] = inner[static_cast<size_t>(j++)];
         count += mask_[static_cast<size_t>(i)];
       }
       if (count < 4) break;
@@ -727,6 +731,7 @@ class Ransac {
       fit_ml(g_.problem(p_), opt_.npar, opt_.max_iter, opt_.lo_gtol, 1, fr, &start);
       if (fr.info.code != kOk) break;
       h = from_user(d_, fr.R, fr.t, fr.s);
+      ++splits;
     }
     to_user(d_, h, R, t, s);
     return splits;
@@ -736,18 +741,11 @@ class Ransac {
   double split_statistic(const double R[3][3], const double t[3], double s, const std::vector<uint8_t>& mask) {
     mahalanobis_sizes(d_, from_user(d_, R, t, s), m_.data());
     std::vector<double> y;
-    for (int64_t i = 0; i < p_.n; ++i)
-      if (mask[static_cast<size_t>(i)]) y.push_back(m_[static_cast<size_t>(i)]);
+    masked_sizes(mask, y);
     std::vector<uint8_t> inner;
     double statistic = 0.0;
     two_scales(y, inner, &statistic);
     return statistic;
-  }
-
-  // ε² by robust_scale from the sizes of the model (R, t, s).
-  double scale_of(const double R[3][3], const double t[3], double s) {
-    mahalanobis_sizes(d_, from_user(d_, R, t, s), m_.data());
-    return robust_scale(m_.data(), p_.n, k_, opt_.chi2, work_);
   }
 
   bool have_best() const { return have_best_; }
@@ -790,7 +788,7 @@ class Ransac {
     Model lo = best_;
     if (local_optimisation(lo, opt_.lo_steps, opt_.lo_gtol, nullptr).fitted) {
       const double lo_score = score_of(m_.data());
-      if (!known_ && !quantile_) record_optimum(lo_score);
+      if (scored_by_contrario()) record_optimum(lo_score);
       if (lo_score <= best_score_) take_best(lo, lo_score);
     }
     update_needed();
@@ -803,7 +801,7 @@ class Ransac {
   // structure of few points is sampled for before a loose, meaningful one stops the search.
   void update_needed() {
     int64_t count = inliers_of(best_m_.data(), best_eps2_);
-    if (!known_ && !quantile_) {
+    if (scored_by_contrario()) {
       if (!(best_score_ < 0.0) || !(best_contrario_.point_gain > 0.0)) {
         needed_ = opt_.max_trials;
         return;
@@ -815,7 +813,16 @@ class Ransac {
   }
 
   void sizes_of(const Model& h) {
-    mahalanobis_sizes(d_, h, m_.data(), known_ || quantile_ ? nullptr : logdet_.data());
+    mahalanobis_sizes(d_, h, m_.data(), scored_by_contrario() ? logdet_.data() : nullptr);
+  }
+
+  bool scored_by_contrario() const { return !known_ && contrario_.has_value(); }
+
+  // The sizes m_ of the points in mask, in order, into y.
+  void masked_sizes(const std::vector<uint8_t>& mask, std::vector<double>& y) const {
+    y.clear();
+    for (int64_t i = 0; i < p_.n; ++i)
+      if (mask[static_cast<size_t>(i)]) y.push_back(m_[static_cast<size_t>(i)]);
   }
 
   std::vector<uint8_t> inlier_mask(const double* m, double eps2) const {
@@ -862,11 +869,15 @@ class Ransac {
                  : core_scale(m, p_.n, k_, opt_.chi2, chi2_3_truncated_mean(opt_.chi2), work_);
   }
 
-  // MSAC's Σ min(m_α, ε²c) (ε known), or the a-contrario log NFA of m with logdet_ (the sizes
-  // and log det M_α of the last sizes_of).
+  // MSAC's Σ min(m_α, ε²c) (ε known), the κ-quantile, or the a-contrario log NFA of m with
+  // logdet_ (the sizes and log det M_α of the last sizes_of; the whole score kept in
+  // last_contrario_ for take_best).
   double score_of(const double* m) {
     if (!known_ && quantile_) return kth_smallest(m, p_.n, k_, work_);
-    if (!known_) return contrario_(m, logdet_.data(), p_.n).log_nfa;
+    if (!known_) {
+      last_contrario_ = (*contrario_)(m, logdet_.data(), p_.n);
+      return last_contrario_.log_nfa;
+    }
     const double thr = eps2_known_ * opt_.chi2;
     double score = 0.0;
 #pragma omp simd reduction(+ : score)
@@ -880,7 +891,7 @@ class Ransac {
     best_score_ = score;
     std::copy(m_.begin(), m_.end(), best_m_.begin());
     best_eps2_ = eps2_of(best_m_.data());
-    if (!known_ && !quantile_) best_contrario_ = contrario_(m_.data(), logdet_.data(), p_.n);
+    if (scored_by_contrario()) best_contrario_ = last_contrario_;  // score is its log NFA
     best_inliers_ = inliers_of(best_m_.data(), best_eps2_);
   }
 
@@ -970,8 +981,8 @@ class Ransac {
   bool known_;
   bool quantile_ = false;
   double eps2_known_;
-  ContrarioScore contrario_;
-  Contrario best_contrario_;
+  std::optional<ContrarioScore> contrario_;  // the scale phase's score (ε unknown, κ not given)
+  Contrario last_contrario_, best_contrario_;
   std::vector<Optimum> optima_;
   int64_t k_ = 1;
   bool have_best_ = false;
@@ -1049,14 +1060,13 @@ inline void fit_robust(const Problem& p, const RobustOptions& opt, RobustResult&
   }
   scale.best_user(R0, t0, s0);
   double eps2;
-  Ransac ransac(p, opt, false, 0.0);
+  Ransac ransac(p, opt, true, 0.0);  // known once ε is taken (set_known); it never scores before
   if (opt.min_inlier_ratio > 0.0) {
     eps2 = scale.scale_of_best();
   } else {
     // on all points, while the model's inlier set is two populations, the fit on the inner one
     // (separate_scales); ε from the model left, by the growing set of its smallest sizes
-    res.scale_splits = ransac.separate_scales(R0, t0, s0);
-    eps2 = ransac.scale_of(R0, t0, s0);
+    res.scale_splits = ransac.separate_scales(R0, t0, s0, eps2);
   }
   // the known-ε sampling on all points with that ε, seeded with that model
   ransac.set_known(eps2);
