@@ -173,6 +173,19 @@ def fmt_time(t):
     return f"{t:.2f} s"
 
 
+def pyplot():
+    """matplotlib.pyplot on the Agg backend (files only), or None without matplotlib: the figure
+    of a report is then left out, not the run."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    return plt
+
+
 def write_report(res, out, stem, markdown, plot=None):
     """Finish a benchmark run: the load at its end into res, then out/<stem>.json, the figure
     (plot(res, out)) and out/<stem>.md (markdown(res)), which is also printed."""

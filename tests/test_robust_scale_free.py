@@ -15,32 +15,7 @@ from scipy.special import gammaln
 
 import sim3fit
 from sim3fit import _core, _core_testing
-from sim3fit.problems import random_problem
-
-
-def ray_covariances(points, across, ratio=10.0):
-    """Covariances elongated `ratio`:1 along each point's viewing ray from the origin."""
-    u = points / np.linalg.norm(points, axis=1, keepdims=True)
-    return across**2 * (np.eye(3) + (ratio**2 - 1.0) * u[:, :, None] * u[:, None, :])
-
-
-def stereo_like_scene(seed, n=200, fraction=0.8, across=0.005):
-    """The issue's scene: points 4–6 m in front of a camera, covariances elongated 10:1 along the
-    rays (σ = 5 mm across) in both sets, `fraction` of dst moved by 0.2–1 m across its ray."""
-    rng = np.random.default_rng(seed)
-    src = np.c_[rng.uniform(-1, 1, (n, 2)), rng.uniform(4, 6, n)]
-    R = Rotation.from_rotvec(rng.normal(size=3) * 0.2).as_matrix()
-    s, t = 1.1, np.array([0.1, -0.2, 0.3])
-    dst_true = s * src @ R.T + t
-    Vs, Vd = ray_covariances(src, across), ray_covariances(dst_true, across)
-    src_noisy = src + (np.linalg.cholesky(Vs) @ rng.normal(size=(n, 3, 1)))[..., 0]
-    dst = dst_true + (np.linalg.cholesky(Vd) @ rng.normal(size=(n, 3, 1)))[..., 0]
-    out = np.zeros(n, bool)
-    out[rng.choice(n, int(round(fraction * n)), replace=False)] = True
-    ray = dst_true[out] / np.linalg.norm(dst_true[out], axis=1, keepdims=True)
-    d = np.cross(ray, rng.normal(size=ray.shape))
-    dst[out] += rng.uniform(0.2, 1.0, out.sum())[:, None] * d / np.linalg.norm(d, axis=1, keepdims=True)
-    return src_noisy, dst, Vs, Vd, out, R
+from sim3fit.problems import random_problem, ray_problem
 
 
 def rotation_error(R, truth):
@@ -111,7 +86,8 @@ def test_two_scales_splits_mixtures_and_not_one_population():
 def test_the_issues_scene_is_solved_without_a_threshold(seed):
     """80 % blunders of 0.2–1 m across 10:1 ellipsoids, ε unknown: the κ = 0.3 quantile score gave
     40–49° and ~all 200 points as converged; the a-contrario score finds exactly the inliers."""
-    src, dst, Vs, Vd, out, R = stereo_like_scene(seed)
+    p, out = ray_problem(seed)
+    src, dst, Vs, Vd, R = p.src, p.dst, p.src_cov, p.dst_cov, p.truth.R
     known = sim3fit.fit_similarity_robust(src, dst, Vs, Vd, noise_level=1.0, seed=seed)
     r = sim3fit.fit_similarity_robust(src, dst, Vs, Vd, seed=seed)
     assert np.array_equal(r.inliers, ~out)

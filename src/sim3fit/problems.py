@@ -9,7 +9,8 @@ from scipy.spatial.transform import Rotation
 
 from .transform import Similarity
 
-__all__ = ["Problem", "random_covariances", "random_problem", "random_problems", "sample_noise", "add_blunders"]
+__all__ = ["Problem", "random_covariances", "random_problem", "random_problems", "sample_noise", "add_blunders",
+           "ray_problem"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -124,3 +125,33 @@ def add_blunders(rng, dst, src_cov, dst_cov, truth, fraction, *, noise=1.0, plac
     out = np.array(dst, dtype=float)
     out[mask] += (noise * size * np.sqrt(lam[np.arange(k_out), axis]))[:, None] * direction
     return out, mask
+
+
+def ray_covariances(points, across, ratio=10.0):
+    """(N, 3, 3) covariances of σ = `across` across each point's viewing ray from the origin and
+    `ratio`·σ along it, what a stereo or depth sensor gives."""
+    u = points / np.linalg.norm(points, axis=1, keepdims=True)
+    return across**2 * (np.eye(3) + (ratio**2 - 1.0) * u[:, :, None] * u[:, None, :])
+
+
+def ray_problem(rng, n=200, *, blunder_fraction=0.8, across=0.005, ratio=10.0, blunder_size=(0.2, 1.0)):
+    """The stereo-like scene of issue 25: n points 4–6 m in front of a camera at the origin (x, y
+    in ±1 m), dst = 1.1·R·src + (0.1, −0.2, 0.3) m with R a random rotation of ~0.35 rad, ray
+    covariances (:func:`ray_covariances`, σ = 5 mm across, 10:1) in both sets, absolute (ε = 1).
+    `blunder_fraction` of dst are moved by a uniform `blunder_size` (metres) across their rays.
+    Returns (Problem, blunder mask)."""
+    rng = np.random.default_rng(rng)
+    src_true = np.c_[rng.uniform(-1, 1, (n, 2)), rng.uniform(4, 6, n)]
+    R = Rotation.from_rotvec(rng.normal(size=3) * 0.2).as_matrix()
+    truth = Similarity(R, np.array([0.1, -0.2, 0.3]), 1.1)
+    dst_true = truth.apply(src_true)
+    Vs, Vd = ray_covariances(src_true, across, ratio), ray_covariances(dst_true, across, ratio)
+    src = src_true + (np.linalg.cholesky(Vs) @ rng.normal(size=(n, 3, 1)))[..., 0]
+    dst = dst_true + (np.linalg.cholesky(Vd) @ rng.normal(size=(n, 3, 1)))[..., 0]
+    out = np.zeros(n, bool)
+    out[rng.choice(n, int(round(blunder_fraction * n)), replace=False)] = True
+    ray = dst_true[out] / np.linalg.norm(dst_true[out], axis=1, keepdims=True)
+    d = np.cross(ray, rng.normal(size=ray.shape))
+    dst[out] += rng.uniform(*blunder_size, out.sum())[:, None] * d / np.linalg.norm(d, axis=1, keepdims=True)
+    return Problem(src=src, dst=dst, src_cov=Vs, dst_cov=Vd, truth=truth, src_true=src_true,
+                   dst_true=dst_true), out
