@@ -29,7 +29,7 @@ from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
 import sim3fit
-from common import fmt_time, interleaved, machine
+from common import fmt_time, interleaved, machine, pyplot
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from test_correlated import TRUTH, blocks, correlated_covariance  # noqa: E402  (the tests' network)
@@ -131,11 +131,8 @@ def write(out_dir, rows, cal, info):
               "correlated fit's: " + ", ".join(f"{v:.2f}" for v in cal["per-point variance over correlated variance"]),
               ""]
     (out_dir / "correlated.md").write_text("\n".join(lines))
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
+    plt = pyplot()
+    if plt is None:
         return
     fig, ax = plt.subplots(figsize=(6, 4))
     ns = [r["n"] for r in rows]

@@ -343,12 +343,8 @@ def markdown(res):
 
 
 def plot(res, out):
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
+    plt = common.pyplot()
+    if plt is None:
         return None
     scen = sorted({c["scenario"] for c in res["accuracy"]})
     fig, axes = plt.subplots(len(scen), 2, figsize=(11, 3.2 * len(scen)), squeeze=False)
