@@ -44,7 +44,7 @@ def parts(n):
         R0, t_0, s0, _ = correlated._per_point_start(sim3fit.fit_similarity, s_src, s_dst, side_s, side_d,
                                                      "similarity", None, 100)
         t2 = time.perf_counter()
-        fit = _core.fit_dense(s_src, s_dst, side_s.core, side_d.core, np.ascontiguousarray(R0), t_0, s0, 7, 100,
+        fit = _core.fit_dense(s_src, s_dst, side_s.core, side_d.core, side_s.factor, side_d.factor, np.ascontiguousarray(R0), t_0, s0, 7, 100,
                               0.0, *BLAS_LAPACK)
         t3 = time.perf_counter()
         rows.append({"n": n, "sides": label, "check_s": t1 - t0, "start_s": t2 - t1, "core_s": t3 - t2,

@@ -301,7 +301,7 @@ def test_the_reused_factor_gives_the_minimum(seed, src_kind):
         per_point = sim3fit.fit_similarity(src, dst, blocks(Vs), blocks(Vd))
         start = per_point.transform
     s_src, s_dst, side_s, side_d = _sides(src, dst, Vs, Vd)
-    run = _core.fit_dense(s_src, s_dst, side_s.core, side_d.core, start.R, start.t, start.s, 7, 100, 0.0,
+    run = _core.fit_dense(s_src, s_dst, side_s.core, side_d.core, side_s.factor, side_d.factor, start.R, start.t, start.s, 7, 100, 0.0,
                           *BLAS_LAPACK)
     assert run.sweeps > 0
     assert run.factorizations >= (2 if src_kind == "dense, far start" else 1)
@@ -314,6 +314,81 @@ def test_the_reused_factor_gives_the_minimum(seed, src_kind):
                             options=dict(gtol=1e-11, maxiter=2000))
     assert res.fun == pytest.approx(fit.cost, rel=1e-9) and fit.cost <= res.fun * (1 + 1e-12)
     assert fit.cost == pytest.approx(kron_cost(src, dst, Vs, Vd, fit.R, fit.t, fit.s), rel=1e-12)
+
+
+@pytest.mark.parametrize("dense_side", ["src", "dst"])
+def test_one_exact_set_takes_the_checks_factor(dense_side):
+    """With one set exact, Σ is the other set's (3N, 3N) matrix at every (R, s) (in its frame), and
+    the check's factor of it is Σ's: the fit factors nothing more, and finds what a fit that
+    factors for itself finds."""
+    from sim3fit import _core
+    from sim3fit._correlated import _sides
+    from sim3fit._validate import BLAS_LAPACK
+
+    rng = np.random.default_rng(11)
+    src, dst, Vs, Vd = correlated_problem(rng, n=15, noise=0.03, exact_src=dense_side == "dst")
+    if dense_side == "src":
+        Vd = 0.0
+    s_src, s_dst, side_s, side_d = _sides(src, dst, Vs, Vd)
+    dense = side_s if dense_side == "src" else side_d
+    assert dense.factor.shape == (45, 45)
+    start = sim3fit.fit_similarity(src, dst, method="isotropic").transform
+    runs = {}
+    for label, factors in (("adopted", (side_s.factor, side_d.factor)), ("own", (np.zeros(0), np.zeros(0)))):
+        runs[label] = _core.fit_dense(s_src, s_dst, side_s.core, side_d.core, *factors, start.R, start.t, start.s,
+                                      7, 100, 0.0, *BLAS_LAPACK)
+    assert runs["adopted"].factor_adopted and runs["adopted"].factorizations == 0
+    assert not runs["own"].factor_adopted and runs["own"].factorizations == 1
+    assert runs["adopted"].cost == pytest.approx(runs["own"].cost, rel=1e-12)
+    np.testing.assert_allclose(runs["adopted"].R, runs["own"].R, atol=1e-12)
+    np.testing.assert_allclose(runs["adopted"].t, runs["own"].t, atol=1e-12 * np.abs(dst).max())
+    fit = sim3fit.fit_similarity(src, dst, Vs, Vd)
+    assert fit.converged and fit.cost == pytest.approx(runs["own"].cost, rel=1e-12)
+
+
+def _dense_defect_twin(C):
+    """The check of dense_defect written plainly: the first worst asymmetric pair in row-major
+    order, and whether ½(C + Cᵀ) is positive definite by numpy's Cholesky of its equilibration."""
+    big = np.abs(C).max()
+    asym = np.abs(C / big - C.T / big)
+    flat = int(np.argmax(asym))  # numpy's argmax: the first maximum in row-major order
+    S = 0.5 * (C + C.T)
+    d = 1.0 / np.sqrt(np.diag(S))
+    try:
+        L = np.linalg.cholesky(S * np.outer(d, d))
+    except np.linalg.LinAlgError:
+        L = None
+    return asym.max(), divmod(flat, C.shape[0]), S, L
+
+
+def test_dense_check_against_its_numpy_twin():
+    """The core's tiled pass finds the asymmetry and the pair numpy finds (ties included, across
+    tiles), and its factor of a positive definite matrix is numpy's Cholesky factor."""
+    from sim3fit import _core
+    from sim3fit._validate import BLAS_LAPACK
+
+    rng = np.random.default_rng(5)
+    m = 3 * 70  # beyond one 64-wide tile
+    A = rng.standard_normal((m, m))
+    S = A @ A.T / m + 0.1 * np.eye(m)
+    for pairs in ([(150, 3), (5, 200)], [(100, 130), (7, 7 + 64 * 2), (66, 2)]):  # equal asymmetries
+        C = S.copy()
+        for i, j in pairs:
+            C[i, j] += 1e-6
+        worst, (i0, j0), _, _ = _dense_defect_twin(C)
+        found = _core.dense_defect(C, *BLAS_LAPACK)
+        assert found["defect"] == _core.DefectKind.ASYMMETRIC
+        assert (found["row"], found["col"]) == (i0, j0) and found["asymmetry"] == pytest.approx(worst, rel=1e-12)
+    C = S + 1e-12 * rng.standard_normal((m, m))  # asymmetric within rounding: passes, made symmetric
+    _, _, sym, L = _dense_defect_twin(C)
+    found = _core.dense_defect(C, *BLAS_LAPACK)
+    assert found["defect"] == _core.DefectKind.NONE
+    np.testing.assert_array_equal(found["symmetric"], sym)
+    np.testing.assert_allclose(np.triu(found["factor"]), L.T, atol=1e-12)  # LAPACK 'L', column-major
+    # singular and positive semi-definite: no defect, and no factor to reuse
+    B = rng.standard_normal((m, m - 5))
+    found = _core.dense_defect(B @ B.T, *BLAS_LAPACK)
+    assert found["defect"] == _core.DefectKind.NONE and found["factor"] is None
 
 
 # --- calibration: seeded Monte Carlo with correlated noise -----------------------------------------

@@ -16,7 +16,7 @@ using namespace sim3fit;
 
 namespace {
 
-CovarianceSide as_side(const CArray& V, const char* name, size_t n) {
+CovarianceSide as_side(const CArray& V, const char* name, size_t n, const CArray* factor = nullptr) {
   CovarianceSide s;
   if (V.size() == 0) return s;
   if (V.ndim() == 2 && V.shape(0) == 3 * n && V.shape(1) == 3 * n) {
@@ -27,6 +27,12 @@ CovarianceSide as_side(const CArray& V, const char* name, size_t n) {
     throw nb::value_error((std::string(name) + " must be (3N, 3N), (N, 3, 3) or empty").c_str());
   }
   s.data = V.data();
+  if (factor != nullptr && factor->size() != 0) {
+    if (s.kind != CovarianceSide::kDense || factor->ndim() != 2 || factor->shape(0) != 3 * n ||
+        factor->shape(1) != 3 * n)
+      throw nb::value_error((std::string(name) + "_factor must be empty or (3N, 3N) beside a (3N, 3N) " + name).c_str());
+    s.factor = factor->data();
+  }
   return s;
 }
 
@@ -49,10 +55,11 @@ void bind_dense(nb::module_& m) {
         const Lapack la = as_lapack(potrf, potrs, gemm);
         const size_t ms = static_cast<size_t>(m);
         NumpyArray sym = new_array({ms, ms});
+        NumpyArray factor = new_array({ms, ms});
         DenseDefect d;
         {
           nb::gil_scoped_release release;
-          d = dense_defect(C.data(), m, la, sym.data());
+          d = dense_defect(C.data(), m, la, sym.data(), factor.data());
         }
         nb::dict out;
         out["defect"] = static_cast<DefectKind>(d.kind);
@@ -62,20 +69,23 @@ void bind_dense(nb::module_& m) {
         out["asymmetry"] = d.size;
         out["zero"] = d.zero;
         out["symmetric"] = d.kind == kDefectNone ? nb::cast(sym) : nb::none();
+        out["factor"] = d.factored ? nb::cast(factor) : nb::none();
         return out;
       },
       nb::arg("C"), nb::arg("potrf"), nb::arg("potrs"), nb::arg("gemm"),
       "The check of one (3N, 3N) covariance: a dict of defect (DefectKind), row, col (the first non-finite "
       "entry, or the worst asymmetry), order (the first leading minor that is not positive, NOT_PSD), "
-      "asymmetry (of the largest entry), zero (all entries 0) and symmetric (1/2 (C + C^T), when no defect).");
+      "asymmetry (of the largest entry), zero (all entries 0), symmetric (1/2 (C + C^T), when no defect) and "
+      "factor (the Cholesky factor of symmetric equilibrated by its diagonal, LAPACK 'L' column-major, when it "
+      "is positive definite: fit_dense takes it as the factor of Sigma when the other set is exact; else None).");
 
   m.def(
       "fit_dense",
-      [](const CArray& src, const CArray& dst, const CArray& Vs, const CArray& Vd, const CArray& R0,
-         const CArray& t0, double s0, int npar, int max_iter, double gtol, const nb::capsule& potrf,
-         const nb::capsule& potrs, const nb::capsule& gemm) {
+      [](const CArray& src, const CArray& dst, const CArray& Vs, const CArray& Vd, const CArray& Vs_factor,
+         const CArray& Vd_factor, const CArray& R0, const CArray& t0, double s0, int npar, int max_iter, double gtol,
+         const nb::capsule& potrf, const nb::capsule& potrs, const nb::capsule& gemm) {
         const size_t n = src.shape(0);
-        const CovarianceSide vs = as_side(Vs, "Vs", n), vd = as_side(Vd, "Vd", n);
+        const CovarianceSide vs = as_side(Vs, "Vs", n, &Vs_factor), vd = as_side(Vd, "Vd", n, &Vd_factor);
         const Lapack la = as_lapack(potrf, potrs, gemm);
         Start start;
         for (int r = 0; r < 3; ++r)
@@ -93,10 +103,12 @@ void bind_dense(nb::module_& m) {
         out.dense = work;
         return out;
       },
-      nb::arg("src"), nb::arg("dst"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("R0"), nb::arg("t0"), nb::arg("s0"),
-      nb::arg("npar"), nb::arg("max_iter"), nb::arg("gtol"), nb::arg("potrf"), nb::arg("potrs"), nb::arg("gemm"),
+      nb::arg("src"), nb::arg("dst"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("Vs_factor"), nb::arg("Vd_factor"),
+      nb::arg("R0"), nb::arg("t0"), nb::arg("s0"), nb::arg("npar"), nb::arg("max_iter"), nb::arg("gtol"),
+      nb::arg("potrf"), nb::arg("potrs"), nb::arg("gemm"),
       "Method 3 with (3N, 3N) covariances from (R0, t0, s0): a Fit, with the factorizations of Sigma and the "
-      "sweeps of the split iteration it took.");
+      "sweeps of the split iteration it took. Vs_factor, Vd_factor: dense_defect's factor of a dense side, or "
+      "empty.");
 
   m.def(
       "dense_evaluate",

@@ -54,6 +54,8 @@ void bind_results(nb::module_& m) {
                    "the FNS run (Method 2, the rotation by FNS), or None")
       .def_prop_ro("factorizations", [](const CoreFit& f) { return f.dense.factorizations; },
                    "factorizations of Sigma (the (3N, 3N) fit; 0 otherwise)")
+      .def_prop_ro("factor_adopted", [](const CoreFit& f) { return f.dense.adopted; },
+                   "the (3N, 3N) fit took the check's factor of the dense set (the other exact) instead of factoring")
       .def_prop_ro("sweeps", [](const CoreFit& f) { return f.dense.sweeps; },
                    "sweeps of the split iteration (the (3N, 3N) fit; 0 otherwise)");
 }

@@ -32,7 +32,8 @@ the one LM of lm.hpp, started from the per-point fit with the diagonal blocks. A
 reused while the LM moves: Σ⁻¹b comes from the split iteration K0 z ← b − ΔK z on it (in the frame
 of the larger covariance, so that with one set exact it is exact), and Σ is factored afresh only
 when that converges slowly. Each factorisation is O(N³); typical fits need one or two
-(benchmarks/correlated.py).
+(benchmarks/correlated.py), and with one set exact none beyond the check's, whose factor of the
+dense matrix is Σ's there.
 """
 
 from __future__ import annotations
@@ -72,6 +73,8 @@ class _Side:
         # a checked dense matrix is exactly symmetric: the core reads either triangle
         a = cov.array if cov.is_dense else self.blocks
         self.core = _NO_COVARIANCE if self.kind == "zero" else np.ascontiguousarray(a)
+        # the check's factor, which the core takes as Σ's when the other set is exact
+        self.factor = cov.factor if self.kind == "dense" and cov.factor is not None else _NO_COVARIANCE
 
 
 def _sides(src, dst, src_cov, dst_cov):
@@ -130,9 +133,9 @@ def fit_similarity_correlated(src, dst, src_cov, dst_cov, *, per_point_fit, meth
     R0, t0, s0, texts = _per_point_start(per_point_fit, src, dst, src_side, dst_side, parameters, init, max_iter)
     for w in texts:
         _warnings.warn(w, GeometryWarning, stacklevel=3)
-    fit = _core.fit_dense(src, dst, src_side.core, dst_side.core, np.ascontiguousarray(R0),
-                                   np.ascontiguousarray(t0), float(s0), 6 if parameters != "similarity" else 7, int(max_iter),
-                                   float(gtol), *BLAS_LAPACK)
+    fit = _core.fit_dense(src, dst, src_side.core, dst_side.core, src_side.factor, dst_side.factor,
+                          np.ascontiguousarray(R0), np.ascontiguousarray(t0), float(s0),
+                          6 if parameters != "similarity" else 7, int(max_iter), float(gtol), *BLAS_LAPACK)
     if fit.info.code == ProblemCode.SINGULAR_START:
         raise ValueError(_SINGULAR_START)
     return fit, texts

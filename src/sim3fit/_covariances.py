@@ -29,7 +29,8 @@ class Covariance(tuple):
     "dense", whose array is the (3N, 3N) matrix (the argument as given until checked).
     ``checked``: the array has passed the defect checks (NaN, range, symmetry, PSD; a checked
     dense one is made exactly symmetric) — unchecked ones are left to the core, which checks what
-    it reads.
+    it reads. ``factor``: of a checked dense one that is positive definite, the check's Cholesky
+    factor (dense_covariance), which the dense fit reuses; else None.
 
     A tuple underneath, so that making one costs what a small fit can afford (~0.2 µs); it is
     compared by identity, like the arrays it holds would not be."""
@@ -40,6 +41,7 @@ class Covariance(tuple):
     array = property(itemgetter(2))
     checked = property(itemgetter(3))
     n = property(itemgetter(4))
+    factor = property(itemgetter(5))
     __eq__ = object.__eq__
     __ne__ = object.__ne__
     __hash__ = object.__hash__
@@ -76,7 +78,8 @@ class Covariance(tuple):
         if self[3]:
             return self
         if self[1] == "dense":
-            return _make(self[0], "dense", dense_covariance(self[2], self[0], self[4]), True, self[4])
+            symmetric, factor = dense_covariance(self[2], self[0], self[4])
+            return _make(self[0], "dense", symmetric, True, self[4], factor)
         return _make(self[0], self[1], checked_covariances(self[2], self[0]), True, self[4])
 
     def __repr__(self):
@@ -86,8 +89,8 @@ class Covariance(tuple):
 _tuple_new = tuple.__new__
 
 
-def _make(name, form, array, checked, n):
-    return _tuple_new(Covariance, (name, form, array, checked, n))
+def _make(name, form, array, checked, n, factor=None):
+    return _tuple_new(Covariance, (name, form, array, checked, n, factor))
 
 
 def per_point(name, a, checked=False):
@@ -126,8 +129,8 @@ def classify_pair(src_cov, dst_cov, n, names=("src_cov", "dst_cov"), dense=True,
     if (type(src_cov) is _ND and type(dst_cov) is _ND and not check and src_cov.dtype == _F64
             and dst_cov.dtype == _F64 and src_cov.shape == (n, 3, 3) and dst_cov.shape == (n, 3, 3)):
         # the common case, (N, 3, 3) float64 both, in a few tests (a small fit costs ~15 µs)
-        return (_tuple_new(Covariance, (names[0], "per_point", src_cov, False, n)),
-                _tuple_new(Covariance, (names[1], "per_point", dst_cov, False, n)))
+        return (_tuple_new(Covariance, (names[0], "per_point", src_cov, False, n, None)),
+                _tuple_new(Covariance, (names[1], "per_point", dst_cov, False, n, None)))
     a, b = names
     return (classify(src_cov, a, n, b, is_given(dst_cov), dense, check),
             classify(dst_cov, b, n, a, is_given(src_cov), dense, check))

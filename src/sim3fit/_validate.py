@@ -296,7 +296,11 @@ def dense_covariance(c, name, n):
     """c as a checked (3n, 3n) float64 array, made exactly symmetric (½(C + Cᵀ)): finite, of a usable
     size, symmetric and positive semi-definite to the per-point tolerances (relative to its largest
     entry: asymmetry ≤ 1e-9, smallest eigenvalue ≥ −1e-10, tested by one Cholesky factorisation of
-    C/max|C| + 1e-10·I). The check is the core's (dense.hpp: dense_defect)."""
+    C/max|C| + 1e-10·I). The check is the core's (dense.hpp: dense_defect).
+
+    Returns (the symmetric array, its Cholesky factor equilibrated by its diagonal or None):
+    where the matrix is positive definite the check's factorisation is that factor, which the dense
+    fit reuses when the other set is exact."""
     a = np.ascontiguousarray(_as_float_array(c, name))
     if a.shape != (3 * n, 3 * n):
         raise ValueError(f"{name} must be a scalar variance, (N,) variances, (N, 3) per-axis variances, (3, 3), "
@@ -319,7 +323,7 @@ def dense_covariance(c, name, n):
         detail = f" (smallest eigenvalue {ev:.3g} of its largest entry)" if ev is not None else ""
         raise ValueError(f"{name} is not positive semi-definite: its leading {k}×{k} block, through "
                          f"{_point(k - 1)}, has a negative eigenvalue beyond rounding{detail}")
-    return found["symmetric"]
+    return found["symmetric"], found["factor"]
 
 
 # --- the options every fit shares ----------------------------------------------------------------

@@ -44,13 +44,35 @@ struct Lapack {
 };
 
 // One set's covariance: none (exact points), one symmetric 3×3 block per point (n, 3, 3), or one
-// symmetric (3n, 3n) matrix, times `scale` (1/a², 1/b²: the normalising frame).
+// symmetric (3n, 3n) matrix, times `scale` (1/a², 1/b²: the normalising frame). A dense one may
+// carry `factor`: dense_defect's factor of it (or null).
 struct CovarianceSide {
   enum Kind { kZero, kBlocks, kDense };
   Kind kind = kZero;
   const double* data = nullptr;
   double scale = 1.0;
+  const double* factor = nullptr;
 };
+
+// F ← the unit-diagonal equilibration of the symmetric S (its lower triangle, column-major, which
+// is the upper one of the row-major storage), factored in place; false when S is not positive
+// definite with every pivot² above kPivotTol. d (m) receives 1/√S_ii.
+inline bool unit_cholesky(const double* S, int64_t m, const Lapack& la, double* F, double* d) {
+  for (int64_t i = 0; i < m; ++i) {
+    const double v = S[i * m + i];
+    if (!(v > 0.0) || !std::isfinite(v)) return false;
+    d[i] = 1.0 / std::sqrt(v);
+  }
+  for (int64_t i = 0; i < m; ++i)
+    for (int64_t j = i; j < m; ++j) F[i * m + j] = S[i * m + j] * d[i] * d[j];
+  char lo = 'L';
+  int mi = static_cast<int>(m), info = 0;
+  la.potrf(&lo, &mi, F, &mi, &info);
+  if (info != 0) return false;
+  for (int64_t i = 0; i < m; ++i)
+    if (!(F[i * m + i] * F[i * m + i] > kPivotTol)) return false;
+  return true;
+}
 
 // out (3n × k, column-major) += coef·(I⊗Q) S (I⊗Q)ᵀ X for one side S; `tmp` holds 6n·k doubles.
 inline void side_apply(const CovarianceSide& S, const Lapack& la, int64_t n, const double Q[3][3], double coef,
@@ -96,11 +118,27 @@ inline void side_apply(const CovarianceSide& S, const Lapack& la, int64_t n, con
 class SplitSolver {
  public:
   SplitSolver(const CovarianceSide& src, const CovarianceSide& dst, int64_t n, const Lapack& la, bool src_frame)
-      : n_(n), m_(3 * n), la_(la), src_frame_(src_frame), F_(src_frame ? src : dst), M_(src_frame ? dst : src) {}
+      : n_(n), m_(3 * n), la_(la), src_frame_(src_frame), F_(src_frame ? src : dst), M_(src_frame ? dst : src) {
+    adopt();
+  }
 
   int factorizations() const { return factorizations_; }
   int sweeps() const { return sweeps_; }
+  bool adopted() const { return adopted_ != nullptr; }
 
+
+ private:
+  // Take the check's factor of the fixed side (which must outlive the solver) as the factor of K
+  // when the moving side is zero: K is then F for every (R, σ), and the fit factors nothing.
+  void adopt() {
+    if (M_.kind != CovarianceSide::kZero || F_.kind != CovarianceSide::kDense || F_.factor == nullptr) return;
+    d_.resize(static_cast<size_t>(m_));
+    for (int64_t i = 0; i < m_; ++i) d_[i] = 1.0 / std::sqrt(F_.scale * F_.data[i * m_ + i]);
+    adopted_ = F_.factor;
+    have_factor_ = true;
+  }
+
+ public:
   // X (3n × k) ← Σ(R, σ)⁻¹ X; false when Σ is numerically singular.
   bool solve(const double R[3][3], double sigma, double* X, int k) {
     double Q[3][3];
@@ -132,23 +170,12 @@ class SplitSolver {
   bool factor(const double Q[3][3], double c) {
     ++factorizations_;
     have_factor_ = false;
+    adopted_ = nullptr;
     L_.assign(static_cast<size_t>(m_ * m_), 0.0);
     add_side(F_, identity(), 1.0);
     add_side(M_, Q, c);
     d_.resize(static_cast<size_t>(m_));
-    for (int64_t i = 0; i < m_; ++i) {
-      const double v = L_[i * m_ + i];
-      if (!(v > 0.0) || !std::isfinite(v)) return false;
-      d_[i] = 1.0 / std::sqrt(v);
-    }
-    for (int64_t i = 0; i < m_; ++i)
-      for (int64_t j = 0; j < m_; ++j) L_[i * m_ + j] *= d_[i] * d_[j];
-    char lo = 'L';
-    int mi = static_cast<int>(m_), info = 0;
-    la_.potrf(&lo, &mi, L_.data(), &mi, &info);
-    if (info != 0) return false;
-    for (int64_t i = 0; i < m_; ++i)
-      if (!(L_[i * m_ + i] * L_[i * m_ + i] > kPivotTol)) return false;
+    if (!unit_cholesky(L_.data(), m_, la_, L_.data(), d_.data())) return false;
     mat3_copy(Q, Q0_);
     c0_ = c;
     have_factor_ = true;
@@ -184,7 +211,7 @@ class SplitSolver {
       for (int64_t i = 0; i < m_; ++i) X[j * m_ + i] *= d_[i];
     char lo = 'L';
     int mi = static_cast<int>(m_), ki = k, info = 0;
-    la_.potrs(&lo, &mi, &ki, L_.data(), &mi, X, &mi, &info);
+    la_.potrs(&lo, &mi, &ki, const_cast<double*>(adopted_ ? adopted_ : L_.data()), &mi, X, &mi, &info);
     for (int j = 0; j < k; ++j)
       for (int64_t i = 0; i < m_; ++i) X[j * m_ + i] *= d_[i];
   }
@@ -264,6 +291,7 @@ class SplitSolver {
   std::vector<double> L_, d_, B_, R_, tmp_;
   double Q0_[3][3] = {{1, 0, 0}, {0, 1, 0}, {0, 0, 1}};
   double c0_ = 0.0;
+  const double* adopted_ = nullptr;
   bool have_factor_ = false;
   int factorizations_ = 0;
   int sweeps_ = 0;
@@ -415,18 +443,25 @@ inline void dense_frame(const double* x, int64_t n, double c[3], double& rms) {
 
 // What is wrong with one (3n, 3n) covariance, by the per-point tolerances of checks.hpp relative
 // to its largest entry: a non-finite entry (row, col), entries out of [kRangeMin, kRangeMax] in
-// size, asymmetry |C − Cᵀ| > kSymTol (row, col, size), or not positive semi-definite (an
-// eigenvalue below −kPsdTol: the Cholesky factorization of C/max|C| + kPsdTol·I fails; `order`
-// is the first leading minor that is not positive). `sym` (m × m) receives ½(C + Cᵀ) when it
-// passes (all zero: kind kDefectNone, zero = true).
+// size, asymmetry |C − Cᵀ| > kSymTol (row, col, size: the first worst pair in row-major order),
+// or not positive semi-definite (an eigenvalue below −kPsdTol: the Cholesky factorization of
+// C/max|C| + kPsdTol·I fails; `order` is the first leading minor that is not positive). `sym`
+// (m × m) receives ½(C + Cᵀ) when it passes (all zero: kind kDefectNone, zero = true).
+//
+// `factor` (m × m) is scratch, and receives what the dense fit would factor when one set is exact:
+// the Cholesky factor (LAPACK's 'L', column-major) of sym equilibrated by its diagonal. Where that
+// succeeds with every pivot² above kPivotTol, sym is positive definite, which passes the PSD test
+// without the shifted factorization (factored = true), and the fit takes this factor as its first
+// one (SplitSolver::adopt): one O(N³) factorization serves the check and the fit.
 struct DenseDefect {
   int kind = kDefectNone;
   int64_t row = -1, col = -1, order = 0;
   double size = 0.0;
   bool zero = false;
+  bool factored = false;
 };
 
-inline DenseDefect dense_defect(const double* C, int64_t m, const Lapack& la, double* sym) {
+inline DenseDefect dense_defect(const double* C, int64_t m, const Lapack& la, double* sym, double* factor) {
   DenseDefect d;
   double big = 0.0;
   for (int64_t i = 0; i < m * m; ++i) {
@@ -447,30 +482,39 @@ inline DenseDefect dense_defect(const double* C, int64_t m, const Lapack& la, do
     d.kind = kDefectRange;
     return d;
   }
+  // asymmetry and ½(C + Cᵀ), pair by pair (i < j) in tiles, so that C's rows and columns are both
+  // read from cache; ties go to the pair first in row-major order, as a row-major scan finds it
+  constexpr int64_t kTile = 64;
   double worst = 0.0;
-  for (int64_t i = 0; i < m; ++i)
-    for (int64_t j = 0; j < m; ++j) {
-      const double a = C[i * m + j], b = C[j * m + i];
-      const double asym = std::abs(a / big - b / big);
-      if (asym > worst) {
-        worst = asym;
-        d.row = i;
-        d.col = j;
-      }
-      sym[i * m + j] = 0.5 * (a + b);
-    }
+  for (int64_t I = 0; I < m; I += kTile)
+    for (int64_t J = I; J < m; J += kTile)
+      for (int64_t i = I; i < std::min(I + kTile, m); ++i)
+        for (int64_t j = std::max(J, i); j < std::min(J + kTile, m); ++j) {
+          const double a = C[i * m + j], b = C[j * m + i];
+          const double asym = std::abs(a / big - b / big);
+          if (asym > worst || (asym == worst && asym > 0.0 && (i < d.row || (i == d.row && j < d.col)))) {
+            worst = asym;
+            d.row = i;
+            d.col = j;
+          }
+          sym[i * m + j] = sym[j * m + i] = 0.5 * (a + b);
+        }
   if (worst > kSymTol) {
     d.kind = kDefectAsymmetric;
     d.size = worst;
     return d;
   }
   d.row = d.col = -1;
-  std::vector<double> shifted(static_cast<size_t>(m * m));
-  for (int64_t i = 0; i < m * m; ++i) shifted[i] = sym[i] / big;
-  for (int64_t i = 0; i < m; ++i) shifted[i * m + i] += kPsdTol;
+  std::vector<double> diag(static_cast<size_t>(m));
+  if (unit_cholesky(sym, m, la, factor, diag.data())) {
+    d.factored = true;
+    return d;
+  }
+  for (int64_t i = 0; i < m; ++i)
+    for (int64_t j = i; j < m; ++j) factor[i * m + j] = sym[i * m + j] / big + (i == j ? kPsdTol : 0.0);
   char lo = 'L';
   int mi = static_cast<int>(m), info = 0;
-  la.potrf(&lo, &mi, shifted.data(), &mi, &info);
+  la.potrf(&lo, &mi, factor, &mi, &info);
   if (info > 0) {
     d.kind = kDefectNotPsd;
     d.order = info;
@@ -478,10 +522,12 @@ inline DenseDefect dense_defect(const double* C, int64_t m, const Lapack& la, do
   return d;
 }
 
-// What the dense fit did: the factorizations of Σ and the sweeps of the split iteration.
+// What the dense fit did: the factorizations of Σ and the sweeps of the split iteration, and
+// whether it took the check's factor instead of factoring (one set exact).
 struct DenseWork {
   int factorizations = 0;
   int sweeps = 0;
+  bool adopted = false;
 };
 
 // Method 3 with (3N, 3N) covariances, by the LM of lm.hpp from `start` (the per-point fit with
@@ -509,6 +555,7 @@ inline void fit_dense(const double* src, const double* dst, int64_t n, Covarianc
   lm_minimise(eval, start.R, tau0, sigma0, opt, st);
   work.factorizations = eval.solver().factorizations();
   work.sweeps = eval.solver().sweeps();
+  work.adopted = eval.solver().adopted();
   res.info.iterations = st.iterations;
   res.info.status = st.status;
   res.info.nbad = st.acc[acc::NBAD];
