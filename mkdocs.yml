@@ -53,6 +53,8 @@ nav:
       - sim3fit.geodesy.helmert: api/helmert.md
       - sim3fit.geodesy: api/geodesy.md
       - sim3fit.geodesy.sinex: api/sinex.md
+      - sim3fit.geodesy.epochs: api/epochs.md
+      - sim3fit.geodesy.rates: api/rates.md
       - sim3fit.io: api/io.md
       - sim3fit.diagnostics: api/diagnostics.md
       - sim3fit.dask: api/dask.md

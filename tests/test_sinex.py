@@ -254,8 +254,8 @@ def two_solutions():
 def test_match_by_site_and_by_solution_number_where_a_site_has_several():
     a, b = two_solutions()
     with pytest.raises(ValueError, match=r"^3 unmatched station\(s\): TUBI A 1 \(only in a\.snx, line 8\), MERS A 1 "
-                                         r"\(only in a\.snx, line 14\), NEWS A 1 \(only in b\.snx, line 14\); pass "
-                                         r"allow_unmatched=True"):
+                                         r"\(no solution with its number in b\.snx; a\.snx, line 14\), NEWS A 1 "
+                                         r"\(only in b\.snx, line 14\); pass allow_unmatched=True"):
         match_sinex(a, b)
     pa, ca, pb, cb, ids, unmatched = match_sinex(a, b, allow_unmatched=True)
     assert ids == ("ISTA A", "KANT A", "MERS A 2") and len(unmatched) == 3
@@ -355,12 +355,24 @@ CORPUS_ERRORS = [
     ("info_not_positive_definite.snx", r"the normal matrix is not positive definite, so it has no inverse .* "
                                        r"parameter 2 \(line 9\)"),
     ("info_zero_diagonal.snx", r"line 11: the normal matrix \(INFO, line 19\) has diagonal -1 for parameter 4"),
+    # velocities (VELX, VELY, VELZ in m/y) and SOLUTION/EPOCHS
+    ("velocity_bad_unit.snx", r"line 20, columns 41-44 \(unit\): VELX is in 'mm/y'; expected m/y"),
+    ("velocity_duplicate.snx", r"line 21: a second VELX for station ISTA A 1 \(first on line 20\)"),
+    ("velocity_without_station.snx", r"line 26: velocity of station ANKR A 1, which has no STAX, STAY, STAZ"),
+    ("velocity_missing_diagonal.snx", r"line 20: parameter 10 \(VELX of station ISTA A 1\) has no diagonal entry"),
+    ("velocity_not_psd.snx", r"not positive semi-definite \(its leading block through VELY of station TUBI A 1"),
+    ("epochs_bad_fields.snx", r"line 5: a SOLUTION/EPOCHS row has 7 fields .* got 6"),
+    ("epochs_bad_epoch.snx", r"line 5, columns 17-28 \(epoch\): '08:4x1:00000' is not an epoch"),
+    ("epochs_end_before_start.snx", r"line 5: station ISTA A 1 ends \(07:181:00000\) before it starts"),
+    ("epochs_duplicate.snx", r"line 6: station ISTA A 1 is listed twice in SOLUTION/EPOCHS \(first on line 5\)"),
 ]
 CORPUS_OK = ["good_cova_l.snx", "good_cova_u.snx", "good_corr_u.snx", "good_info_l.snx", "ok_crlf.snx",
              "ok_gzip.snx.gz", "ok_fortran_d_exponent.snx", "ok_comments_blank_lines.snx", "ok_zeros_omitted.snx",
              # SINEX 2.10+ epochs (YYYY:DDD:SSSSS, later fields two columns right); free text in
              # FILE/COMMENT without the leading blank, as Bernese writes it, and in other unread blocks
              "ok_four_digit_year.snx", "ok_free_text_comment.snx"]
+# with velocities and SOLUTION/EPOCHS (tests/test_sinex_velocities.py compares them)
+CORPUS_VELOCITIES = ["ok_velocities.snx", "ok_velocities_info.snx", "ok_velocities_four_digit_year.snx"]
 
 
 @pytest.mark.parametrize("name,match", CORPUS_ERRORS, ids=[c[0] for c in CORPUS_ERRORS])
@@ -374,7 +386,7 @@ def test_corpus_errors_name_the_file_and_the_line(name, match):
 
 
 def test_corpus_is_complete():
-    named = {c[0] for c in CORPUS_ERRORS} | set(CORPUS_OK)
+    named = {c[0] for c in CORPUS_ERRORS} | set(CORPUS_OK) | set(CORPUS_VELOCITIES)
     assert {p.name for p in CORPUS.iterdir() if p.name != "README.md"} == named
 
 
@@ -430,33 +442,37 @@ def test_fuzz_bytes_after_a_header(data):
     check_result_or_value_error(b"%=SNX 2.02\n" + data)
 
 
-@st.composite
-def mutated(draw):
-    """A valid file with a few line-level and character-level changes."""
-    lines = draw(st.sampled_from([GOOD, GOOD_INFO, GOOD_YYYY, GOOD_FREE_TEXT])).split("\n")
-    for _ in range(draw(st.integers(1, 4))):
-        op = draw(st.sampled_from(["delete", "duplicate", "swap", "char", "truncate", "blank"]))
-        i = draw(st.integers(0, len(lines) - 1))
-        if op == "delete" and len(lines) > 1:
-            del lines[i]
-        elif op == "duplicate":
-            lines.insert(i, lines[i])
-        elif op == "swap":
-            j = draw(st.integers(0, len(lines) - 1))
-            lines[i], lines[j] = lines[j], lines[i]
-        elif op == "char" and lines[i]:
-            k = draw(st.integers(0, len(lines[i]) - 1))
-            c = draw(st.sampled_from(list("0123456789 .-+EDx*%\t\x00é") + ["", "  "]))
-            lines[i] = lines[i][:k] + c + lines[i][k + 1:]
-        elif op == "truncate":
-            lines[i] = lines[i][:draw(st.integers(0, 80))]
-        elif op == "blank":
-            lines[i] = ""
-    return "\n".join(lines)
+def mutations(texts, characters):
+    """A strategy: one of ``texts`` with a few line-level and character-level changes."""
+
+    @st.composite
+    def mutated(draw):
+        lines = draw(st.sampled_from(texts)).split("\n")
+        for _ in range(draw(st.integers(1, 4))):
+            op = draw(st.sampled_from(["delete", "duplicate", "swap", "char", "truncate", "blank"]))
+            i = draw(st.integers(0, len(lines) - 1))
+            if op == "delete" and len(lines) > 1:
+                del lines[i]
+            elif op == "duplicate":
+                lines.insert(i, lines[i])
+            elif op == "swap":
+                j = draw(st.integers(0, len(lines) - 1))
+                lines[i], lines[j] = lines[j], lines[i]
+            elif op == "char" and lines[i]:
+                k = draw(st.integers(0, len(lines[i]) - 1))
+                c = draw(st.sampled_from(list(characters) + ["", "  "]))
+                lines[i] = lines[i][:k] + c + lines[i][k + 1:]
+            elif op == "truncate":
+                lines[i] = lines[i][:draw(st.integers(0, 80))]
+            elif op == "blank":
+                lines[i] = ""
+        return "\n".join(lines)
+
+    return mutated()
 
 
 @FUZZ
-@given(mutated())
+@given(mutations([GOOD, GOOD_INFO, GOOD_YYYY, GOOD_FREE_TEXT], "0123456789 .-+EDx*%\t\x00é"))
 def test_fuzz_mutated_files(text):
     check_result_or_value_error(text)
     check_result_or_value_error(text.encode("utf-8"))

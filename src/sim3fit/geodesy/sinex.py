@@ -8,14 +8,17 @@ small solutions (for tests and examples):
   site code 15–18, point code 20–21, solution number 23–26, epoch 28–39 as YY:DDD:SSSSS, unit
   41–44, constraint code 46, estimate 48–68, standard deviation 70–80; a row whose epoch has a
   four-digit year, YYYY:DDD:SSSSS as SINEX 2.10 and later write it, has the epoch at 28–41 and
-  every later field two columns to the right); rows of other types (VELX, ..., XPO, LOD, ...)
-  are counted and not used;
+  every later field two columns to the right); VELX, VELY, VELZ rows (unit ``m/y``, the same
+  layout) are the velocities when every station has all three, and counted among the unused
+  parameters otherwise; rows of other types (XPO, LOD, ...) are counted and not used;
 * ``+SOLUTION/MATRIX_ESTIMATE {L|U} {COVA|CORR|INFO}`` (row index 2–6, column index 8–12, up to
   three values at 14–34, 36–56, 58–78; missing entries are zero): COVA is the covariance; CORR
   has the standard deviations on the diagonal and the correlations off it; INFO is the normal
   matrix N, inverted here over *all* the parameters (the stations' block of N⁻¹, not the inverse
   of N's station block);
-* ``+SOLUTION/STATISTICS``: the ``VARIANCE FACTOR`` s0.
+* ``+SOLUTION/STATISTICS``: the ``VARIANCE FACTOR`` s0;
+* ``+SOLUTION/EPOCHS`` (optional): each station solution's data start and end, its validity
+  interval (blank-separated: site, point, solution, technique, start, end, mean epoch).
 
 The variance factor (SINEX 2.02, Appendix II, eq. (9): K = s0·N⁻¹; Appendix I: the same factor
 scales MATRIX_ESTIMATE and the standard deviations of ESTIMATE). COVA and CORR hold K itself and
@@ -25,7 +28,8 @@ diagonal; where they disagree (some producers scale one and not the other, e.g. 
 whose STD_DEV column carries sqrt(s0) and whose matrices do not) the solution carries a warning
 saying so, and the matrix is still used as written.
 
-Units: coordinates in metres (unit ``m``, the only one accepted for STA*), covariances in m².
+Units: coordinates in metres (unit ``m``, the only one accepted for STA*), velocities in metres
+per year (``m/y``, the only one accepted for VEL*), covariances in m², m²/y, m²/y².
 Layout of the covariance (3N, 3N): point-major, rows 3α..3α+2 are X, Y, Z of station α, stations
 in the order of their first STAX/STAY/STAZ row; the form ``fit_similarity`` takes.
 
@@ -55,11 +59,14 @@ import scipy.linalg as sla
 from .. import _core
 from .._numbers import parse_number
 from .._validate import RANGE_MAX, RANGE_MIN, OptionError, _as_float_array
+from .epochs import StationStates, _pair_rows, decimal_year
 
 __all__ = ["SinexSolution", "SinexParameter", "SinexWarning", "read_sinex", "parse_sinex", "match_sinex",
            "diagonal_blocks", "station_parameters", "write_sinex"]
 
 STATION_TYPES = ("STAX", "STAY", "STAZ")
+VELOCITY_TYPES = ("VELX", "VELY", "VELZ")
+_UNITS = {"STA": "m", "VEL": "m/y"}
 MATRIX_KINDS = ("COVA", "CORR", "INFO")
 
 # Tolerances: asymmetry/negative eigenvalues relative to the largest entry (as fit_similarity's),
@@ -77,7 +84,9 @@ class SinexWarning(UserWarning):
 
 @dataclass(frozen=True, eq=False)
 class SinexSolution:
-    """The station positions of a SINEX solution and their full covariance.
+    """The station positions of a SINEX solution and their full covariance, and the velocities
+    where the file has them: :meth:`states` gives positions and velocities as
+    :class:`~sim3fit.geodesy.epochs.StationStates`.
 
     Attributes
     ----------
@@ -90,9 +99,18 @@ class SinexSolution:
     variance_factor : s0 of SOLUTION/STATISTICS, or None.
     matrix_kind, triangle : "COVA"/"CORR"/"INFO" and "L"/"U" (None without a matrix).
     lines : the 1-based line of each station's first row in SOLUTION/ESTIMATE.
-    other_parameters : ((type, count), ...) of the parameters read but not used (VELX, XPO, ...).
+    other_parameters : ((type, count), ...) of the parameters read but not used (XPO, ...;
+        VELX, VELY, VELZ when not every station has all three).
     warnings : what the reader noticed and took as written (also issued as SinexWarning).
     source : the file's name as given.
+    velocities : (N, 3) VELX, VELY, VELZ [m/y], read-only, or None (not every station has them).
+    velocity_std_devs : (N, 3) their STD_DEV column [m/y], or None.
+    pv_covariance : (6N, 6N) over the positions, then the velocities (sim3fit.geodesy.epochs)
+        [m², m²/y, m²/y²], read-only, or None without velocities; ``covariance`` is its leading
+        (3N, 3N) block.
+    validity : per station, (data start, data end) of SOLUTION/EPOCHS (datetime, None where the
+        file writes 00:000:00000), None for a station the block does not list; None without
+        the block.
     """
 
     sites: tuple
@@ -109,12 +127,38 @@ class SinexSolution:
     other_parameters: tuple = ()
     warnings: tuple = ()
     source: str = "<memory>"
+    velocities: np.ndarray | None = None
+    velocity_std_devs: np.ndarray | None = None
+    pv_covariance: np.ndarray | None = None
+    validity: tuple | None = None
 
     def __post_init__(self):
-        for name in ("points", "covariance", "std_devs"):
+        for name in ("points", "covariance", "std_devs", "velocities", "velocity_std_devs", "pv_covariance"):
+            if getattr(self, name) is None:
+                continue
             a = np.array(getattr(self, name), dtype=float)
             a.setflags(write=False)
             object.__setattr__(self, name, a)
+
+    @property
+    def epoch_years(self) -> np.ndarray:
+        """(N,) the stations' epochs as decimal years (sim3fit.geodesy.epochs); ValueError where a
+        station has none (00:000:00000)."""
+        missing = [i for i, e in enumerate(self.epochs) if e is None]
+        if missing:
+            i = missing[0]
+            raise ValueError(f"{self.source}: line {self.lines[i]}: station {self.ids[i]} has no epoch "
+                             "(00:000:00000), so its position cannot be moved in time")
+        return np.array([decimal_year(e) for e in self.epochs])
+
+    def states(self) -> StationStates:
+        """The positions and velocities at the stations' epochs, with their (6N, 6N) covariance."""
+        if self.velocities is None:
+            counted = {t: c for t, c in self.other_parameters if t in VELOCITY_TYPES}
+            how = (f" (it has {', '.join(f'{c} {t}' for t, c in counted.items())} rows, not all three for every "
+                   "station)" if counted else "")
+            raise ValueError(f"{self.source}: no velocities (VELX, VELY, VELZ of every station){how}")
+        return StationStates(self.points, self.velocities, self.epoch_years, self.pv_covariance, self.ids)
 
     def __len__(self):
         return self.points.shape[0]
@@ -194,7 +238,7 @@ def _title(text):
 
 # The blocks whose lines the reader interprets: their lines must follow the format strictly. The
 # lines of other blocks are not read, so they may hold free text (FILE/COMMENT of Bernese files).
-_READ_BLOCKS = ("SOLUTION/ESTIMATE", "SOLUTION/MATRIX_ESTIMATE", "SOLUTION/STATISTICS")
+_READ_BLOCKS = ("SOLUTION/ESTIMATE", "SOLUTION/MATRIX_ESTIMATE", "SOLUTION/STATISTICS", "SOLUTION/EPOCHS")
 _BLOCK_TITLE = re.compile(r"[A-Z0-9_]+/[A-Z0-9_/]+")
 
 
@@ -350,6 +394,7 @@ class _Estimates:
     def __init__(self, block, source):
         self.index_line = {}  # parameter index -> line
         self.stations = {}  # (site, point, solution) -> {type: (index, value, std, line, epoch)}
+        self.velocities = {}  # the same for VELX, VELY, VELZ
         self.order = []
         self.other = {}
         for no, text in block.rows:
@@ -364,7 +409,7 @@ class _Estimates:
             ptype = _field(text, "type")
             if not ptype:
                 raise ValueError(f"{source}: line {no}, columns 8-13 (parameter type): an empty field")
-            if ptype not in STATION_TYPES:
+            if ptype not in STATION_TYPES and ptype not in VELOCITY_TYPES:
                 self.other[ptype] = self.other.get(ptype, 0) + 1
                 continue
             shift = 2 if _EPOCH_4.fullmatch(text[27:41]) else 0  # the four-digit year of SINEX 2.10+
@@ -379,16 +424,19 @@ class _Estimates:
             key = (site, _field(text, "point") or "-", _field(text, "solution") or "-")
             epoch = _epoch(text[27:39 + shift], source, no, f"28-{39 + shift}")
             unit = text[40 + shift:44 + shift].strip()
-            if unit != "m":
+            expected = _UNITS[ptype[:3]]
+            if unit != expected:
                 raise ValueError(f"{source}: line {no}, columns {41 + shift}-{44 + shift} (unit): {ptype} is in "
-                                 f"{unit!r}; expected m")
+                                 f"{unit!r}; expected {expected}")
             value = _number(text[47 + shift:68 + shift], source, no, f"{48 + shift}-{68 + shift}", "estimate")
             std = _number(text[69 + shift:], source, no, f"{70 + shift}-{80 + shift}", "standard deviation",
                           minimum=0.0)
-            if key not in self.stations:
-                self.stations[key] = {}
-                self.order.append(key)
-            comps = self.stations[key]
+            table = self.stations if ptype in STATION_TYPES else self.velocities
+            if key not in table:
+                table[key] = {}
+                if table is self.stations:
+                    self.order.append(key)
+            comps = table[key]
             if ptype in comps:
                 raise ValueError(f"{source}: line {no}: a second {ptype} for station {' '.join(key)} (first on line "
                                  f"{comps[ptype][3]})")
@@ -412,6 +460,28 @@ def _station_rows(est, source):
         out.append((key, [comps[t][0] for t in STATION_TYPES], [comps[t][1] for t in STATION_TYPES],
                     [comps[t][2] for t in STATION_TYPES], comps["STAX"][4], first))
     return out
+
+
+def _velocity_rows(est, source):
+    """(indices (N, 3), values (N, 3), stds (N, 3)) of every station's VELX, VELY, VELZ, in the
+    stations' order — or None, with the rows counted among the unused parameters, unless every
+    station has all three (a velocity field covers the whole solution or is not one)."""
+    vel = est.velocities
+    for key in vel:
+        if key not in est.stations:
+            row = min(c[3] for c in vel[key].values())
+            raise ValueError(f"{source}: line {row}: velocity of station {' '.join(key)}, which has no STAX, STAY, "
+                             "STAZ")
+    complete = bool(vel) and all(key in vel and len(vel[key]) == 3 for key in est.order)
+    if not complete:
+        for comps in vel.values():
+            for t in comps:
+                est.other[t] = est.other.get(t, 0) + 1
+        return None
+    rows = [[vel[key][t] for t in VELOCITY_TYPES] for key in est.order]
+    return (np.array([[c[0] for c in r] for r in rows], dtype=np.int64),
+            np.array([[c[1] for c in r] for r in rows], dtype=float),
+            np.array([[c[2] for c in r] for r in rows], dtype=float))
 
 
 def _variance_factor(blocks, source):
@@ -539,21 +609,25 @@ def _first_failing_pivot(M):
 
 
 def _describe_param(stations, k):
-    key = stations[k // 3][0]
-    return f"{STATION_TYPES[k % 3]} of station {' '.join(key)}"
+    """Parameter k of the stations' (3N) positions, then (3N) velocities."""
+    n = len(stations)
+    key = stations[(k % (3 * n)) // 3][0]
+    types = STATION_TYPES if k < 3 * n else VELOCITY_TYPES
+    return f"{types[k % 3]} of station {' '.join(key)}"
 
 
-def _station_matrix(block, source, est, stations):
-    """The stations' (3N, 3N) covariance from the matrix block [m²], with the block's kind and
-    triangle."""
+def _station_matrix(block, source, est, stations, velocity_index=None):
+    """The stations' (3N, 3N) covariance from the matrix block [m², m²/y, m²/y²] — (6N, 6N) over
+    positions then velocities with velocity_index (N, 3) — with the block's kind and triangle."""
     words = block.title.split()
     if len(words) != 3 or words[1] not in ("L", "U") or words[2] not in MATRIX_KINDS:
         raise ValueError(f"{source}: line {block.line}: the matrix block must be titled SOLUTION/MATRIX_ESTIMATE "
                          f"L|U COVA|CORR|INFO, got +{block.title}")
     triangle, kind = words[1], words[2]
     r, c, v = _matrix_entries(block, source, triangle, est.index_line)
-    n = len(stations)
     sta_index = np.array([i for s in stations for i in s[1]], dtype=np.int64)  # (3N,) parameter indices
+    if velocity_index is not None:
+        sta_index = np.concatenate([sta_index, velocity_index.reshape(-1)])  # (6N,)
     if kind == "INFO":
         all_index = np.array(sorted(est.index_line), dtype=np.int64)
         pos = np.full(int(all_index.max()) + 1, -1, dtype=np.int64)
@@ -561,8 +635,8 @@ def _station_matrix(block, source, est, stations):
         m = all_index.size
     else:
         pos = np.full(max(est.index_line) + 1, -1, dtype=np.int64)
-        pos[sta_index] = np.arange(3 * n)
-        m = 3 * n
+        pos[sta_index] = np.arange(sta_index.size)
+        m = sta_index.size
     pr, pc = pos[r], pos[c]
     keep = (pr >= 0) & (pc >= 0)
     pr, pc, v = pr[keep], pc[keep], v[keep]
@@ -607,8 +681,8 @@ def _station_matrix(block, source, est, stations):
                              f"failing pivot is at parameter {p} (line {est.index_line[p]})")
         cf = (Lf, True)
         cols_sta = np.array([inv_order[int(p)] for p in sta_index], dtype=np.int64)
-        E = np.zeros((m, 3 * n))
-        E[cols_sta, np.arange(3 * n)] = isd[cols_sta]
+        E = np.zeros((m, sta_index.size))
+        E[cols_sta, np.arange(sta_index.size)] = isd[cols_sta]
         X = sla.cho_solve(cf, E, check_finite=False)
         M = X[cols_sta] * isd[cols_sta][:, None]
         M = 0.5 * (M + M.T)
@@ -655,7 +729,7 @@ def _check_psd(M, source, block, stations):
     if fail is not None:
         raise ValueError(f"{source}: +{block.title} (line {block.line}): the covariance of the stations is not "
                          f"positive semi-definite (its leading block through {_describe_param(stations, fail)}, "
-                         f"line {stations[fail // 3][5]}, has a negative eigenvalue)")
+                         f"line {stations[(fail % (3 * len(stations))) // 3][5]}, has a negative eigenvalue)")
 
 
 def _std_warning(cov, stds, vf):
@@ -681,6 +755,37 @@ def _std_warning(cov, stds, vf):
     return text + ". The matrix is used as written"
 
 
+def _solution_epochs(blocks, source, stations):
+    """Per station, (data start, data end) of SOLUTION/EPOCHS (datetime or None for 00:000:00000),
+    or None for a station the block does not list; None when the file has no such block. A row:
+    site code, point code, solution number, technique, start, end, mean epoch (blank separated)."""
+    found = blocks.get("SOLUTION/EPOCHS", [])
+    if not found:
+        return None
+    if len(found) > 1:
+        raise ValueError(f"{source}: line {found[1].line}: a second +SOLUTION/EPOCHS block (first on line "
+                         f"{found[0].line})")
+    table = {}
+    for no, text in found[0].rows:
+        spans = [(m.group(), f"{m.start() + 1}-{m.end()}") for m in re.finditer(r"\S+", text)]
+        words = [w for w, _ in spans]
+        if len(words) != 7:
+            raise ValueError(f"{source}: line {no}: a SOLUTION/EPOCHS row has 7 fields (site, point, solution, "
+                             f"technique, data start, data end, mean epoch), got {len(words)}")
+        key = (words[0], words[1], words[2])
+        if key in table:
+            raise ValueError(f"{source}: line {no}: station {' '.join(key)} is listed twice in SOLUTION/EPOCHS "
+                             f"(first on line {table[key][2]})")
+        start = _epoch(words[4], source, no, spans[4][1])
+        end = _epoch(words[5], source, no, spans[5][1])
+        _epoch(words[6], source, no, spans[6][1])
+        if start is not None and end is not None and end < start:
+            raise ValueError(f"{source}: line {no}: station {' '.join(key)} ends ({words[5]}) before it starts "
+                             f"({words[4]})")
+        table[key] = (start, end, no)
+    return tuple((table[s[0]][0], table[s[0]][1]) if s[0] in table else None for s in stations)
+
+
 def parse_sinex(data, source="<data>", *, allow_no_matrix=False) -> SinexSolution:
     """The station positions and covariance of a SINEX file's contents (bytes, gzip-compressed or
     not, or str). See :func:`read_sinex`."""
@@ -701,6 +806,8 @@ def parse_sinex(data, source="<data>", *, allow_no_matrix=False) -> SinexSolutio
     if not stations:
         raise ValueError(f"{source}: line {found[0].line}: SOLUTION/ESTIMATE has no station coordinates "
                          "(STAX, STAY, STAZ)")
+    velocity = _velocity_rows(est, source)
+    velocity_index, velocities, velocity_stds = velocity if velocity is not None else (None, None, None)
     vf = _variance_factor(blocks, source)
     mats = blocks.get("SOLUTION/MATRIX_ESTIMATE", [])
     notes = []
@@ -708,6 +815,7 @@ def parse_sinex(data, source="<data>", *, allow_no_matrix=False) -> SinexSolutio
         raise ValueError(f"{source}: line {mats[1].line}: a second +SOLUTION/MATRIX_ESTIMATE block (first on line "
                          f"{mats[0].line}); expected one")
     stds = np.array([s[3] for s in stations], dtype=float)
+    all_stds = stds if velocity is None else np.concatenate([stds.reshape(-1), velocity_stds.reshape(-1)])
     points = np.array([s[2] for s in stations], dtype=float)
     big = float(np.abs(points).max())
     if big > RANGE_MAX:
@@ -716,7 +824,7 @@ def parse_sinex(data, source="<data>", *, allow_no_matrix=False) -> SinexSolutio
                          f"{big:.3g} m, beyond what float64 can square safely")
     if mats:
         with np.errstate(all="ignore"):
-            cov, kind, triangle = _station_matrix(mats[0], source, est, stations)
+            cov, kind, triangle = _station_matrix(mats[0], source, est, stations, velocity_index)
             if kind == "INFO" and vf is not None:
                 cov = vf * cov  # K = s0·N⁻¹ (SINEX 2.02, Appendix II, eq. (9))
         size = _size_failure(cov)
@@ -726,12 +834,12 @@ def parse_sinex(data, source="<data>", *, allow_no_matrix=False) -> SinexSolutio
                              "products and inverses over- or underflow")
         if kind != "INFO":
             _check_psd(cov, source, mats[0], stations)
-        w = _std_warning(cov, stds, vf)
+        w = _std_warning(cov, all_stds, vf)
         if w:
             notes.append(w)
     elif allow_no_matrix:
         with np.errstate(over="ignore"):
-            cov = np.diag((stds ** 2).reshape(-1))
+            cov = np.diag((all_stds ** 2).reshape(-1))
         size = float(cov.max())
         if not (size == 0.0 or RANGE_MIN <= size <= RANGE_MAX):
             raise ValueError(f"{source}: the standard deviations of SOLUTION/ESTIMATE give variances of size "
@@ -743,6 +851,10 @@ def parse_sinex(data, source="<data>", *, allow_no_matrix=False) -> SinexSolutio
         raise OptionError(f"{source}: no +SOLUTION/MATRIX_ESTIMATE block, so no covariance of the stations "
                           "({how} to use the standard deviations of SOLUTION/ESTIMATE alone, without "
                           "correlations)", "allow_no_matrix")
+    n3 = 3 * len(stations)
+    pv_cov = cov if velocity is not None else None
+    if pv_cov is not None:
+        cov = pv_cov[:n3, :n3]
     for w in notes:
         _warnings.warn(f"{source}: {w}", SinexWarning, stacklevel=3)
     return SinexSolution(
@@ -751,7 +863,8 @@ def parse_sinex(data, source="<data>", *, allow_no_matrix=False) -> SinexSolutio
         points=points, covariance=cov, std_devs=stds,
         variance_factor=vf, matrix_kind=kind, triangle=triangle, lines=tuple(s[5] for s in stations),
         other_parameters=tuple(sorted(est.other.items())), warnings=tuple(f"{source}: {w}" for w in notes),
-        source=source)
+        source=source, velocities=velocities, velocity_std_devs=velocity_stds, pv_covariance=pv_cov,
+        validity=_solution_epochs(blocks, source, stations))
 
 
 def read_sinex(path, *, allow_no_matrix=False) -> SinexSolution:
@@ -779,50 +892,16 @@ def read_sinex(path, *, allow_no_matrix=False) -> SinexSolution:
 
 # --- pairing two solutions -----------------------------------------------------------------------
 
-def _pairs(a: SinexSolution, b: SinexSolution):
-    """(rows_a, rows_b, ids, unmatched) by the rule of match_sinex."""
-    def groups(sol):
-        g = {}
-        for row, key in enumerate(zip(sol.sites, sol.point_codes)):
-            g.setdefault(key, []).append(row)
-        return g
-
-    ga, gb = groups(a), groups(b)
-    rows_a, rows_b, ids, unmatched = [], [], [], []
-
-    def describe(sol, row):
-        return f"{sol.ids[row]} (only in {sol.source}, line {sol.lines[row]})"
-
-    for key, ra in ga.items():
-        rb = gb.get(key, [])
-        if len(ra) == 1 and len(rb) == 1:
-            rows_a.append(ra[0])
-            rows_b.append(rb[0])
-            ids.append(f"{key[0]} {key[1]}")
-            continue
-        by_number = {b.solution_numbers[r]: r for r in rb}
-        for r in ra:
-            other = by_number.pop(a.solution_numbers[r], None)
-            if other is None:
-                unmatched.append(describe(a, r))
-            else:
-                rows_a.append(r)
-                rows_b.append(other)
-                ids.append(f"{key[0]} {key[1]} {a.solution_numbers[r]}")
-        unmatched.extend(describe(b, r) for r in by_number.values())
-    unmatched.extend(describe(b, r) for key, rb in gb.items() if key not in ga for r in rb)
-    return np.array(rows_a, dtype=int), np.array(rows_b, dtype=int), tuple(ids), unmatched
-
-
 def match_sinex(a: SinexSolution, b: SinexSolution, *, allow_unmatched=False):
     """Pair the stations of two solutions by site.
 
-    The rule: stations are keyed by (site code, point code). A key with one solution in each file
-    pairs those two, whatever their solution numbers (a station renumbered between two campaigns
-    is still one station). A key with several solutions in either file (a site split at
-    discontinuities: equipment changes, earthquakes) pairs them by solution number, and those
-    without the same number in the other file are unmatched. Unmatched stations are an error
-    unless ``allow_unmatched``.
+    The rule (sim3fit.geodesy.epochs.pair_stations's): stations are keyed by (site code, point
+    code). A key with one solution in each file pairs those two, whatever their solution numbers
+    (a station renumbered between two campaigns is still one station). A key with several
+    solutions in either file (a site split at discontinuities: equipment changes, earthquakes)
+    pairs solution with solution: by overlapping validity intervals (SOLUTION/EPOCHS) where both
+    files give them, else by solution number; the others are unmatched. Unmatched stations are an
+    error unless ``allow_unmatched``.
 
     Returns (a_points, a_cov, b_points, b_cov, ids, unmatched) in the order of ``a``: points
     (M, 3) [m], covariances (3M, 3M) [m²] point-major — the rows and columns of the common
@@ -833,7 +912,7 @@ def match_sinex(a: SinexSolution, b: SinexSolution, *, allow_unmatched=False):
         if not isinstance(sol, SinexSolution):
             raise ValueError(f"{name} must be a SinexSolution (from read_sinex or parse_sinex), got "
                              f"{type(sol).__name__}")
-    rows_a, rows_b, ids, unmatched = _pairs(a, b)
+    rows_a, rows_b, ids, unmatched = _pair_rows(a, b)
     if unmatched and not allow_unmatched:
         shown = ", ".join(unmatched[:10]) + (" ..." if len(unmatched) > 10 else "")
         raise OptionError(f"{len(unmatched)} unmatched station(s): {shown}; "
@@ -864,8 +943,10 @@ class SinexParameter:
     unit: str = "m"
 
 
-def station_parameters(sites, points, *, point_codes=None, solution_numbers=None, epochs=None):
-    """The STAX, STAY, STAZ parameters of stations (points (N, 3) [m]), in point-major order."""
+def station_parameters(sites, points, *, point_codes=None, solution_numbers=None, epochs=None, velocities=None):
+    """The STAX, STAY, STAZ parameters of stations (points (N, 3) [m]), in point-major order;
+    with ``velocities`` (N, 3) [m/y], then their VELX, VELY, VELZ in the same order — the layout
+    of a (6N, 6N) states covariance (sim3fit.geodesy.epochs)."""
     points = _as_float_array(points, "points").reshape(-1, 3)
     n = points.shape[0]
     is_sequence = hasattr(sites, "__len__") and not isinstance(sites, str)
@@ -875,8 +956,15 @@ def station_parameters(sites, points, *, point_codes=None, solution_numbers=None
     pcs = point_codes or ["A"] * n
     sns = solution_numbers or ["1"] * n
     eps = epochs or [None] * n
-    return [SinexParameter(t, sites[i], float(points[i, k]), pcs[i], str(sns[i]), eps[i])
-            for i in range(n) for k, t in enumerate(STATION_TYPES)]
+    out = [SinexParameter(t, sites[i], float(points[i, k]), pcs[i], str(sns[i]), eps[i])
+           for i in range(n) for k, t in enumerate(STATION_TYPES)]
+    if velocities is not None:
+        v = _as_float_array(velocities, "velocities")
+        if v.shape != points.shape:
+            raise ValueError(f"velocities must have the shape of points, {points.shape}, got {v.shape}")
+        out += [SinexParameter(t, sites[i], float(v[i, k]), pcs[i], str(sns[i]), eps[i], unit="m/y")
+                for i in range(n) for k, t in enumerate(VELOCITY_TYPES)]
+    return out
 
 
 def _fmt_epoch(epoch):
@@ -929,13 +1017,15 @@ def _check_writable(parameters, K, kind):
 
 
 def write_sinex(path_or_file, parameters, covariance, *, kind="COVA", triangle="L", variance_factor=None,
-                omit_zeros=False):
+                omit_zeros=False, solution_epochs=None):
     """Write a SINEX 2.02 file: SOLUTION/STATISTICS (with the VARIANCE FACTOR, if given),
     SOLUTION/ESTIMATE (the parameters, STD_DEV = sqrt of the covariance's diagonal) and
     SOLUTION/MATRIX_ESTIMATE {triangle} {kind} of the (P, P) covariance K [unit²] of the P
     parameters: COVA writes K, CORR the standard deviations on the diagonal and the correlations
     off it, INFO the normal matrix N = s0·K⁻¹ (so that read_sinex gives K back). ``omit_zeros``
-    leaves out the lines whose values are all zero (SINEX reads missing entries as zero)."""
+    leaves out the lines whose values are all zero (SINEX reads missing entries as zero).
+    ``solution_epochs``: rows (site, point, solution, data start, data end) of a SOLUTION/EPOCHS
+    block (datetimes, None for 00:000:00000; technique P, mean epoch the middle)."""
     if kind not in MATRIX_KINDS or triangle not in ("L", "U"):
         raise ValueError(f"kind must be one of {MATRIX_KINDS} and triangle 'L' or 'U', got {kind!r}, {triangle!r}")
     K = np.asarray(covariance, dtype=float)
@@ -960,6 +1050,14 @@ def write_sinex(path_or_file, parameters, covariance, *, kind="COVA", triangle="
         out.write("+SOLUTION/STATISTICS\n")
         out.write(f" {'VARIANCE FACTOR':30s} {variance_factor:22.15E}\n")
         out.write("-SOLUTION/STATISTICS\n")
+    if solution_epochs is not None:
+        out.write("+SOLUTION/EPOCHS\n")
+        out.write("*CODE PT SOLN T _DATA_START_ __DATA_END__ _MEAN_EPOCH_\n")
+        for site, point, soln, start, end in solution_epochs:
+            mean = start + (end - start) / 2 if start is not None and end is not None else None
+            out.write(f" {site:4s} {point:>2s} {soln:>4s} P {_fmt_epoch(start)} {_fmt_epoch(end)} "
+                      f"{_fmt_epoch(mean)}\n")
+        out.write("-SOLUTION/EPOCHS\n")
     out.write("+SOLUTION/ESTIMATE\n")
     out.write("*INDEX TYPE__ CODE PT SOLN _REF_EPOCH__ UNIT S __ESTIMATED VALUE____ _STD_DEV__\n")
     for i, q in enumerate(parameters):
