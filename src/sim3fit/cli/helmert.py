@@ -78,6 +78,12 @@ def add_helmert_parser(sub):
                    help="SINEX only: fit with each station's own 3×3 covariance block, dropping the correlations "
                    "between stations; this gives the per-station outlier test (p(tau)), which the full (3N, 3N) "
                    "covariance does not have")
+    h.add_argument("--rates", action="store_true",
+                   help="the 14-parameter transformation with rates, from the positions and velocities of two SINEX "
+                   "files with their full covariances (docs/geodesy.md, 'Time-dependent datums')")
+    h.add_argument("--epoch", default=None, metavar="YEAR",
+                   help="with --rates: the reference epoch t_epoch, a decimal year such as 2010.0 (default: the epoch "
+                   "at which the parameters are least correlated with their rates)")
     h.add_argument("--json", action="store_true", help="print the result as JSON")
     add_reader_options(h)
     return h
@@ -214,6 +220,10 @@ def run_helmert(args, out):
     from ..fit import fit_similarity
     from ..geodesy.enu import enu_residuals
 
+    if args.rates:
+        return run_helmert_rates(args, out)
+    if args.epoch is not None:
+        raise ValueError("--epoch is the reference epoch of --rates; give --rates with it")
     inp = _Input(args)
     for w in inp.warnings:
         print(f"sim3fit: warning: {w}", file=sys.stderr)
@@ -312,3 +322,98 @@ def _to_dict(args, inp, fit, est, mb, res, notes):
             "apriori": args.apriori, "fit": fit_part, "helmert": est.to_dict(),
             "molodensky_badekas": mb.to_dict() if mb is not None else None, "residuals": res.to_dict(),
             "notes": notes}
+
+
+# --- the 14-parameter transformation: --rates ---------------------------------------------------------
+
+def _epoch_argument(text):
+    from .._numbers import parse_number
+
+    if text is None:
+        return None
+    value = parse_number(text.strip(), nonfinite=False)
+    if value is None or not 1000.0 <= value <= 3000.0:
+        raise ValueError(f"--epoch must be a decimal year such as 2010.0, got {text!r}")
+    return value
+
+
+def run_helmert_rates(args, out):
+    """``sim3fit helmert A B --rates``: fit_helmert_rates on two SINEX files with velocities."""
+    from ..geodesy.epochs import pair_stations
+    from ..geodesy.rates import fit_helmert_rates
+    from ..geodesy.sinex import SinexWarning, read_sinex
+
+    for flag, given in (("--centroid", args.centroid), ("--station-blocks", args.station_blocks),
+                        ("--cov-unit", args.cov_unit is not None), ("--id-column", args.id_column is not None),
+                        ("--delimiter", args.delimiter != "auto")):
+        if given:
+            raise ValueError(f"{flag} is not for --rates, which takes two SINEX files with velocities")
+    for path in (args.a, args.b):
+        if args.format == "csv" or (args.format == "auto" and not _looks_like_sinex(path)):
+            raise ValueError(f"{path}: --rates takes SINEX files (with VELX, VELY, VELZ); this is not one")
+    epoch = _epoch_argument(args.epoch)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", SinexWarning)  # reported below, once
+        a = read_sinex(args.a, allow_no_matrix=args.allow_no_matrix)
+        b = read_sinex(args.b, allow_no_matrix=args.allow_no_matrix)
+    for w in list(a.warnings) + list(b.warnings):
+        print(f"sim3fit: warning: {w}", file=sys.stderr)
+    sa, sb, ids, unmatched = pair_stations(a, b, allow_unmatched=args.allow_unmatched)
+    est = fit_helmert_rates(sa, sb, convention=args.convention, t_epoch=epoch, parameters=args.parameters,
+                            exact=args.exact)
+    factor = 1.0 if args.apriori else float(np.sqrt(est.variance_factor))
+    if args.json:
+        d = est.to_dict()
+        for name in est.parameters.to_dict()["units"]:
+            d["helmert"][f"sigma_{name}"] *= factor
+        d = {"a": args.a, "b": args.b, "format": "sinex", "n_stations": len(ids), "ids": list(ids),
+             "unmatched": unmatched, "pairing": "by site; solutions by validity interval or number",
+             "convention": args.convention, "exact": args.exact, "apriori": args.apriori, "rates": True, **d}
+        out.write(json.dumps(d, indent=2) + "\n")
+    else:
+        out.write(_rates_report(args, est, ids, unmatched, factor))
+    if not est.converged:
+        print(f"sim3fit: the fit did not converge: {est.message}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _rates_report(args, est, ids, unmatched, factor):
+    from ..geodesy.rates import HELMERT14_ERROR_UNITS, HELMERT14_NAMES, HELMERT14_UNITS
+
+    names = [Path(p).name for p in (args.a, args.b)]
+    p = est.parameters
+    chi2 = 2 * est.cost
+    from scipy import stats
+
+    pval = float(stats.chi2.sf(chi2, est.dof))
+    lines = [f"{names[0]} -> {names[1]}: SINEX, {len(ids)} stations with velocities"
+             + (f" ({len(unmatched)} unmatched)" if unmatched else ""),
+             f"estimated: {len(est.estimated)} of the 14 parameters at t_epoch = {p.t_epoch:.4f}"
+             + (" (given)" if args.epoch is not None else " (the epoch least correlating them with their rates)")
+             + f", {args.convention}{', exact' if p.exact else ', small-angle'}; {est.message}",
+             f"2J = {chi2:.6g}   dof = {est.dof}   variance factor = {est.variance_factor:.4g}   "
+             f"χ² p-value = {pval:.3g}",
+             f"standard errors {'a priori (the covariances as given)' if args.apriori else 'a posteriori (scaled by the square root of the variance factor)'}",
+             "",
+             f"{'':4s}{'value':>16s} {'unit':10s}{'σ':>12s} {'unit':8s}"]
+    sd = est.std_errors * factor
+    for k, name in enumerate(HELMERT14_NAMES):
+        fixed = name not in est.estimated
+        lines.append(f"{name:4s}{p.values[k]:16.8g} {HELMERT14_UNITS[k]:10s}"
+                     + (f"{'fixed':>12s}" if fixed else f"{sd[k]:12.4g} {HELMERT14_ERROR_UNITS[k]:8s}"))
+    lines += ["", f"PROJ: {p.to_proj()}", "",
+              "residuals at t_epoch in east/north/up: position mm, velocity mm/yr, Pope's τ of each component "
+              f"(critical |τ| {est.residuals.tau_critical:.3g} at 0.05 over all components)"]
+    r = est.residuals
+    lines.append(f"{'station':14s}" + "".join(f"{h:>8s}" for h in ("pE", "pN", "pU", "vE", "vN", "vU"))
+                 + "   max|τ|")
+    for i, sid in enumerate(ids):
+        tau = max(np.abs(r.position_tau[i]).max(), np.abs(r.velocity_tau[i]).max())
+        vals = list(r.position_enu[i] * 1e3) + list(r.velocity_enu[i] * 1e3)
+        lines.append(f"{sid:14s}" + "".join(f"{v:8.2f}" for v in vals) + f"{tau:9.2f}"
+                     + ("  *" if tau > r.tau_critical else ""))
+    flagged = r.flagged
+    lines.append("note: " + ("no station fails the τ-test" if not flagged else
+                             "fails the τ-test: " + ", ".join(f"{s} {c}" for s, c in flagged)))
+    return "\n".join(lines) + "\n"

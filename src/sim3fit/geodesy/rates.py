@@ -529,10 +529,12 @@ def fit_helmert_rates(a: StationStates, b: StationStates, *, convention, t_epoch
     to_user = 1.0 / _TO_SI
     values = q * to_user
     cov = C * np.outer(to_user, to_user)
-    cond = np.linalg.cond(H)
+    d = np.sqrt(np.diag(H))
+    cond = np.linalg.cond(H / np.outer(d, d))  # of the correlations: units do not count
     message = "converged" if converged else f"not converged in {max_iter} iterations"
-    if cond > 1e14:
-        message += f"; the parameters are nearly undetermined (curvature condition {cond:.2g})"
+    if cond > 1e12:
+        message += (f"; the parameters are nearly undetermined (condition {cond:.2g} of their correlation "
+                    "matrix): fit fewer")
     residuals = _residuals(problem.X, a.ids, e, S, A, Hinv_free, J, dof, alpha)
     return HelmertRatesEstimate(HelmertRates(values, t0, convention, exact), tuple(HELMERT14_NAMES[k] for k in free),
                                 cov, J, dof, residuals, iterations, converged, message, a.ids)
