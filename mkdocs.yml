@@ -53,6 +53,7 @@ nav:
       - sim3fit.geodesy.helmert: api/helmert.md
       - sim3fit.geodesy: api/geodesy.md
       - sim3fit.geodesy.sinex: api/sinex.md
+      - sim3fit.geodesy.ssc: api/ssc.md
       - sim3fit.geodesy.epochs: api/epochs.md
       - sim3fit.geodesy.rates: api/rates.md
       - sim3fit.io: api/io.md

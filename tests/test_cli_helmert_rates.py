@@ -8,6 +8,7 @@ import io
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -87,8 +88,6 @@ def test_bad_invocations_are_one_line(files, cli, extra, match):
 
 
 def test_files_without_velocities_and_csv_files_are_refused(cli, tmp_path):
-    from pathlib import Path
-
     corpus = Path(__file__).parent / "corpus" / "sinex" / "good_cova_l.snx"
     code, out, err = cli(["helmert", corpus, corpus, "--rates", "--convention", "position_vector"])
     assert code == 2 and out == "" and "no velocities (VELX, VELY, VELZ of every station)" in err
@@ -96,3 +95,34 @@ def test_files_without_velocities_and_csv_files_are_refused(cli, tmp_path):
     csv.write_text("x,y,z\n4e6,1e6,4.5e6\n4.1e6,1e6,4.5e6\n4e6,1.1e6,4.5e6\n")
     code, out, err = cli(["helmert", csv, csv, "--rates", "--convention", "position_vector"])
     assert code == 2 and out == "" and "--rates takes SINEX files" in err
+
+
+def test_two_ssc_files(cli, tmp_path):
+    """--rates reads IERS/ITRF SSC files too (found from their header), and the report says so;
+    without --rates an SSC file is named as one."""
+    from sim3fit.geodesy.epochs import StationStates
+    from test_helmert_rates import problem
+    from test_ssc import ssc_text
+
+    a, b = problem(np.random.default_rng(32), n=12)
+
+    def diagonal(s):
+        n = len(s)
+        C = np.zeros((n, 6, 6))
+        d = np.diag(s.covariance)
+        C[:, np.arange(6), np.arange(6)] = np.c_[d[:3 * n].reshape(n, 3), d[3 * n:].reshape(n, 3)]
+        return StationStates(s.positions, s.velocities, s.epochs, C)
+
+    pa, pb = tmp_path / "a.ssc", tmp_path / "b.ssc"
+    pa.write_text(ssc_text(diagonal(a), 2005.0))
+    pb.write_text(ssc_text(diagonal(b), 2015.0))
+    code, out, err = cli(["helmert", pa, pb, "--rates", "--convention", "position_vector", "--epoch", "2010.0"])
+    assert code == 0 and err == "", err
+    assert out.startswith("a.ssc -> b.ssc: SSC, 12 stations with velocities\n")
+    code, out, err = cli(["helmert", pa, pb, "--rates", "--convention", "position_vector", "--json"])
+    assert json.loads(out)["format"] == "ssc"
+    code, out, err = cli(["helmert", pa, pb, "--convention", "position_vector"])
+    assert code == 2 and out == "" and "is an IERS/ITRF SSC file (positions and velocities): give --rates" in err
+    sinex = Path(__file__).parent / "corpus" / "sinex" / "ok_velocities.snx"
+    code, out, err = cli(["helmert", pa, sinex, "--rates", "--convention", "position_vector"])
+    assert code == 2 and "a.ssc is an SSC file and" in err and "of the same kind" in err, err

@@ -299,3 +299,56 @@ def test_too_few_stations_and_mismatched_solutions():
         fit_helmert_rates(a, b.subset([0, 1, 2]), convention="position_vector")
     with pytest.raises(ValueError, match=r"a and b must be StationStates"):
         fit_helmert_rates(a.positions, b, convention="position_vector")
+
+
+def test_per_station_covariances_give_the_dense_fit():
+    """Uncorrelated stations given as (N, 6, 6) blocks (the O(N) path) and the same covariance as
+    one (6N, 6N) matrix give the same estimate, covariance and residuals; also after at()."""
+    rng = np.random.default_rng(13)
+    n = 9
+    X, V = network(rng, n)
+
+    def blocks():
+        G = rng.standard_normal((n, 6, 6)) * np.r_[np.full(3, 3e-3), np.full(3, 4e-4)][None, :, None]
+        return G @ G.transpose(0, 2, 1) + np.diag(np.r_[np.full(3, 1e-6), np.full(3, 1e-8)])
+
+    def dense(B):
+        C = np.zeros((6 * n, 6 * n))
+        for i in range(n):
+            k = np.r_[3 * i:3 * i + 3, 3 * n + 3 * i:3 * n + 3 * i + 3]
+            C[np.ix_(k, k)] = B[i]
+        return C
+
+    BA, BB = blocks(), blocks()
+    a_dense, b_dense = problem(rng, n=n)  # only for its data
+    a_blk = StationStates(a_dense.positions, a_dense.velocities, rng.uniform(2000, 2010, n), BA)
+    b_blk = StationStates(b_dense.positions, b_dense.velocities, rng.uniform(2012, 2020, n), BB)
+    a_full = StationStates(a_blk.positions, a_blk.velocities, a_blk.epochs, dense(BA))
+    b_full = StationStates(b_blk.positions, b_blk.velocities, b_blk.epochs, dense(BB))
+    np.testing.assert_allclose(dense(a_blk.at(2011.0).covariance), a_full.at(2011.0).covariance, rtol=1e-13,
+                               atol=1e-22)
+    fb = fit_helmert_rates(a_blk, b_blk, convention="position_vector", t_epoch=2011.0)
+    fd = fit_helmert_rates(a_full, b_full, convention="position_vector", t_epoch=2011.0)
+    np.testing.assert_allclose(fb.parameters.values, fd.parameters.values, rtol=0,
+                               atol=1e-9 * np.abs(fd.parameters.values).max())
+    np.testing.assert_allclose(fb.covariance, fd.covariance, rtol=1e-9, atol=1e-30)
+    assert fb.cost == pytest.approx(fd.cost, rel=1e-10)
+    np.testing.assert_allclose(fb.residuals.velocity_tau, fd.residuals.velocity_tau, rtol=1e-8, atol=1e-10)
+
+
+def test_from_proj_reads_what_to_proj_writes_and_proj_init_files():
+    for H in (TRUTH, HelmertRates(TRUTH.values * 7.0, 2015.25, "coordinate_frame", True)):
+        back = HelmertRates.from_proj(H.to_proj())
+        np.testing.assert_array_equal(back.values, H.values)
+        assert (back.t_epoch, back.convention, back.exact) == (H.t_epoch, H.convention, H.exact)
+    pub = HelmertRates.from_proj("+proj=helmert +x=0.0016 +y=0.0019 +z=0.0024 +s=-0.00002 +dz=-0.0001 +ds=0.00003 "
+                                 "+t_epoch=2010.0 +convention=position_vector")
+    assert pub.tx == 0.0016 and pub.dz == -0.0001 and pub.ds == 0.00003 and pub.rx == 0.0 and pub.t_epoch == 2010.0
+    with pytest.raises(ValueError, match=r"\+inv of a time-dependent Helmert is not a Helmert with rates"):
+        HelmertRates.from_proj("+proj=helmert +x=1 +dx=0.1 +t_epoch=2010 +inv")
+    with pytest.raises(ValueError, match=r"text must be one \+proj=helmert step"):
+        HelmertRates.from_proj("+proj=pipeline +step +proj=helmert +x=1")
+    with pytest.raises(ValueError, match=r"convention= is missing; PROJ requires"):
+        HelmertRates.from_proj("+proj=helmert +drx=1 +t_epoch=2010")
+    with pytest.raises(ValueError, match=r"convention"):
+        HelmertRates.from_proj("+proj=helmert +rx=1 +convention=sideways")

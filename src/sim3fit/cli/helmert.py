@@ -91,6 +91,21 @@ def add_helmert_parser(sub):
 
 # --- input -------------------------------------------------------------------------------------------
 
+def _looks_like_ssc(path):
+    """True for a text (or gzip) whose first lines name the positions' epoch as ITRF's SSC files do."""
+    import gzip
+
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4096)
+        if head[:2] == b"\x1f\x8b":
+            with gzip.open(path, "rb") as f:
+                head = f.read(4096)
+    except (OSError, EOFError):
+        return False
+    return b"STATION POSITIONS AT EPOCH" in head.upper()
+
+
 def _looks_like_sinex(path):
     """True for a gzip file or a text whose first non-blank line starts with %=SNX."""
     try:
@@ -107,6 +122,10 @@ class _Input:
     """The paired stations of A and B: points, covariances (per station or (3N, 3N)), ids, notes."""
 
     def __init__(self, args):
+        for path in (args.a, args.b):
+            if _looks_like_ssc(path):
+                raise ValueError(f"{path} is an IERS/ITRF SSC file (positions and velocities): give --rates for the "
+                                 "14-parameter transformation between two of them")
         if args.format == "auto":
             kinds = ["sinex" if _looks_like_sinex(p) else "csv" for p in (args.a, args.b)]
             if kinds[0] != kinds[1]:
@@ -348,14 +367,30 @@ def run_helmert_rates(args, out):
                         ("--delimiter", args.delimiter != "auto")):
         if given:
             raise ValueError(f"{flag} is not for --rates, which takes two SINEX files with velocities")
+    from ..geodesy.ssc import SscWarning, read_ssc
+
+    kinds = []
     for path in (args.a, args.b):
-        if args.format == "csv" or (args.format == "auto" and not _looks_like_sinex(path)):
-            raise ValueError(f"{path}: --rates takes SINEX files (with VELX, VELY, VELZ); this is not one")
+        kind = "ssc" if _looks_like_ssc(path) else "sinex" if _looks_like_sinex(path) else None
+        if args.format == "csv" or kind is None or (args.format == "sinex" and kind != "sinex"):
+            raise ValueError(f"{path}: --rates takes SINEX files (with VELX, VELY, VELZ) or IERS/ITRF SSC files; this "
+                             "is neither")
+        kinds.append(kind)
+    if kinds[0] != kinds[1]:
+        article = {"sinex": "a", "ssc": "an"}
+        raise ValueError(f"{args.a} is {article[kinds[0]]} {kinds[0].upper()} file and {args.b} {article[kinds[1]]} "
+                         f"{kinds[1].upper()} file: --rates pairs the stations of two files of the same kind")
     epoch = _epoch_argument(args.epoch)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", SinexWarning)  # reported below, once
-        a = read_sinex(args.a, allow_no_matrix=args.allow_no_matrix)
-        b = read_sinex(args.b, allow_no_matrix=args.allow_no_matrix)
+        warnings.simplefilter("ignore", SscWarning)
+        if kinds[0] == "sinex":
+            a = read_sinex(args.a, allow_no_matrix=args.allow_no_matrix)
+            b = read_sinex(args.b, allow_no_matrix=args.allow_no_matrix)
+        else:
+            if args.allow_no_matrix:
+                raise ValueError("--allow-no-matrix is for SINEX files; SSC files give sigmas, no matrix")
+            a, b = read_ssc(args.a), read_ssc(args.b)
     for w in list(a.warnings) + list(b.warnings):
         print(f"sim3fit: warning: {w}", file=sys.stderr)
     sa, sb, ids, unmatched = pair_stations(a, b, allow_unmatched=args.allow_unmatched)
@@ -366,19 +401,19 @@ def run_helmert_rates(args, out):
         d = est.to_dict()
         for name in est.parameters.to_dict()["units"]:
             d["helmert"][f"sigma_{name}"] *= factor
-        d = {"a": args.a, "b": args.b, "format": "sinex", "n_stations": len(ids), "ids": list(ids),
+        d = {"a": args.a, "b": args.b, "format": kinds[0], "n_stations": len(ids), "ids": list(ids),
              "unmatched": unmatched, "pairing": "by site; solutions by validity interval or number",
              "convention": args.convention, "exact": args.exact, "apriori": args.apriori, "rates": True, **d}
         out.write(json.dumps(d, indent=2) + "\n")
     else:
-        out.write(_rates_report(args, est, ids, unmatched, factor))
+        out.write(_rates_report(args, est, ids, unmatched, factor, kinds[0]))
     if not est.converged:
         print(f"sim3fit: the fit did not converge: {est.message}", file=sys.stderr)
         return 1
     return 0
 
 
-def _rates_report(args, est, ids, unmatched, factor):
+def _rates_report(args, est, ids, unmatched, factor, kind):
     from ..geodesy.rates import HELMERT14_ERROR_UNITS, HELMERT14_NAMES, HELMERT14_UNITS
 
     names = [Path(p).name for p in (args.a, args.b)]
@@ -387,7 +422,7 @@ def _rates_report(args, est, ids, unmatched, factor):
     from scipy import stats
 
     pval = float(stats.chi2.sf(chi2, est.dof))
-    lines = [f"{names[0]} -> {names[1]}: SINEX, {len(ids)} stations with velocities"
+    lines = [f"{names[0]} -> {names[1]}: {kind.upper()}, {len(ids)} stations with velocities"
              + (f" ({len(unmatched)} unmatched)" if unmatched else ""),
              f"estimated: {len(est.estimated)} of the 14 parameters at t_epoch = {p.t_epoch:.4f}"
              + (" (given)" if args.epoch is not None else " (the epoch least correlating them with their rates)")

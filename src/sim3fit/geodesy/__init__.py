@@ -6,6 +6,8 @@
   PROJ's conventions, from and to a similarity, with their uncertainties;
 * :mod:`sim3fit.geodesy.sinex`: SINEX solutions, station positions (and velocities) with their
   full covariance;
+* :mod:`sim3fit.geodesy.ssc`: IERS/ITRF SSC files, the form in which the ITRF is published
+  (positions, velocities, sigmas, DOMES numbers, solutions with validity intervals);
 * :mod:`sim3fit.geodesy.epochs`: decimal years, positions and velocities moved in time
   (``StationStates``), the pairing of two solutions' stations;
 * :mod:`sim3fit.geodesy.rates`: the 14-parameter Helmert transformation with rates and its
@@ -15,8 +17,8 @@ Importing the package imports them all: ``helmert`` provides ``Similarity.to_hel
 ``SimilarityFit.helmert`` (sim3fit/_provided.py).
 """
 
-from . import enu, epochs, helmert, rates, sinex
+from . import enu, epochs, helmert, rates, sinex, ssc
 from .enu import ELLIPSOIDS, StationResiduals, ecef_to_geodetic, enu_residuals, enu_rotation, geodetic_to_ecef
 
 __all__ = ["ELLIPSOIDS", "geodetic_to_ecef", "ecef_to_geodetic", "enu_rotation", "enu_residuals",
-           "StationResiduals", "enu", "helmert", "sinex", "epochs", "rates"]
+           "StationResiduals", "enu", "helmert", "sinex", "ssc", "epochs", "rates"]

@@ -10,7 +10,9 @@ differs by at most 0.75 day, 0.04 mm at 20 mm/yr.)
 
 Layout of a states covariance, (6N, 6N) [m², m²/yr, m²/yr²]: the 3N positions first, point-major
 (X₁, Y₁, Z₁, …, Z_N), then the 3N velocities in the same order — so that its leading (3N, 3N)
-block is the positions' covariance as ``fit_similarity`` takes it.
+block is the positions' covariance as ``fit_similarity`` takes it. Stations that are not
+correlated with each other (an SSC file's, which gives sigmas only) may instead have one (N, 6, 6)
+matrix each, over (X, Y, Z, VX, VY, VZ) of that station: the fits then cost O(N), not O(N³).
 """
 
 from __future__ import annotations
@@ -77,8 +79,8 @@ class StationStates:
     positions : (N, 3) X, Y, Z [m] at ``epochs``.
     velocities : (N, 3) [m/yr].
     epochs : (N,) decimal years.
-    covariance : (6N, 6N) over the positions, then the velocities (module docstring) [m², m²/yr,
-        m²/yr²].
+    covariance : (6N, 6N) over the positions, then the velocities, or (N, 6, 6) per station over
+        its (X, Y, Z, VX, VY, VZ) (module docstring) [m², m²/yr, m²/yr²].
     ids : one label per station.
     """
 
@@ -97,9 +99,9 @@ class StationStates:
         if v.shape != p.shape:
             raise ValueError(f"velocities must have the shape of positions, {p.shape}, got {v.shape}")
         C = _as_float_array(self.covariance, "covariance")
-        if C.shape != (6 * n, 6 * n):
+        if C.shape not in ((6 * n, 6 * n), (n, 6, 6)):
             raise ValueError(f"covariance must have shape ({6 * n}, {6 * n}) for {n} stations (positions, then "
-                             f"velocities), got {C.shape}")
+                             f"velocities) or ({n}, 6, 6) (one per station), got {C.shape}")
         for name, a in (("positions", p), ("velocities", v), ("covariance", C)):
             if not np.all(np.isfinite(a)):
                 raise ValueError(f"{name} contains NaN or Inf")
@@ -109,11 +111,16 @@ class StationStates:
         object.__setattr__(self, "positions", read_only(p))
         object.__setattr__(self, "velocities", read_only(v))
         object.__setattr__(self, "epochs", read_only(_epoch_array(self.epochs, n, "epochs")))
-        object.__setattr__(self, "covariance", read_only(0.5 * (C + C.T)))
+        object.__setattr__(self, "covariance", read_only(0.5 * (C + np.swapaxes(C, -1, -2))))
         object.__setattr__(self, "ids", ids)
 
     def __len__(self):
         return self.positions.shape[0]
+
+    @property
+    def per_station(self) -> bool:
+        """Whether the covariance is (N, 6, 6), one per station (the stations uncorrelated)."""
+        return self.covariance.ndim == 3
 
     def propagation(self, epoch) -> np.ndarray:
         """The (6N, 6N) matrix that maps these states to the same states at ``epoch``:
@@ -131,6 +138,12 @@ class StationStates:
         dt = (t - self.epochs)[:, None]
         n = len(self)
         C = self.covariance
+        if self.per_station:
+            J = np.tile(np.eye(6), (n, 1, 1))
+            J[:, [0, 1, 2], [3, 4, 5]] = dt
+            out = np.einsum("nij,njk,nlk->nil", J, C, J)
+            return StationStates(self.positions + self.velocities * dt, self.velocities, np.full(n, t), out,
+                                 self.ids)
         d = np.repeat(t - self.epochs, 3)
         # J C Jᵀ with J = [[I, D], [0, I]], D = diag(d): written out, not as two (6N)² products
         P, X, V = C[:3 * n, :3 * n], C[:3 * n, 3 * n:], C[3 * n:, 3 * n:]
@@ -144,6 +157,9 @@ class StationStates:
         """The states of the stations ``rows`` (indices), correlations among them kept."""
         rows = np.asarray(rows, dtype=int).reshape(-1)
         n = len(self)
+        if self.per_station:
+            return StationStates(self.positions[rows], self.velocities[rows], self.epochs[rows], self.covariance[rows],
+                                 tuple(self.ids[r] for r in rows))
         k = np.concatenate([(3 * rows[:, None] + np.arange(3)).reshape(-1),
                             (3 * n + 3 * rows[:, None] + np.arange(3)).reshape(-1)])
         return StationStates(self.positions[rows], self.velocities[rows], self.epochs[rows],
@@ -206,9 +222,16 @@ def _pair_rows(a, b):
                     rows_b.append(q)
                     ids.append(f"{key[0]} {key[1]} {a.solution_numbers[r]}")
                     continue
-            why = ("its validity overlaps several solutions" if known and len(candidates) > 1 else
-                   "its validity overlaps no solution" if known else "no solution with its number")
-            unmatched.append(describe(a, r, f"{why} in {b.source}"))
+            if not known:
+                why = f"no solution with its number in {b.source}"
+            elif not candidates:
+                why = f"its validity overlaps no solution in {b.source}"
+            elif len(candidates) > 1:
+                why = f"its validity overlaps several solutions in {b.source}"
+            else:
+                why = (f"the one solution it overlaps in {b.source}, {b.ids[candidates[0]]}, also overlaps another "
+                       "one here")
+            unmatched.append(describe(a, r, why))
         unmatched.extend(describe(b, q, f"paired with no solution in {a.source}") for q in rb if q not in taken)
     unmatched.extend(describe(b, q) for key, rb in gb.items() if key not in ga for q in rb)
     return np.array(rows_a, dtype=int), np.array(rows_b, dtype=int), tuple(ids), unmatched

@@ -114,71 +114,134 @@ def _model(q, X, V, convention, exact):
     return X @ Gpp.T + T, X @ Gvp.T + V @ Gvv.T + Tdot
 
 
-def _apply_G(blocks, Y):
-    """G·Y for Y (6N, k): G's rows act on each station's position and velocity."""
+def _G6(blocks):
+    """The 6×6 map of one station's (position, velocity), the same for every station."""
     Gpp, Gvp, Gvv = blocks[:3]
-    n = Y.shape[0] // 6
-    P = Y[:3 * n].reshape(n, 3, -1)
-    V = Y[3 * n:].reshape(n, 3, -1)
-    top = np.einsum("ij,njk->nik", Gpp, P)
-    bottom = np.einsum("ij,njk->nik", Gvp, P) + np.einsum("ij,njk->nik", Gvv, V)
-    return np.concatenate([top.reshape(3 * n, -1), bottom.reshape(3 * n, -1)])
+    G = np.zeros((6, 6), dtype=np.result_type(Gpp, Gvp, Gvv))
+    G[:3, :3], G[3:, :3], G[3:, 3:] = Gpp, Gvp, Gvv
+    return G
 
 
-def _apply_Gt(blocks, y):
-    """Gᵀ·y for y (6N,)."""
-    Gpp, Gvp, Gvv = blocks[:3]
-    n = y.shape[0] // 6
-    p, v = y[:3 * n].reshape(n, 3), y[3 * n:].reshape(n, 3)
-    return np.concatenate([(p @ Gpp + v @ Gvp).reshape(-1), (v @ Gvv).reshape(-1)])
+class _StationCovariance:
+    """A (6N, 6N) covariance in station-major order (x, y, z, vx, vy, vz of each station in turn):
+    dense, or per station (N, 6, 6) when the stations are uncorrelated — every operation of the
+    fit in O(N) then."""
+
+    def __init__(self, matrix=None, blocks=None):
+        self.matrix, self.blocks = matrix, blocks
+        self.n = blocks.shape[0] if blocks is not None else matrix.shape[0] // 6
+
+    @classmethod
+    def of(cls, states):
+        if states.covariance.ndim == 3:
+            return cls(blocks=states.covariance)
+        perm = _station_major(len(states))
+        return cls(matrix=states.covariance[np.ix_(perm, perm)])
+
+    def matvec(self, v):
+        """C·v for v (N, 6)."""
+        if self.blocks is not None:
+            return np.einsum("nij,nj->ni", self.blocks, v)
+        return (self.matrix @ v.reshape(-1)).reshape(self.n, 6)
+
+    def plus_mapped(self, other, G):
+        """self + (I⊗G)·other·(I⊗G)ᵀ."""
+        if self.blocks is not None and other.blocks is not None:
+            S = self.blocks + np.einsum("ij,njk,lk->nil", G, other.blocks, G)
+            return _StationCovariance(blocks=0.5 * (S + S.transpose(0, 2, 1)))
+        A, B = self.dense(), other.dense().reshape(self.n, 6, self.n, 6)
+        GB = np.einsum("ij,ajbk->aibk", G, B)  # (I⊗G)·B, then ·(I⊗G)ᵀ: two O(N²) passes
+        S = A + np.einsum("aibk,lk->aibl", GB, G).reshape(6 * self.n, 6 * self.n)
+        return _StationCovariance(matrix=0.5 * (S + S.T))
+
+    def dense(self):
+        if self.matrix is not None:
+            return self.matrix
+        M = np.zeros((6 * self.n, 6 * self.n))
+        for i in range(self.n):
+            M[6 * i:6 * i + 6, 6 * i:6 * i + 6] = self.blocks[i]
+        return M
+
+    def block(self, i):
+        """The 6×6 covariance of station i."""
+        if self.blocks is not None:
+            return self.blocks[i]
+        return self.matrix[6 * i:6 * i + 6, 6 * i:6 * i + 6]
+
+    def factor(self):
+        """Its Cholesky factor: (solve, whiten) — C⁻¹·v for v (N, 6), and L⁻¹·M for M (N, 6, k)."""
+        if self.blocks is not None:
+            L = np.linalg.cholesky(self.blocks)
+
+            def solve(v):
+                z = np.linalg.solve(L, v[..., None])
+                return np.linalg.solve(L.transpose(0, 2, 1), z)[..., 0]
+
+            return solve, lambda M: np.linalg.solve(L, M)
+        f = sla.cho_factor(self.matrix, lower=True, check_finite=False)
+        n = self.n
+
+        def solve_dense(v):
+            return sla.cho_solve(f, v.reshape(-1), check_finite=False).reshape(n, 6)
+
+        def whiten_dense(M):
+            k = M.shape[-1]
+            return sla.solve_triangular(f[0], M.reshape(6 * n, k), lower=True, check_finite=False).reshape(n, 6, k)
+
+        return solve_dense, whiten_dense
+
+
+def _station_major(n):
+    """The permutation from positions-then-velocities to station-major order."""
+    i = np.arange(n)[:, None]
+    return np.concatenate([3 * i + np.arange(3), 3 * n + 3 * i + np.arange(3)], axis=1).reshape(-1)
 
 
 class _Problem:
-    """J, its exact gradient and the Gauss–Newton curvature over the free parameters."""
+    """J, its exact gradient and the Gauss–Newton curvature over the free parameters; vectors are
+    (N, 6) station-major inside."""
 
     def __init__(self, a: StationStates, b: StationStates, free, convention, exact):
         self.X, self.V = a.positions, a.velocities
-        self.b = np.concatenate([b.positions.reshape(-1), b.velocities.reshape(-1)])
-        self.CA, self.CB = a.covariance, b.covariance
+        self.b = np.concatenate([b.positions, b.velocities], axis=1)  # (N, 6)
+        self.CA, self.CB = _StationCovariance.of(a), _StationCovariance.of(b)
         self.free = np.asarray(free)
         self.convention, self.exact = convention, exact
 
     def residual(self, q):
         XB, VB = _model(q, self.X, self.V, self.convention, self.exact)
-        return self.b - np.concatenate([XB.reshape(-1), VB.reshape(-1)])
+        return self.b - np.concatenate([XB, VB], axis=1)
 
     def sigma(self, q):
-        blocks = _blocks(q, self.convention, self.exact)
-        GC = _apply_G(blocks, self.CA)
-        S = self.CB + _apply_G(blocks, GC.T.copy())
-        return 0.5 * (S + S.T), blocks
+        G = _G6(_blocks(q, self.convention, self.exact))
+        return self.CB.plus_mapped(self.CA, G), G
 
     def cost(self, q):
         S, _ = self.sigma(q)
         e = self.residual(q)
-        return 0.5 * float(e @ sla.cho_solve(sla.cho_factor(S, lower=True, check_finite=False), e,
-                                             check_finite=False))
+        solve, _ = S.factor()
+        return 0.5 * float(np.sum(e * solve(e)))
 
     def evaluate(self, q):
-        """(J, gradient, curvature, A, e, Σ factor) at q, over the free parameters."""
-        S, blocks = self.sigma(q)
-        factor = sla.cho_factor(S, lower=True, check_finite=False)
+        """(J, gradient, curvature, A (N, 6, k), e (N, 6), Σ) at q, over the free parameters."""
+        S, G = self.sigma(q)
+        solve, whiten = S.factor()
         e = self.residual(q)
-        y = sla.cho_solve(factor, e, check_finite=False)
+        y = solve(e)
         n_free = self.free.size
-        A = np.empty((e.size, n_free))
-        u = self.CA @ _apply_Gt(blocks, y)
+        A = np.empty(e.shape + (n_free,))
+        u = self.CA.matvec(y @ G)  # C_A·Gᵀy
         extra = np.empty(n_free)
         for j, k in enumerate(self.free):
             qc = q.astype(complex)
             qc[k] += 1j * _COMPLEX_STEP
             XB, VB = _model(qc, self.X, self.V, self.convention, self.exact)
-            A[:, j] = np.concatenate([XB.reshape(-1), VB.reshape(-1)]).imag / _COMPLEX_STEP
-            dblocks = [np.imag(m) / _COMPLEX_STEP for m in _blocks(qc, self.convention, self.exact)[:3]]
-            extra[j] = float(_apply_Gt(dblocks, y) @ u)
-        gradient = -(A.T @ y) - extra
-        W = sla.solve_triangular(factor[0], A, lower=True, check_finite=False)
-        return 0.5 * float(e @ y), gradient, W.T @ W, A, e, factor
+            A[:, :, j] = np.concatenate([XB, VB], axis=1).imag / _COMPLEX_STEP
+            dG = _G6(_blocks(qc, self.convention, self.exact)).imag / _COMPLEX_STEP
+            extra[j] = float(np.sum((y @ dG) * u))  # (∂Gᵀy)ᵀ C_A (Gᵀy)
+        gradient = -np.einsum("nck,nc->k", A, y) - extra
+        W = whiten(A).reshape(-1, n_free)
+        return 0.5 * float(np.sum(e * y)), gradient, W.T @ W, A, e, S
 
 
 def _free_parameters(parameters):
@@ -196,7 +259,7 @@ def _free_parameters(parameters):
     return np.array(sorted(HELMERT14_NAMES.index(n) for n in names))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class HelmertRates:
     """Fourteen Helmert parameters: the seven of :class:`~sim3fit.geodesy.helmert.HelmertParameters`
     at ``t_epoch`` and their rates, as PROJ reads them (``+proj=helmert`` with ``+dx`` … ``+ds``
@@ -228,6 +291,35 @@ class HelmertRates:
         if name in HELMERT14_NAMES:
             return float(self.values[HELMERT14_NAMES.index(name)])
         raise AttributeError(name)
+
+    @classmethod
+    def from_proj(cls, text) -> "HelmertRates":
+        """The 14 parameters of a PROJ string ``+proj=helmert … [+dx= … +ds=] +t_epoch= …`` (the
+        form PROJ's ITRF init files write; rates and t_epoch default to 0, as in PROJ). Inverted
+        steps (``+inv``) are refused: the inverse of a time-dependent Helmert is not one."""
+        from .helmert import _HELMERT_KEYS, _HELMERT_NUMERIC, _HELMERT_RATES, _REFUSED, _flag, _float, \
+            _given_convention, _step_dict, _tokens
+
+        if not isinstance(text, str):
+            raise ValueError(f"text must be a str, got {type(text).__name__}")
+        pairs = list(_tokens(text))
+        projs = [v for k, v in pairs if k == "proj"]
+        if projs != ["helmert"] or any(k == "step" for k, _ in pairs):
+            raise ValueError(f"text must be one +proj=helmert step (with rates and t_epoch), got {text!r}")
+        d = _step_dict(pairs, _HELMERT_KEYS, "helmert", _REFUSED)
+        if "inv" in d and _flag("inv", d["inv"], "helmert"):
+            raise ValueError("helmert: +inv of a time-dependent Helmert is not a Helmert with rates; give the "
+                             "forward string")
+        exact = _flag("exact", d["exact"], "helmert") if "exact" in d else False
+        values = [_float(k, d[k], "helmert") if k in d else 0.0 for k in (*_HELMERT_NUMERIC, *_HELMERT_RATES)]
+        convention = _given_convention(d, "helmert")
+        if convention is None:
+            if any(values[k] != 0.0 for k in (3, 4, 5, 10, 11, 12)):
+                raise ValueError("helmert: convention= is missing; PROJ requires +convention=position_vector or "
+                                 "+convention=coordinate_frame when there are rotations (PROJ#1096)")
+            convention = "position_vector"  # irrelevant without rotations
+        t_epoch = _float("t_epoch", d["t_epoch"], "helmert") if "t_epoch" in d else 0.0
+        return cls(values, t_epoch, convention, exact)
 
     def at(self, epoch) -> HelmertParameters:
         """The seven parameters at ``epoch`` (decimal year or datetime): P + Ṗ·(t − t₀)."""
@@ -389,29 +481,25 @@ def _tau_critical(alpha, dof):
 
 
 def _residuals(positions, ids, e, S, A, Hinv, cost, dof, alpha):
-    """RatesResiduals of the residual e (6N), Σ (6N, 6N), A (6N, k) and the parameters' H⁻¹, in
-    the east/north/up of each station (positions (N, 3) [m])."""
+    """RatesResiduals of the residuals e (N, 6), Σ (_StationCovariance), A (N, 6, k) and the
+    parameters' H⁻¹, in the east/north/up of each station (positions (N, 3) [m])."""
     n = len(ids)
     lat, lon, _ = ecef_to_geodetic(positions)
     R = enu_rotation(lat, lon)  # (N, 3, 3), rows east, north, up
-    # residual covariance Q = Σ − A H⁻¹ Aᵀ, its per-station 3×3 blocks
-    AH = A @ Hinv
     s2 = 2.0 * cost / dof if dof > 0 else math.nan
+    omega = 2.0 * cost
     out = {}
-    for kind, off in (("position", 0), ("velocity", 3 * n)):
-        rows = off + (3 * np.arange(n)[:, None] + np.arange(3)).reshape(n, 3)
-        Q = np.empty((n, 3, 3))
-        for i in range(n):
-            r = rows[i]
-            Q[i] = S[np.ix_(r, r)] - AH[r] @ A[r].T
-        ei = e[rows]
+    for kind, part in (("position", slice(0, 3)), ("velocity", slice(3, 6))):
+        # the residual's covariance Σ − A H⁻¹ Aᵀ, each station's 3×3 block
+        Ak = A[:, part, :]
+        Q = np.stack([S.block(i)[part, part] for i in range(n)]) - np.einsum("nik,kl,njl->nij", Ak, Hinv, Ak)
+        ei = e[:, part]
         enu = np.einsum("nij,nj->ni", R, ei)
         Qenu = np.einsum("nij,njk,nlk->nil", R, Q, R)
         sd = np.sqrt(np.clip(np.einsum("nii->ni", Qenu), 0.0, None))
         with np.errstate(divide="ignore", invalid="ignore"):
             tau = np.where(sd > 0, enu / (sd * math.sqrt(s2)), 0.0) if s2 > 0 else np.zeros_like(enu)
         quad = np.array([float(ei[i] @ np.linalg.lstsq(Q[i], ei[i], rcond=1e-12)[0]) for i in range(n)])
-        omega = 2.0 * cost
         if dof > 3 and omega > 0:
             p = stats.beta.sf(np.clip(quad / omega, 0.0, 1.0), 1.5, (dof - 3) / 2.0)
         else:
@@ -525,7 +613,7 @@ def fit_helmert_rates(a: StationStates, b: StationStates, *, convention, t_epoch
             span = float(epochs.max() - epochs.min())
             t0 = _decorrelating_epoch(C, set(free.tolist()), t0, float(epochs.min()) - 10 - span,
                                       float(epochs.max()) + 10 + span)
-    S = problem.sigma(q)[0]
+    S = ev[5]
     to_user = 1.0 / _TO_SI
     values = q * to_user
     cov = C * np.outer(to_user, to_user)
