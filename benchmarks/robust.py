@@ -4,13 +4,13 @@
 
 Problems: the stereo scene of §6 (sim3fit.experiments.simulation, 121 points, σ = 1 px, the
 triangulated points' own covariances) and random anisotropic problems (N = 100 and 200, per-point
-covariances of condition 100 in both sets, noise ε = 0.01); gross blunders on 0, 20, 50 and 80 %
+covariances of condition 100 in both sets, noise ε = 0.01); gross blunders on 0, 20, 50, 80 and 90 %
 of the points (sim3fit.problems.add_blunders), of 10–100σ of their own direction, placed along the
 largest or across (along the smallest) axis of each point's covariance ellipsoid.
 
 Contenders, on the same problems:
-  * sim3fit.fit_similarity_robust with ε known, and with ε estimated (default κ = 0.3; κ = 0.1
-    at 80 %);
+  * sim3fit.fit_similarity_robust with ε known, with ε unknown by its default (the a-contrario
+    scale phase, no threshold), and with ε unknown and κ given (κ = 0.3; 0.1 from 80 %);
   * the ML fit on the true inliers (the oracle, the reference of the accuracy ratios);
   * GNC-TLS (Yang, Antonante, Tzoumas & Carlone 2020) with the same per-point metric and ε known:
     weighted ML fits (covariances divided by the weights) under the graduated TLS weights, a
@@ -22,8 +22,8 @@ Contenders, on the same problems:
     each case out of {2, 4, 8, 16}·σ_ref (σ_ref: the median per-axis RMS noise of a point): tuned in
     their favour.
 Metrics: inlier precision and recall, RMS rotation error (rad), its ratio to the oracle's,
-success (rotation error < 5× the oracle's RMS), time per problem. Then the time per problem at
-N = 1000 (interleaved rounds), and the w- and τ-tests' false-rejection rates on 20 000 clean
+success (rotation error < 5× the oracle's RMS), for sim3fit the wrong models returned as converged,
+time per problem. Then the time per problem at N = 200 and 1000 (interleaved rounds), and the w- and τ-tests' false-rejection rates on 20 000 clean
 problems. Writes DIR/robust.md, DIR/robust.json and DIR/robust.png.
 """
 
@@ -49,7 +49,7 @@ from sim3fit.robust import fit_similarity_robust_batch  # noqa: E402
 
 import common  # noqa: E402
 
-RATIOS = (0.0, 0.2, 0.5, 0.8)
+RATIOS = (0.0, 0.2, 0.5, 0.8, 0.9)
 PLACEMENTS = ("along", "across")
 GRID = (2.0, 4.0, 8.0, 16.0)
 CHI2 = float(stats.chi2.ppf(0.999, 3))
@@ -183,18 +183,23 @@ def run_case(cases, ratio, peers, gnc):
     eps = cases[0]["eps"]
     res = {}
 
-    def record(name, Rs, masks, seconds, extra=None):
+    def record(name, Rs, masks, seconds, extra=None, converged=None):
         res[name] = dict(err=[rotation_error(R, c["R"]) for R, c in zip(Rs, cases)], masks=masks,
-                         seconds=seconds / B, **(extra or {}))
+                         seconds=seconds / B, converged=converged, **(extra or {}))
 
     t0 = time.perf_counter()
     b = fit_similarity_robust_batch(src, dst, Vs, Vd, noise_level=eps, seed=1, threads=1)
-    record("sim3fit robust (ε known)", b.R, np.asarray(b.inliers), time.perf_counter() - t0)
+    record("sim3fit robust (ε known)", b.R, np.asarray(b.inliers), time.perf_counter() - t0,
+           converged=np.asarray(b.converged))
+    t0 = time.perf_counter()
+    b = fit_similarity_robust_batch(src, dst, Vs, Vd, seed=1, threads=1)
+    record("sim3fit robust (ε unknown, default)", b.R, np.asarray(b.inliers), time.perf_counter() - t0,
+           {"eps_median": float(np.median(b.noise_level) / eps)}, converged=np.asarray(b.converged))
     kappa = 0.1 if ratio > 0.6 else 0.3
     t0 = time.perf_counter()
     b = fit_similarity_robust_batch(src, dst, Vs, Vd, seed=1, threads=1, min_inlier_ratio=kappa)
-    record("sim3fit robust (ε estimated)", b.R, np.asarray(b.inliers), time.perf_counter() - t0,
-           {"eps_median": float(np.median(b.noise_level) / eps), "kappa": kappa})
+    record("sim3fit robust (ε unknown, κ given)", b.R, np.asarray(b.inliers), time.perf_counter() - t0,
+           {"eps_median": float(np.median(b.noise_level) / eps), "kappa": kappa}, converged=np.asarray(b.converged))
     t0 = time.perf_counter()
     out = [oracle(c) for c in cases]
     record("ML fit on the true inliers", [o[0] for o in out], np.stack([o[1] for o in out]), time.perf_counter() - t0)
@@ -225,9 +230,12 @@ def run_case(cases, ratio, peers, gnc):
         fp = int((m & truth_out).sum())
         fn_ = int((~m & ~truth_out).sum())
         rms = float(np.sqrt(np.mean(err**2)))
+        wrong = err >= 5 * oracle_rms
         rows[name] = {"precision": tp / max(tp + fp, 1), "recall": tp / max(tp + fn_, 1), "rms_rotation_error": rms,
-                      "rms_ratio_to_oracle": rms / oracle_rms, "success": float(np.mean(err < 5 * oracle_rms)),
+                      "rms_ratio_to_oracle": rms / oracle_rms, "success": float(np.mean(~wrong)),
                       "seconds_per_problem": r["seconds"],
+                      # the issue's "never silently wrong": wrong models the fit returned as converged
+                      "wrong_converged": None if r["converged"] is None else int(np.sum(wrong & r["converged"])),
                       **{k: v for k, v in r.items() if k in ("threshold", "eps_median", "kappa")}}
     return rows
 
@@ -257,17 +265,21 @@ def accuracy(trials, quick):
     return table
 
 
-# --- time at N = 1000 -------------------------------------------------------------------------
+# --- time at N = 200 and 1000 ---------------------------------------------------------------
+SPEED_CASES = ((200, 0.5), (1000, 0.2), (1000, 0.5), (1000, 0.8))
+
+
 def speed(rounds):
+    """Time per problem side by side (interleaved rounds) on random problems with blunders along,
+    at the issue's N = 200 and 1000 with 50 % outliers, and at 20 and 80 %."""
     out = {}
-    for ratio in (0.2, 0.5, 0.8):
-        cases = [random_case(50_000 + k, 1000, ratio, "along") for k in range(3)]
+    for n, ratio in SPEED_CASES:
+        cases = [random_case(50_000 + k, n, ratio, "along") for k in range(3)]
         contenders = {
             "sim3fit robust (ε known)": lambda: [sim3fit.fit_similarity_robust(c["src"], c["dst"], c["Vs"], c["Vd"],
                                                                                 noise_level=c["eps"]) for c in cases],
-            "sim3fit robust (ε estimated)": lambda: [sim3fit.fit_similarity_robust(c["src"], c["dst"], c["Vs"], c["Vd"],
-                                                                                    min_inlier_ratio=0.1 if ratio > 0.6 else 0.3)
-                                                     for c in cases],
+            "sim3fit robust (ε unknown, default)": lambda: [sim3fit.fit_similarity_robust(c["src"], c["dst"], c["Vs"],
+                                                                                           c["Vd"]) for c in cases],
         }
         if have("pycolmap"):
             contenders["pycolmap estimate_sim3d_robust"] = lambda: [pycolmap_fit(c, 4 * sigma_ref(c)) for c in cases]
@@ -279,8 +291,8 @@ def speed(rounds):
         if "pycolmap estimate_sim3d_robust" in stats_:
             for name in row:
                 row[name]["ratio_to_pycolmap"] = common.ratio(stats_, name, "pycolmap estimate_sim3d_robust")[0]
-        out[f"{ratio:.0%}"] = row
-        print(f"speed at {ratio:.0%} done", flush=True)
+        out[f"N = {n}, {ratio:.0%}"] = row
+        print(f"speed at N = {n}, {ratio:.0%} done", flush=True)
     return out
 
 
@@ -317,16 +329,20 @@ def markdown(res):
     for case in res["accuracy"]:
         L += [f"## {case['scenario']}, blunders {case['placement']}, {case['outlier_ratio']:.0%} outliers "
               f"({case['trials']} problems)", "",
-              "| contender | precision | recall | RMS rotation error [rad] | × oracle | success | time/problem |",
-              "|---|---|---|---|---|---|---|"]
+              "| contender | precision | recall | RMS rotation error [rad] | × oracle | success | wrong and converged "
+              "| time/problem |",
+              "|---|---|---|---|---|---|---|---|"]
         for name, r in case["rows"].items():
             extra = f" (threshold {r['threshold']})" if "threshold" in r else ""
-            extra += f" (κ = {r['kappa']:g}; ε̂/ε median {r['eps_median']:.3f})" if "eps_median" in r else ""
+            extra += f" (κ = {r['kappa']:g})" if "kappa" in r else ""
+            extra += f" (ε̂/ε median {r['eps_median']:.3f})" if "eps_median" in r else ""
+            wrong = "—" if r.get("wrong_converged") is None else str(r["wrong_converged"])
             L.append(f"| {name}{extra} | {r['precision']:.4f} | {r['recall']:.4f} | {r['rms_rotation_error']:.3e} | "
-                     f"{r['rms_ratio_to_oracle']:.3f} | {r['success']:.3f} | {common.fmt_time(r['seconds_per_problem'])} |")
+                     f"{r['rms_ratio_to_oracle']:.3f} | {r['success']:.3f} | {wrong} | "
+                     f"{common.fmt_time(r['seconds_per_problem'])} |")
         L.append("")
-    L += ["## Time per problem at N = 1000 (random, blunders along; median of interleaved rounds)", "",
-          "| outliers | contender | time/problem | × pycolmap |", "|---|---|---|---|"]
+    L += ["## Time per problem (random, blunders along; median of interleaved rounds, one thread)", "",
+          "| problem | contender | time/problem | × pycolmap |", "|---|---|---|---|"]
     for ratio, rows in res["speed"].items():
         for name, r in rows.items():
             L.append(f"| {ratio} | {name} | {common.fmt_time(r['seconds_per_problem'])} | "

@@ -531,6 +531,13 @@ inline bool two_scales(const std::vector<double>& y, std::vector<uint8_t>& inner
   double ll1 = 0.0;
   for (double v : y) ll1 += log_chi2_3(v, one);
   double best_lr = 0.0, best_s1 = 0.0, best_s2 = 0.0, best_pi = 0.0;
+  // log_chi2_3(v, s) = ½·log v − 1.5·log s − v/(2s) − ½·log 2π: log v once per size, and per EM
+  // step one exp and one log1p per size (the responsibility and the log-sum-exp from one
+  // difference), not six transcendental functions
+  std::vector<double> half_log(static_cast<size_t>(n));
+  for (int64_t i = 0; i < n; ++i)
+    half_log[static_cast<size_t>(i)] = 0.5 * std::log(std::max(y[static_cast<size_t>(i)], std::numeric_limits<double>::min()));
+  constexpr double kHalfLog2Pi = 0.91893853320467274178;
   for (double q : {0.1, 0.25, 0.5}) {
     const int64_t k = std::max<int64_t>(2, static_cast<int64_t>(q * double(n)));
     double lo = 0.0, hi = 0.0;
@@ -539,15 +546,19 @@ inline bool two_scales(const std::vector<double>& y, std::vector<uint8_t>& inner
     double s2 = std::max(hi / (3.0 * double(n - k)), std::numeric_limits<double>::min());
     double pi = double(k) / double(n), ll = -std::numeric_limits<double>::infinity();
     for (int it = 0; it < kSplitIterations; ++it) {  // EM (the statistic needs a few digits)
+      const double ka = std::log(pi) - 1.5 * std::log(s1) - kHalfLog2Pi;
+      const double kb = std::log1p(-pi) - 1.5 * std::log(s2) - kHalfLog2Pi;
+      const double h1 = 0.5 / s1, h2 = 0.5 / s2;
       double r_sum = 0.0, ry = 0.0, qy = 0.0, ll_new = 0.0;
-      for (double v : y) {
-        const double a = std::log(pi) + log_chi2_3(v, s1), b = std::log1p(-pi) + log_chi2_3(v, s2);
-        const double mx = std::max(a, b), lse = mx + std::log(std::exp(a - mx) + std::exp(b - mx));
-        const double r = std::exp(a - lse);
+      for (int64_t i = 0; i < n; ++i) {
+        const double v = y[static_cast<size_t>(i)], hl = half_log[static_cast<size_t>(i)];
+        const double a = ka + hl - h1 * v, b = kb + hl - h2 * v;
+        const double d = a - b, e = std::exp(-std::abs(d));
+        const double r = d >= 0.0 ? 1.0 / (1.0 + e) : e / (1.0 + e);
         r_sum += r;
         ry += r * v;
         qy += (1.0 - r) * v;
-        ll_new += lse;
+        ll_new += std::max(a, b) + std::log1p(e);
       }
       pi = std::min(std::max(r_sum / double(n), 1e-12), 1.0 - 1e-12);
       s1 = std::max(ry / (3.0 * std::max(r_sum, 1e-300)), std::numeric_limits<double>::min());
