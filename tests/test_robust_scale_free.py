@@ -157,8 +157,44 @@ def test_near_blunders_at_90_percent_are_reported_when_they_are_kept():
     assert flagged >= 4
 
 
-@pytest.mark.xfail(strict=True, reason="issue 25 open: 4 of 20 such results at 90 % are returned as converged "
-                                       "(their inliers' 2·log LR is 5–10, inside the pure-χ²₃ range)")
+@pytest.mark.xfail(strict=True, reason="issue 25 open: 6 of 20 such results at 90 % are returned as converged "
+                                       "(cliques of 19–22 blunders at ε̂ 1.5–1.7 that the second opinion takes for the "
+                                       "tightest structure, or inliers whose 2·log LR is inside the pure-χ²₃ range)")
 def test_near_blunders_at_90_percent_are_never_returned_as_converged():
     _, silent = composite_results(tuple(range(8)))
     assert silent == 0
+
+
+def test_the_second_opinion_recovers_the_inliers_at_80_percent_across():
+    """80 % blunders of 10–100σ across the ellipsoids on the stereo scene: the a-contrario phase
+    takes "every point at a large ε"; the second opinion (the κ = 0.05 search) finds the tight
+    structure, its tightness test is far above 40, and the fit is redone from it: exactly the
+    inliers, converged, the rotation as accurate as the fit on the true inliers. The batch
+    carries the same."""
+    adopted = []
+    for seed in range(4):
+        src, dst, Vs, Vd, out = stereo_near_blunders(seed, fraction=0.8)
+        r = sim3fit.fit_similarity_robust(src, dst, Vs, Vd, seed=seed)
+        adopted.append(r.tighter_adopted)
+        assert r.tighter_statistic > 100, r.tighter_statistic
+        assert r.converged, r.message
+        np.testing.assert_array_equal(r.inliers, ~out)
+        oracle = sim3fit.fit_similarity(src[~out], dst[~out], Vs[~out], Vd[~out])
+        assert Rotation.from_matrix(r.R @ oracle.R.T).magnitude() < 1e-9
+        b = sim3fit.robust.fit_similarity_robust_batch(src[None], dst[None], Vs[None], Vd[None], seed=seed)
+        assert bool(b.tighter_adopted[0]) == r.tighter_adopted
+        assert b.tighter_statistic[0] == pytest.approx(r.tighter_statistic, rel=1e-12)
+    assert all(adopted)
+
+
+def test_the_second_opinion_leaves_a_clean_fit_alone():
+    """Without blunders every point is an inlier, so the second opinion runs, and it finds the same
+    model: its tightness statistic is far below 40 (or its ε is not 4× smaller) and nothing is
+    redone — the result is the ε-known fit's inlier set."""
+    for seed in range(4):
+        src, dst, Vs, Vd, out = stereo_near_blunders(seed, fraction=0.0)
+        r = sim3fit.fit_similarity_robust(src, dst, Vs, Vd, seed=seed)
+        assert not out.any() and r.converged
+        assert r.tighter_statistic != 0.0 and not r.tighter_adopted
+        known = sim3fit.fit_similarity_robust(src, dst, Vs, Vd, noise_level=1.0, seed=seed)
+        np.testing.assert_array_equal(r.inliers, known.inliers)

@@ -194,6 +194,8 @@ void bind_robust(nb::module_& m) {
         d["rival_log_nfa"] = r.rival_log_nfa;
         d["scale_splits"] = r.scale_splits;
         d["split_statistic"] = r.split_statistic;
+        d["tighter_statistic"] = r.tighter_statistic;
+        d["tighter_adopted"] = r.tighter_adopted;
         return d;
       },
       nb::arg("src"), nb::arg("dst"), nb::arg("Vs"), nb::arg("Vd"), nb::arg("npar"), nb::arg("noise_level"),
@@ -203,7 +205,8 @@ void bind_robust(nb::module_& m) {
       "inliers (uint8 mask), n_inliers, trials, local_optimisations, stop, noise_level (of the test), "
       "refinements, refinement_converged, log_nfa and rival_log_nfa (epsilon unknown: the scale phase's best "
       "a-contrario log NFA and that of another structure; NaN and inf with epsilon known or kappa given), "
-      "scale_splits and split_statistic (two scales in the final inliers' sizes, 2 log LR).");
+      "scale_splits and split_statistic (two scales in the final inliers' sizes, 2 log LR), tighter_statistic "
+      "and tighter_adopted (the second opinion's tightness test, and whether the fit was redone from it).");
 
   m.def(
       "fit_robust_batch",
@@ -215,7 +218,9 @@ void bind_robust(nb::module_& m) {
                                                min_trials, min_inlier_ratio, seed, max_iter);
         const size_t B = static_cast<size_t>(in.B), N = static_cast<size_t>(in.N);
         BatchFitArrays fits(B, npar);
-        NumpyArray eps = new_array({B}), log_nfa = new_array({B}), rival = new_array({B}), split = new_array({B});
+        NumpyArray eps = new_array({B}), log_nfa = new_array({B}), rival = new_array({B}), split = new_array({B}),
+                   tighter = new_array({B});
+        auto adopted = owned_array<bool>(&B, 1);
         auto splits = owned_array<int64_t>(&B, 1);
         auto ints = [&] { return owned_array<int64_t>(&B, 1); };
         auto n_inliers = ints(), trials = ints(), local = ints(), refinements = ints(), stop = ints();
@@ -230,6 +235,8 @@ void bind_robust(nb::module_& m) {
             log_nfa.data()[b] = r.log_nfa;
             rival.data()[b] = r.rival_log_nfa;
             split.data()[b] = r.split_statistic;
+            tighter.data()[b] = r.tighter_statistic;
+            adopted.data()[b] = r.tighter_adopted;
             splits.data()[b] = r.scale_splits;
             n_inliers.data()[b] = r.n_inliers;
             trials.data()[b] = r.trials;
@@ -246,6 +253,8 @@ void bind_robust(nb::module_& m) {
         d["log_nfa"] = log_nfa;
         d["rival_log_nfa"] = rival;
         d["split_statistic"] = split;
+        d["tighter_statistic"] = tighter;
+        d["tighter_adopted"] = adopted;
         d["scale_splits"] = splits;
         d["n_inliers"] = n_inliers;
         d["trials"] = trials;
@@ -261,6 +270,7 @@ void bind_robust(nb::module_& m) {
       nb::arg("min_trials"), nb::arg("min_inlier_ratio"), nb::arg("seed"), nb::arg("max_iter"), nb::arg("threads"),
       "fit_robust of B problems in parallel, problem b with seed + b: a dict of named arrays with a leading B: "
       "the final ML fits' fields as fit_batch has them (R ... singular_h; covariances over the inliers), "
-      "noise_level (of the inlier test), log_nfa, rival_log_nfa, split_statistic, scale_splits, n_inliers, trials, local_optimisations, refinements, stop "
+      "noise_level (of the inlier test), log_nfa, rival_log_nfa, split_statistic, tighter_statistic, tighter_adopted, "
+      "scale_splits, n_inliers, trials, local_optimisations, refinements, stop "
       "(RobustStop), refinement_converged and inliers (B, N) uint8.");
 }

@@ -101,6 +101,10 @@ class RobustFit:
     scale_splits : ML fits on an inner population before ε was taken (docs/outliers.md).
     split_statistic : 2·log LR of two scaled χ²₃ populations against one in the final inliers'
         sizes (0 when not computed).
+    tighter_statistic, tighter_adopted : ε unknown, when the inliers were at least 80 % of the
+        points: the second opinion's tightness test (how much better the tightest structure's own
+        model fits its points than the result's model does, in its ε²; 0: not run), and whether
+        the fit was redone from that structure (docs/outliers.md).
     structure_problem : None, or why the data do not single out one inlier structure (no
         meaningful structure, the inliers two populations, the separation not settled); then
         converged is False and message says it.
@@ -126,6 +130,8 @@ class RobustFit:
     rival_log_nfa: float = math.inf
     scale_splits: int = 0
     split_statistic: float = 0.0
+    tighter_statistic: float = 0.0
+    tighter_adopted: bool = False
 
     @property
     def structure_problem(self):
@@ -194,6 +200,7 @@ class RobustFit:
                        "confidence": self.confidence, "message": self.message,
                        "log_nfa": self.log_nfa, "rival_log_nfa": _finite_or_none(self.rival_log_nfa),
                        "scale_splits": self.scale_splits, "split_statistic": self.split_statistic,
+                       "tighter_statistic": self.tighter_statistic, "tighter_adopted": self.tighter_adopted,
                        "structure_problem": self.structure_problem}
         return d
 
@@ -350,7 +357,8 @@ def fit_similarity_robust(src, dst, src_cov=None, dst_cov=None, *, noise_level=N
                      refinement_converged=bool(run["refinement_converged"]), seed=int(seed),
                      confidence=opts["confidence"], inlier_probability=p,
                      log_nfa=_computed(run["log_nfa"]), rival_log_nfa=float(run["rival_log_nfa"]),
-                     scale_splits=int(run["scale_splits"]), split_statistic=float(run["split_statistic"]))
+                     scale_splits=int(run["scale_splits"]), split_statistic=float(run["split_statistic"]),
+                     tighter_statistic=float(run["tighter_statistic"]), tighter_adopted=bool(run["tighter_adopted"]))
     if rotation_axis is None:
         return free
     return _about_axis(free, src, dst, Vs, Vd, "rigid" if rigid else "similarity", rotation_axis, opts["max_iter"])
@@ -400,8 +408,8 @@ class RobustFitBatch:
     covariance and covariance_apriori (B, 7, 7) (6×6 rigid; inf where there is no fit),
     iterations (B,), status (B,) (the LM's, or 10 bad input, 11 degenerate: no model), message
     (B strings, as RobustFit.message) and warnings (B tuples: the final fits' GeometryWarning
-    texts, collected, not issued); with ε unknown log_nfa, rival_log_nfa, scale_splits and
-    split_statistic (B,) as RobustFit's (log_nfa NaN where not computed), and converged False with
+    texts, collected, not issued); with ε unknown log_nfa, rival_log_nfa, scale_splits,
+    split_statistic, tighter_statistic and tighter_adopted (B,) as RobustFit's (log_nfa NaN where not computed), and converged False with
     the reason first in message where RobustFit.structure_problem would say so."""
 
     R: np.ndarray
@@ -426,6 +434,8 @@ class RobustFitBatch:
     rival_log_nfa: np.ndarray = None
     scale_splits: np.ndarray = None
     split_statistic: np.ndarray = None
+    tighter_statistic: np.ndarray = None
+    tighter_adopted: np.ndarray = None
 
     @property
     def std_errors(self) -> np.ndarray:
@@ -438,7 +448,7 @@ class RobustFitBatch:
         d = {}
         for name in ("R", "t", "s", "cost", "dof", "covariance", "covariance_apriori", "std_errors", "iterations",
                      "converged", "status", "inliers", "n_inliers", "trials", "noise_level", "scale_splits",
-                     "split_statistic"):
+                     "split_statistic", "tighter_statistic", "tighter_adopted"):
             d[name] = np.asarray(getattr(self, name)).tolist()
         for name in ("log_nfa", "rival_log_nfa"):
             d[name] = [_finite_or_none(x) for x in np.asarray(getattr(self, name)).tolist()]
@@ -507,7 +517,9 @@ def fit_similarity_robust_batch(src, dst, src_cov=None, dst_cov=None, *, noise_l
                           message=messages, warnings=warns, parameters="rigid" if rigid else "similarity",
                           log_nfa=read_only(out["log_nfa"]), rival_log_nfa=read_only(out["rival_log_nfa"]),
                           scale_splits=read_only(out["scale_splits"], None),
-                          split_statistic=read_only(out["split_statistic"]))
+                          split_statistic=read_only(out["split_statistic"]),
+                          tighter_statistic=read_only(out["tighter_statistic"]),
+                          tighter_adopted=read_only(out["tighter_adopted"], None))
 
 
 def _batch_outcomes(out, Vs, Vd, fitted, opts, N):

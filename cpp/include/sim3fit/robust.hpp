@@ -113,6 +113,11 @@ struct RobustResult {
   // 2·log LR of two populations against one in the final inliers' sizes (two_scales; 0: not
   // computed, with ε known, κ given or fewer than kSplitMinSizes inliers)
   double split_statistic = 0.0;
+  // ε unknown, the default: the tightness test of a second opinion (kSecondOpinion…) — how much
+  // better the tightest structure's own model fits its points than the final model does, in the
+  // final model's ε² (0: not run) — and whether the fit was redone from that structure
+  double tighter_statistic = 0.0;
+  bool tighter_adopted = false;
 };
 
 namespace robust_detail {
@@ -514,6 +519,19 @@ inline double log_chi2_3(double y, double scale) {  // the density of y when y/s
 // The final inlier set is reported as not one population when 2·log LR exceeds this (the 99.9 %
 // quantile on pure χ²₃ samples of 20–1000 sizes is 10–12.5; docs/outliers.md has the rates).
 constexpr double kSplitWarn = 10.0;
+
+// The second opinion (ε unknown, the default): when the final inliers are at least
+// kSecondOpinionShare of the points, the κ-quantile search at κ = kSecondOpinionKappa looks for a
+// tighter structure, with kSecondOpinionFactor × the trials taken so far (at least
+// kSecondOpinionMin); its structure replaces the result when it has an ε² kSplitScales times
+// smaller, at least kTighterMin points, and the tightness test (Ransac::tighter) exceeds
+// kTighterTest (χ²₇'s 1 − 5e-6 quantile is 40): the result's model misses those points.
+constexpr double kSecondOpinionShare = 0.8;
+constexpr double kSecondOpinionKappa = 0.05;
+constexpr int64_t kSecondOpinionFactor = 4;
+constexpr int64_t kSecondOpinionMin = 100;
+constexpr double kTighterTest = 40.0;
+constexpr int64_t kTighterMin = 8;
 constexpr int64_t kSplitMinSizes = 8;
 
 // True when the sizes y (n ≥ kSplitMinSizes) are two populations; inner[i] then says which are
@@ -746,6 +764,27 @@ class Ransac {
     }
     to_user(d_, h, R, t, s);
     return splits;
+  }
+
+  // The tightness test of the structure B (its model and ε²) against the model A: over the points
+  // of B (sizes under B at most its threshold), Σ (m_A − m_B) / ε_B². Where A fits B's points as
+  // well as B's own model does (the same model on them), it is ≈ χ²₇ — two fits of the same points
+  // at B's noise; where A is a large-ε structure that runs through the blunders (docs/outliers.md)
+  // and misses B's points by more than their noise, it is far larger. count receives |B|.
+  double tighter(const double RA[3][3], const double tA[3], double sA, const double RB[3][3], const double tB[3],
+                 double sB, double eps2B, int64_t& count) {
+    std::vector<double> mA(static_cast<size_t>(p_.n));
+    mahalanobis_sizes(d_, from_user(d_, RA, tA, sA), mA.data());
+    mahalanobis_sizes(d_, from_user(d_, RB, tB, sB), m_.data());
+    const double thr = eps2B * opt_.chi2;
+    double gain = 0.0;
+    count = 0;
+    for (int64_t i = 0; i < p_.n; ++i)
+      if (m_[static_cast<size_t>(i)] <= thr) {
+        gain += mA[static_cast<size_t>(i)] - m_[static_cast<size_t>(i)];
+        ++count;
+      }
+    return gain / eps2B;
   }
 
   // two_scales' statistic of the sizes of the points in mask under (R, t, s).
@@ -1018,6 +1057,43 @@ constexpr int64_t kScaleSubset = 256;
 // ε is trusted to stop earlier: a wrong hypothesis has a large, self-consistent one); ε from its
 // best model (robust_scale); then the known-ε sampling on all points with that ε, seeded with
 // that model; the final stage re-estimates ε from the final fit's blunder statistics.
+namespace robust_detail {
+
+// The second opinion of the default (constants above): the κ-quantile search on the scale phase's
+// points ps for a tighter structure; when the tightness test says the result ran through it, the
+// known-ε phase and the final stage again from that structure.
+inline void second_opinion(const Problem& p, const Problem& ps, const RobustOptions& opt, Xoshiro256& rng,
+                           Ransac& ransac, RobustResult& res) {
+  int64_t n_in = 0;
+  for (uint8_t v : res.inlier) n_in += v;
+  if (double(n_in) < kSecondOpinionShare * double(p.n) || res.trials >= opt.max_trials) return;
+  RobustOptions o2 = opt;
+  o2.min_inlier_ratio = kSecondOpinionKappa;
+  Ransac tight(ps, o2, false, 0.0);
+  const int64_t budget =
+      std::min(opt.max_trials - res.trials, std::max(kSecondOpinionMin, kSecondOpinionFactor * res.trials));
+  res.trials += tight.sample(rng, budget, false, 0, res.local_optimisations);
+  if (!tight.have_best()) return;
+  double RB[3][3], tB[3], sB = 1.0;
+  tight.best_user(RB, tB, sB);
+  const double eps2B = tight.scale_of_best(), eps2A = res.noise_level * res.noise_level;
+  if (!(eps2A > 0.0) || !(eps2B > 0.0)) return;
+  int64_t count = 0;
+  res.tighter_statistic = ransac.tighter(res.fit.R, res.fit.t, res.fit.s, RB, tB, sB, eps2B, count);
+  if (!(res.tighter_statistic > kTighterTest && count >= kTighterMin && kSplitScales * eps2B < eps2A)) return;
+  Ransac again(p, opt, true, 0.0);
+  again.set_known(eps2B);
+  again.seed(RB, tB, sB, res.local_optimisations);
+  res.trials += again.sample(rng, std::max<int64_t>(opt.max_trials - res.trials, 0), true, 0, res.local_optimisations);
+  again.finish(res, true);
+  res.tighter_adopted = true;
+  res.scale_splits = 0;  // those were fits of the structure this one replaced
+  if (res.fit.info.code == kOk && res.stop != kStopFewInliers)
+    res.split_statistic = again.split_statistic(res.fit.R, res.fit.t, res.fit.s, res.inlier);
+}
+
+}  // namespace robust_detail
+
 inline void fit_robust(const Problem& p, const RobustOptions& opt, RobustResult& res) {
   using namespace robust_detail;
   Xoshiro256 rng(opt.seed);
@@ -1087,8 +1163,10 @@ inline void fit_robust(const Problem& p, const RobustOptions& opt, RobustResult&
   res.trials += adaptive;
   if (!(res.trials < opt.max_trials) && !ransac.confident(adaptive)) res.stop = kStopMaxTrials;
   ransac.finish(res, true);
-  if (opt.min_inlier_ratio <= 0.0 && res.fit.info.code == kOk && res.stop != kStopFewInliers)
+  if (opt.min_inlier_ratio <= 0.0 && res.fit.info.code == kOk && res.stop != kStopFewInliers) {
     res.split_statistic = ransac.split_statistic(res.fit.R, res.fit.t, res.fit.s, res.inlier);
+    second_opinion(p, ps, opt, rng, ransac, res);
+  }
 }
 
 // B problems in parallel (one per thread), problem b with seed opt.seed + b; store(b, result).
