@@ -123,6 +123,18 @@ def test_two_ssc_files(cli, tmp_path):
     assert json.loads(out)["format"] == "ssc"
     code, out, err = cli(["helmert", pa, pb, "--convention", "position_vector"])
     assert code == 2 and out == "" and "is an IERS/ITRF SSC file (positions and velocities): give --rates" in err
-    sinex = Path(__file__).parent / "corpus" / "sinex" / "ok_velocities.snx"
-    code, out, err = cli(["helmert", pa, sinex, "--rates", "--convention", "position_vector"])
-    assert code == 2 and "a.ssc is an SSC file and" in err and "of the same kind" in err, err
+    # an SSC file against a SINEX file of the same stations pairs by the site code
+    from sim3fit.geodesy.sinex import station_parameters, write_sinex
+
+    sites = [f"S{i:03d}" for i in range(12)]
+    params = station_parameters(sites, b.positions, velocities=b.velocities,
+                                epochs=[from_decimal_year(2015.0)] * 12)
+    buf = io.StringIO()
+    write_sinex(buf, params, b.covariance)
+    sinex = tmp_path / "b.snx"
+    sinex.write_text(buf.getvalue())
+    code, out, err = cli(["helmert", pa, sinex, "--rates", "--convention", "position_vector", "--json"])
+    assert code == 0 and err == "", err
+    d = json.loads(out)
+    assert d["format"] == "ssc+sinex" and d["n_stations"] == 12 and d["ids"][0] == "S000"
+    assert d["pairing"].startswith("by site code")

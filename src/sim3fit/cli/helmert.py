@@ -376,21 +376,14 @@ def run_helmert_rates(args, out):
             raise ValueError(f"{path}: --rates takes SINEX files (with VELX, VELY, VELZ) or IERS/ITRF SSC files; this "
                              "is neither")
         kinds.append(kind)
-    if kinds[0] != kinds[1]:
-        article = {"sinex": "a", "ssc": "an"}
-        raise ValueError(f"{args.a} is {article[kinds[0]]} {kinds[0].upper()} file and {args.b} {article[kinds[1]]} "
-                         f"{kinds[1].upper()} file: --rates pairs the stations of two files of the same kind")
     epoch = _epoch_argument(args.epoch)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", SinexWarning)  # reported below, once
         warnings.simplefilter("ignore", SscWarning)
-        if kinds[0] == "sinex":
-            a = read_sinex(args.a, allow_no_matrix=args.allow_no_matrix)
-            b = read_sinex(args.b, allow_no_matrix=args.allow_no_matrix)
-        else:
-            if args.allow_no_matrix:
-                raise ValueError("--allow-no-matrix is for SINEX files; SSC files give sigmas, no matrix")
-            a, b = read_ssc(args.a), read_ssc(args.b)
+        if args.allow_no_matrix and "ssc" in kinds:
+            raise ValueError("--allow-no-matrix is for SINEX files; SSC files give sigmas, no matrix")
+        a, b = ((read_sinex(path, allow_no_matrix=args.allow_no_matrix) if kind == "sinex" else read_ssc(path))
+                for path, kind in zip((args.a, args.b), kinds))
     for w in list(a.warnings) + list(b.warnings):
         print(f"sim3fit: warning: {w}", file=sys.stderr)
     sa, sb, ids, unmatched = pair_stations(a, b, allow_unmatched=args.allow_unmatched)
@@ -401,12 +394,16 @@ def run_helmert_rates(args, out):
         d = est.to_dict()
         for name in est.parameters.to_dict()["units"]:
             d["helmert"][f"sigma_{name}"] *= factor
-        d = {"a": args.a, "b": args.b, "format": kinds[0], "n_stations": len(ids), "ids": list(ids),
-             "unmatched": unmatched, "pairing": "by site; solutions by validity interval or number",
+        d = {"a": args.a, "b": args.b, "format": kinds[0] if kinds[0] == kinds[1] else "+".join(kinds),
+             "n_stations": len(ids), "ids": list(ids),
+             "unmatched": unmatched,
+             "pairing": ("by site and point code" if kinds == ["sinex", "sinex"] else "by site id and DOMES number"
+                         if kinds == ["ssc", "ssc"] else "by site code") + "; solutions by validity interval or number",
              "convention": args.convention, "exact": args.exact, "apriori": args.apriori, "rates": True, **d}
         out.write(json.dumps(d, indent=2) + "\n")
     else:
-        out.write(_rates_report(args, est, ids, unmatched, factor, kinds[0]))
+        out.write(_rates_report(args, est, ids, unmatched, factor, kinds[0] if kinds[0] == kinds[1] else
+                                "+".join(kinds)))
     if not est.converged:
         print(f"sim3fit: the fit did not converge: {est.message}", file=sys.stderr)
         return 1

@@ -178,10 +178,14 @@ def _overlap(a, b):
 
 def _pair_rows(a, b):
     """(rows_a, rows_b, ids, unmatched): the pairing rule of :func:`pair_stations`."""
+    # a SINEX file keys a station by (site code, point code) and an SSC file by (site id, DOMES
+    # number); between the two kinds the 4-character site code is what they share
+    by_site = getattr(a, "station_key", "point code") != getattr(b, "station_key", "point code")
+
     def groups(sol):
         g = {}
         for row, key in enumerate(zip(sol.sites, sol.point_codes)):
-            g.setdefault(key, []).append(row)
+            g.setdefault(key[:1] if by_site else key, []).append(row)
         return g
 
     def validity(sol, row):
@@ -204,7 +208,7 @@ def _pair_rows(a, b):
         if len(ra) == 1 and len(rb) == 1:
             rows_a.append(ra[0])
             rows_b.append(rb[0])
-            ids.append(f"{key[0]} {key[1]}")
+            ids.append(" ".join(key))
             continue
         taken = set()
         for r in ra:
@@ -220,7 +224,7 @@ def _pair_rows(a, b):
                     taken.add(q)
                     rows_a.append(r)
                     rows_b.append(q)
-                    ids.append(f"{key[0]} {key[1]} {a.solution_numbers[r]}")
+                    ids.append(" ".join(key) + f" {a.solution_numbers[r]}")
                     continue
             if not known:
                 why = f"no solution with its number in {b.source}"
@@ -241,8 +245,9 @@ def pair_stations(a, b, *, allow_unmatched=False):
     """Pair the stations of two solutions (``SinexSolution`` with velocities) for a comparison of
     positions and velocities.
 
-    The rule: stations are keyed by (site code, point code). A key with one solution in each
-    file pairs those two. A key with several solutions in either (a site split at
+    The rule: stations are keyed by (site code, point code) — (site id, DOMES number) in SSC
+    files, and the site code alone between a SINEX and an SSC file. A key with one solution in
+    each file pairs those two. A key with several solutions in either (a site split at
     discontinuities: each solution is a station of its own) pairs solution with solution: by
     their validity intervals (SOLUTION/EPOCHS) where both files give them — a pair is two
     solutions whose intervals overlap, and only each other's — else by solution number. What

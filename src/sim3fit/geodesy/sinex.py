@@ -131,6 +131,8 @@ class SinexSolution:
     velocity_std_devs: np.ndarray | None = None
     pv_covariance: np.ndarray | None = None
     validity: tuple | None = None
+    #: what besides the site code keys a station for pairing (sim3fit.geodesy.epochs.pair_stations)
+    station_key = "point code"
 
     def __post_init__(self):
         for name in ("points", "covariance", "std_devs", "velocities", "velocity_std_devs", "pv_covariance"):

@@ -85,6 +85,8 @@ class SscSolution:
     lines: tuple
     warnings: tuple = ()
     source: str = "<memory>"
+    #: what besides the site code keys a station for pairing (sim3fit.geodesy.epochs.pair_stations)
+    station_key = "DOMES"
 
     def __post_init__(self):
         for name in ("positions", "position_sigmas", "velocities", "velocity_sigmas"):
