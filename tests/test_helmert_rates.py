@@ -352,3 +352,56 @@ def test_from_proj_reads_what_to_proj_writes_and_proj_init_files():
         HelmertRates.from_proj("+proj=helmert +drx=1 +t_epoch=2010")
     with pytest.raises(ValueError, match=r"convention"):
         HelmertRates.from_proj("+proj=helmert +rx=1 +convention=sideways")
+
+
+def test_degenerate_inputs_are_named():
+    """A station whose covariance vanishes in both solutions is named (dense and per station);
+    stations all at one place are a GeometryError; stations in another order are refused; a
+    numpy alpha is a number."""
+    import sim3fit
+
+    rng = np.random.default_rng(14)
+    a, b = problem(rng, n=6)
+    ids = tuple(f"S{i}" for i in range(6))
+
+    def zeroed(s, k):
+        C = s.covariance.copy()
+        idx = np.r_[3 * k:3 * k + 3, 18 + 3 * k:18 + 3 * k + 3]
+        C[idx, :] = 0.0
+        C[:, idx] = 0.0
+        return StationStates(s.positions, s.velocities, s.epochs, C, ids)
+
+    with pytest.raises(ValueError, match=r"the combined covariance of station S2 .* is singular"):
+        fit_helmert_rates(zeroed(a, 2), zeroed(b, 2), convention="position_vector")
+    blocks = np.tile(np.eye(6) * 1e-6, (6, 1, 1))
+    blocks[4] = 0.0
+    pa = StationStates(a.positions, a.velocities, a.epochs, blocks, ids)
+    pb = StationStates(b.positions, b.velocities, b.epochs, blocks, ids)
+    with pytest.raises(ValueError, match=r"the combined covariance of station S4 .* is singular"):
+        fit_helmert_rates(pa, pb, convention="position_vector")
+    one = StationStates(np.tile(a.positions[:1], (6, 1)), a.velocities, a.epochs, a.covariance)
+    with pytest.raises(sim3fit.GeometryError, match=r"the stations do not determine the parameters"):
+        fit_helmert_rates(one, StationStates(np.tile(b.positions[:1], (6, 1)), b.velocities, b.epochs,
+                                             b.covariance), convention="position_vector")
+    swapped = StationStates(b.positions, b.velocities, b.epochs, b.covariance, ids[::-1])
+    with pytest.raises(ValueError, match=r"a and b must list the same stations in the same order .* station 0 is "
+                                         r"'S0' in a and 'S5' in b"):
+        fit_helmert_rates(StationStates(a.positions, a.velocities, a.epochs, a.covariance, ids), swapped,
+                          convention="position_vector")
+    assert fit_helmert_rates(a, b, convention="position_vector", alpha=np.float32(0.01)).residuals.alpha == \
+        pytest.approx(0.01)
+
+
+def test_epochs_given_as_text_arrays_and_aware_datetimes():
+    import datetime as dt
+
+    from sim3fit.geodesy.epochs import decimal_year
+
+    X = np.ones((3, 3)) * 4e6
+    for epochs in ("2010.5", np.array(2010.5), 2010.5):
+        np.testing.assert_array_equal(StationStates(X, np.zeros((3, 3)), epochs, np.eye(18)).epochs, 2010.5)
+    plus_one = dt.timezone(dt.timedelta(hours=1))
+    aware = dt.datetime(2010, 1, 1, 0, 30, tzinfo=plus_one)  # 2009-12-31 23:30 UTC
+    assert decimal_year(aware) == pytest.approx(decimal_year(dt.datetime(2009, 12, 31, 23, 30)), abs=1e-12)
+    s = StationStates(X + np.arange(9).reshape(3, 3), np.zeros((3, 3)), 2000.0, np.diag(np.arange(1.0, 19.0)))
+    np.testing.assert_array_equal(s.subset([-1]).covariance, s.subset([2]).covariance)

@@ -37,7 +37,9 @@ def decimal_year(when) -> float:
     """A datetime (naive: UTC) as a decimal year, year + (elapsed days)/days_in_year; a real
     number is returned as it is."""
     if isinstance(when, _dt.datetime):
-        start = _dt.datetime(when.year, 1, 1, tzinfo=when.tzinfo)
+        if when.tzinfo is not None:  # an aware datetime: its instant, in UTC
+            when = when.astimezone(_dt.timezone.utc).replace(tzinfo=None)
+        start = _dt.datetime(when.year, 1, 1)
         return when.year + (when - start).total_seconds() / (86400.0 * _days_in(when.year))
     if isinstance(when, _dt.date):
         return decimal_year(_dt.datetime(when.year, when.month, when.day))
@@ -61,7 +63,7 @@ def from_decimal_year(year) -> _dt.datetime:
 
 
 def _epoch_array(epochs, n, name):
-    if isinstance(epochs, (int, float, np.floating, np.integer, _dt.date)):
+    if isinstance(epochs, (str, bytes, _dt.date)) or np.ndim(epochs) == 0:
         return np.full(n, decimal_year(epochs))
     values = [decimal_year(e) for e in epochs]
     if len(values) != n:
@@ -155,8 +157,8 @@ class StationStates:
 
     def subset(self, rows) -> "StationStates":
         """The states of the stations ``rows`` (indices), correlations among them kept."""
-        rows = np.asarray(rows, dtype=int).reshape(-1)
         n = len(self)
+        rows = np.arange(n)[np.asarray(rows, dtype=int).reshape(-1)]  # negative indices as numpy reads them
         if self.per_station:
             return StationStates(self.positions[rows], self.velocities[rows], self.epochs[rows], self.covariance[rows],
                                  tuple(self.ids[r] for r in rows))
@@ -226,8 +228,11 @@ def _pair_rows(a, b):
                     rows_b.append(q)
                     ids.append(" ".join(key) + f" {a.solution_numbers[r]}")
                     continue
-            if not known:
+            if not known and not same:
                 why = f"no solution with its number in {b.source}"
+            elif not known:
+                why = (f"several solutions with its number in {b.source}" if len(same) > 1 else
+                       f"the solution with its number in {b.source} is paired already")
             elif not candidates:
                 why = f"its validity overlaps no solution in {b.source}"
             elif len(candidates) > 1:

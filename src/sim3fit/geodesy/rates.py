@@ -31,6 +31,7 @@ per year) and standard errors in mm, mas, ppb and per year.
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 
 import numpy as np
@@ -168,17 +169,31 @@ class _StationCovariance:
             return self.blocks[i]
         return self.matrix[6 * i:6 * i + 6, 6 * i:6 * i + 6]
 
-    def factor(self):
-        """Its Cholesky factor: (solve, whiten) — C⁻¹·v for v (N, 6), and L⁻¹·M for M (N, 6, k)."""
+    def factor(self, ids=None):
+        """Its Cholesky factor: (solve, whiten) — C⁻¹·v for v (N, 6), and L⁻¹·M for M (N, 6, k).
+        ValueError naming the first station (of ``ids``) where it is not positive definite."""
+        def singular(i):
+            name = ids[i] if ids is not None else str(i)
+            return ValueError(f"the combined covariance of station {name} (both solutions' covariances, moved to "
+                              "t_epoch) is singular: its positions or velocities have zero (or no) variance in both "
+                              "solutions; give them their variances, or leave the station out")
+
         if self.blocks is not None:
-            L = np.linalg.cholesky(self.blocks)
+            try:
+                L = np.linalg.cholesky(self.blocks)
+            except np.linalg.LinAlgError:
+                bad = next(i for i in range(self.n) if not np.all(np.linalg.eigvalsh(self.blocks[i]) > 0))
+                raise singular(bad) from None
 
             def solve(v):
                 z = np.linalg.solve(L, v[..., None])
                 return np.linalg.solve(L.transpose(0, 2, 1), z)[..., 0]
 
             return solve, lambda M: np.linalg.solve(L, M)
-        f = sla.cho_factor(self.matrix, lower=True, check_finite=False)
+        c, info = sla.lapack.dpotrf(self.matrix, lower=1, clean=0)
+        if info != 0:
+            raise singular(max(int(info) - 1, 0) // 6)
+        f = (c, True)
         n = self.n
 
         def solve_dense(v):
@@ -207,6 +222,7 @@ class _Problem:
         self.CA, self.CB = _StationCovariance.of(a), _StationCovariance.of(b)
         self.free = np.asarray(free)
         self.convention, self.exact = convention, exact
+        self.ids = a.ids
 
     def residual(self, q):
         XB, VB = _model(q, self.X, self.V, self.convention, self.exact)
@@ -219,13 +235,13 @@ class _Problem:
     def cost(self, q):
         S, _ = self.sigma(q)
         e = self.residual(q)
-        solve, _ = S.factor()
+        solve, _ = S.factor(self.ids)
         return 0.5 * float(np.sum(e * solve(e)))
 
     def evaluate(self, q):
         """(J, gradient, curvature, A (N, 6, k), e (N, 6), Σ) at q, over the free parameters."""
         S, G = self.sigma(q)
-        solve, whiten = S.factor()
+        solve, whiten = S.factor(self.ids)
         e = self.residual(q)
         y = solve(e)
         n_free = self.free.size
@@ -468,7 +484,8 @@ class RatesResiduals:
     def to_dict(self) -> dict:
         return {"ids": list(self.ids), "position_enu_m": self.position_enu.tolist(),
                 "velocity_enu_m_per_yr": self.velocity_enu.tolist(), "position_tau": self.position_tau.tolist(),
-                "velocity_tau": self.velocity_tau.tolist(), "tau_critical": self.tau_critical,
+                "velocity_tau": self.velocity_tau.tolist(),
+                "tau_critical": self.tau_critical if math.isfinite(self.tau_critical) else None,
                 "position_p": self.position_p.tolist(), "velocity_p": self.velocity_p.tolist(),
                 "alpha": self.alpha, "flagged": [list(f) for f in self.flagged]}
 
@@ -522,7 +539,10 @@ def _solve(problem, q0, max_iter):
         J, g, H, *_ = ev
         d = np.sqrt(np.diag(H))
         d[d == 0] = 1.0
-        step = -sla.solve((H / d[:, None]) / d[None, :], g / d, assume_a="pos") / d
+        try:
+            step = -sla.solve((H / d[:, None]) / d[None, :], g / d, assume_a="pos") / d
+        except np.linalg.LinAlgError:
+            raise _undetermined() from None
         size = float(np.max(np.abs(step) * d))  # in standard errors
         scale = 1.0
         while True:
@@ -538,6 +558,13 @@ def _solve(problem, q0, max_iter):
         if scale * size <= 1e-8:
             return q, ev, it, True
     return q, ev, max_iter, False
+
+
+def _undetermined():
+    from .._validate import GeometryError
+
+    return GeometryError("the stations do not determine the parameters (the curvature of the fit is singular): too "
+                         "few stations, or all at one place or on a line; fit fewer parameters")
 
 
 def _decorrelating_epoch(C, free, t0, lo, hi):
@@ -583,6 +610,10 @@ def fit_helmert_rates(a: StationStates, b: StationStates, *, convention, t_epoch
                          f"solutions), got {type(a).__name__} and {type(b).__name__}")
     if len(a) != len(b):
         raise ValueError(f"a and b must have the same stations, got {len(a)} and {len(b)}")
+    if a.ids != b.ids:
+        k = next(i for i, (x, y) in enumerate(zip(a.ids, b.ids)) if x != y)
+        raise ValueError(f"a and b must list the same stations in the same order (pair_stations gives them so); "
+                         f"station {k} is {a.ids[k]!r} in a and {b.ids[k]!r} in b")
     convention = _check_convention(convention)
     exact = _check_exact(exact)
     free = _free_parameters(parameters)
@@ -591,7 +622,7 @@ def fit_helmert_rates(a: StationStates, b: StationStates, *, convention, t_epoch
     if dof < 1:
         raise ValueError(f"{n} station(s) give {6 * n} equations for {free.size} parameters: at least "
                          f"{free.size // 6 + 1} stations are needed")
-    if not (isinstance(alpha, (int, float)) and 0.0 < alpha < 1.0):
+    if isinstance(alpha, bool) or not (isinstance(alpha, numbers.Real) and 0.0 < alpha < 1.0):
         raise ValueError(f"alpha must be in (0, 1), got {alpha!r}")
     if not (isinstance(max_iter, (int, np.integer)) and not isinstance(max_iter, bool) and max_iter >= 1):
         raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
@@ -605,8 +636,7 @@ def fit_helmert_rates(a: StationStates, b: StationStates, *, convention, t_epoch
         try:
             Hinv_free = np.linalg.inv(H)
         except np.linalg.LinAlgError:
-            raise ValueError("the stations do not determine the parameters (the curvature of the fit is singular): "
-                             "too few stations, or all on a line; fit fewer parameters") from None
+            raise _undetermined() from None
         C = np.zeros((14, 14))
         C[np.ix_(free, free)] = Hinv_free
         if attempt == 0 and decorrelate:
