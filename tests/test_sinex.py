@@ -360,7 +360,8 @@ CORPUS_ERRORS = [
     ("velocity_duplicate.snx", r"line 21: a second VELX for station ISTA A 1 \(first on line 20\)"),
     ("velocity_without_station.snx", r"line 26: velocity of station ANKR A 1, which has no STAX, STAY, STAZ"),
     ("velocity_missing_diagonal.snx", r"line 20: parameter 10 \(VELX of station ISTA A 1\) has no diagonal entry"),
-    ("velocity_not_psd.snx", r"not positive semi-definite \(its leading block through VELY of station TUBI A 1"),
+    ("velocity_not_psd.snx", r"not positive semi-definite \(its leading block through VELY of station TUBI A 1, "
+                             r"line 24,"),
     ("epochs_bad_fields.snx", r"line 5: a SOLUTION/EPOCHS row has 7 fields .* got 6"),
     ("epochs_bad_epoch.snx", r"line 5, columns 17-28 \(epoch\): '08:4x1:00000' is not an epoch"),
     ("epochs_end_before_start.snx", r"line 5: station ISTA A 1 ends \(07:181:00000\) before it starts"),

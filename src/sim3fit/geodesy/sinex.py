@@ -465,7 +465,7 @@ def _station_rows(est, source):
 
 
 def _velocity_rows(est, source):
-    """(indices (N, 3), values (N, 3), stds (N, 3)) of every station's VELX, VELY, VELZ, in the
+    """(indices (N, 3), values (N, 3), stds (N, 3), lines (N, 3)) of every station's VELX, VELY, VELZ, in the
     stations' order — or None, with the rows counted among the unused parameters, unless every
     station has all three (a velocity field covers the whole solution or is not one)."""
     vel = est.velocities
@@ -483,7 +483,8 @@ def _velocity_rows(est, source):
     rows = [[vel[key][t] for t in VELOCITY_TYPES] for key in est.order]
     return (np.array([[c[0] for c in r] for r in rows], dtype=np.int64),
             np.array([[c[1] for c in r] for r in rows], dtype=float),
-            np.array([[c[2] for c in r] for r in rows], dtype=float))
+            np.array([[c[2] for c in r] for r in rows], dtype=float),
+            [[c[3] for c in r] for r in rows])
 
 
 def _variance_factor(blocks, source):
@@ -726,12 +727,15 @@ def _size_failure(M):
     return None
 
 
-def _check_psd(M, source, block, stations):
+def _check_psd(M, source, block, stations, velocity_lines=None):
     fail = _psd_failure(M)
     if fail is not None:
+        n3 = 3 * len(stations)
+        line = (stations[fail // 3][5] if fail < n3 or velocity_lines is None else
+                velocity_lines[(fail - n3) // 3][(fail - n3) % 3])
         raise ValueError(f"{source}: +{block.title} (line {block.line}): the covariance of the stations is not "
                          f"positive semi-definite (its leading block through {_describe_param(stations, fail)}, "
-                         f"line {stations[(fail % (3 * len(stations))) // 3][5]}, has a negative eigenvalue)")
+                         f"line {line}, has a negative eigenvalue)")
 
 
 def _std_warning(cov, stds, vf):
@@ -809,7 +813,7 @@ def parse_sinex(data, source="<data>", *, allow_no_matrix=False) -> SinexSolutio
         raise ValueError(f"{source}: line {found[0].line}: SOLUTION/ESTIMATE has no station coordinates "
                          "(STAX, STAY, STAZ)")
     velocity = _velocity_rows(est, source)
-    velocity_index, velocities, velocity_stds = velocity if velocity is not None else (None, None, None)
+    velocity_index, velocities, velocity_stds, velocity_lines = velocity if velocity is not None else (None,) * 4
     vf = _variance_factor(blocks, source)
     mats = blocks.get("SOLUTION/MATRIX_ESTIMATE", [])
     notes = []
@@ -835,7 +839,7 @@ def parse_sinex(data, source="<data>", *, allow_no_matrix=False) -> SinexSolutio
                              f"entries of size {size:.3g} m², outside [{RANGE_MIN:g}, {RANGE_MAX:g}], where float64 "
                              "products and inverses over- or underflow")
         if kind != "INFO":
-            _check_psd(cov, source, mats[0], stations)
+            _check_psd(cov, source, mats[0], stations, velocity_lines)
         w = _std_warning(cov, all_stds, vf)
         if w:
             notes.append(w)
