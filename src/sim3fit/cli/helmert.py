@@ -357,18 +357,17 @@ def _epoch_argument(text):
 
 
 def run_helmert_rates(args, out):
-    """``sim3fit helmert A B --rates``: fit_helmert_rates on two SINEX files with velocities."""
+    """``sim3fit helmert A B --rates``: fit_helmert_rates on two SINEX files with velocities or SSC files."""
     from ..geodesy.epochs import pair_stations
-    from ..geodesy.rates import fit_helmert_rates
+    from ..geodesy.rates import HELMERT14_NAMES, fit_helmert_rates
     from ..geodesy.sinex import SinexWarning, read_sinex
+    from ..geodesy.ssc import SscWarning, read_ssc
 
     for flag, given in (("--centroid", args.centroid), ("--station-blocks", args.station_blocks),
                         ("--cov-unit", args.cov_unit is not None), ("--id-column", args.id_column is not None),
                         ("--delimiter", args.delimiter != "auto")):
         if given:
-            raise ValueError(f"{flag} is not for --rates, which takes two SINEX files with velocities")
-    from ..geodesy.ssc import SscWarning, read_ssc
-
+            raise ValueError(f"{flag} is not for --rates, which takes two SINEX files with velocities or SSC files")
     kinds = []
     for path in (args.a, args.b):
         kind = "ssc" if _looks_like_ssc(path) else "sinex" if _looks_like_sinex(path) else None
@@ -376,6 +375,7 @@ def run_helmert_rates(args, out):
             raise ValueError(f"{path}: --rates takes SINEX files (with VELX, VELY, VELZ) or IERS/ITRF SSC files; this "
                              "is neither")
         kinds.append(kind)
+    fmt = kinds[0] if kinds[0] == kinds[1] else "+".join(kinds)
     epoch = _epoch_argument(args.epoch)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", SinexWarning)  # reported below, once
@@ -392,9 +392,9 @@ def run_helmert_rates(args, out):
     factor = 1.0 if args.apriori else float(np.sqrt(est.variance_factor))
     if args.json:
         d = est.to_dict()
-        for name in est.parameters.to_dict()["units"]:
+        for name in HELMERT14_NAMES:
             d["helmert"][f"sigma_{name}"] *= factor
-        d = {"a": args.a, "b": args.b, "format": kinds[0] if kinds[0] == kinds[1] else "+".join(kinds),
+        d = {"a": args.a, "b": args.b, "format": fmt,
              "n_stations": len(ids), "ids": list(ids),
              "unmatched": unmatched,
              "pairing": ("by site and point code" if kinds == ["sinex", "sinex"] else "by site id and DOMES number"
@@ -402,8 +402,7 @@ def run_helmert_rates(args, out):
              "convention": args.convention, "exact": args.exact, "apriori": args.apriori, "rates": True, **d}
         out.write(json.dumps(d, indent=2) + "\n")
     else:
-        out.write(_rates_report(args, est, ids, unmatched, factor, kinds[0] if kinds[0] == kinds[1] else
-                                "+".join(kinds)))
+        out.write(_rates_report(args, est, ids, unmatched, factor, fmt))
     if not est.converged:
         print(f"sim3fit: the fit did not converge: {est.message}", file=sys.stderr)
         return 1

@@ -39,7 +39,7 @@ import scipy.linalg as sla
 from scipy import optimize, stats
 
 from .._arrays import read_only
-from .._validate import _as_float_array
+from .._validate import _as_float_array, check_max_iter
 from .enu import ecef_to_geodetic, enu_rotation
 from .epochs import StationStates, decimal_year
 from .helmert import (ARCSEC, HELMERT_ERROR_UNITS, HELMERT_NAMES, HELMERT_UNITS, HelmertParameters,
@@ -624,15 +624,14 @@ def fit_helmert_rates(a: StationStates, b: StationStates, *, convention, t_epoch
                          f"{free.size // 6 + 1} stations are needed")
     if isinstance(alpha, bool) or not (isinstance(alpha, numbers.Real) and 0.0 < alpha < 1.0):
         raise ValueError(f"alpha must be in (0, 1), got {alpha!r}")
-    if not (isinstance(max_iter, (int, np.integer)) and not isinstance(max_iter, bool) and max_iter >= 1):
-        raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+    max_iter = check_max_iter(max_iter)
     epochs = np.concatenate([a.epochs, b.epochs])
     decorrelate = t_epoch is None
     t0 = float(np.mean(epochs)) if decorrelate else decimal_year(t_epoch)
     for attempt in range(2 if decorrelate else 1):
         problem = _Problem(a.at(t0), b.at(t0), free, convention, exact)
         q, ev, iterations, converged = _solve(problem, np.zeros(14), max_iter)
-        J, g, H, A, e, factor = ev
+        J, g, H, A, e, S = ev
         try:
             Hinv_free = np.linalg.inv(H)
         except np.linalg.LinAlgError:
@@ -643,7 +642,6 @@ def fit_helmert_rates(a: StationStates, b: StationStates, *, convention, t_epoch
             span = float(epochs.max() - epochs.min())
             t0 = _decorrelating_epoch(C, set(free.tolist()), t0, float(epochs.min()) - 10 - span,
                                       float(epochs.max()) + 10 + span)
-    S = ev[5]
     to_user = 1.0 / _TO_SI
     values = q * to_user
     cov = C * np.outer(to_user, to_user)

@@ -38,6 +38,8 @@ import numpy as np
 
 from .._numbers import parse_number
 from .epochs import StationStates
+from .sinex import _decode
+from .sinex import _epoch as _sinex_epoch  # the same YY:DDD:SSSSS rule and messages
 
 __all__ = ["SscSolution", "SscWarning", "read_ssc", "parse_ssc"]
 
@@ -136,14 +138,12 @@ def _resolution(token):
 
 
 def _epoch(token, source, no, columns):
-    from .sinex import _epoch as sinex_epoch  # the same YY:DDD:SSSSS rule and messages
-
     yy, doy, sec = token.split(":") if _SSC_EPOCH.fullmatch(token) else ("", "", "")
     if doy == "000" and yy != "00":
         # day 0 of a year (ITRF2008 writes 94:000:00000): the day before its January 1
-        day_one = sinex_epoch(f"{yy}:001:{sec}", source, no, columns)
+        day_one = _sinex_epoch(f"{yy}:001:{sec}", source, no, columns)
         return day_one - _dt.timedelta(days=1)
-    return sinex_epoch(token, source, no, columns)
+    return _sinex_epoch(token, source, no, columns)
 
 
 def _position_line(text, source, no):
@@ -192,15 +192,10 @@ def _velocity_line(text, source, no, domes):
 
 
 def parse_ssc(data, source="<data>") -> SscSolution:
-    """The station solutions of an SSC file's contents (str or bytes). See :func:`read_ssc`."""
+    """The station solutions of an SSC file's contents (str, or bytes gzip-compressed or not). See
+    :func:`read_ssc`."""
     if isinstance(data, (bytes, bytearray, memoryview)):
-        raw = bytes(data)
-        if b"\x00" in raw:
-            raise ValueError(f"{source}: not a text file (contains NUL bytes)")
-        try:
-            text = raw.decode("utf-8")
-        except UnicodeDecodeError:
-            text = raw.decode("latin-1")  # site names in older files
+        text = _decode(bytes(data), source)  # SINEX's: gzip, NUL bytes, UTF-8 or latin-1 (site names)
     elif isinstance(data, str):
         text = data
     else:
@@ -290,6 +285,5 @@ def read_ssc(path) -> SscSolution:
     if not isinstance(path, (str, os.PathLike)):
         raise ValueError(f"path must be a str or os.PathLike, got {type(path).__name__}")
     from ..io._text import read_bytes  # the CSV reader's, with its messages
-    from .sinex import _decode  # gzip, as SINEX files come
 
-    return parse_ssc(_decode(read_bytes(path, "SSC"), str(path)), str(path))
+    return parse_ssc(read_bytes(path, "SSC"), str(path))
